@@ -1,0 +1,133 @@
+"""Warp initialisation, torch interop, launch and input checks shared by every op.
+
+This is the only module that calls ``wp.init()`` or touches ``wp.config``. Every op module imports
+``wp`` from here.
+
+How an op is built (see ``kernels/geometry.py`` ``backproject`` for the pattern):
+
+* Warp kernels at module scope, generic over ``wp.Float`` so float32 and float64 run the same source,
+  ``enable_backward=False`` (backwards are written by hand, as gather-form kernels where possible).
+* A ``torch.library.custom_op`` for the forward and one for the backward, each with ``register_fake``,
+  tied together with ``register_autograd``. This makes the op differentiable, usable inside
+  ``torch.compile`` and capturable in CUDA graphs.
+* A public typed function that checks its inputs with the helpers below (clear ``TypeError`` /
+  ``ValueError`` naming the argument), makes them contiguous, and calls the forward op.
+"""
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+wp.config.quiet = True
+wp.init()
+
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def wp_device(t: torch.Tensor) -> str:
+    """Warp device string for a torch tensor's device."""
+    if t.device.type == "cpu":
+        return "cpu"
+    index = t.device.index if t.device.index is not None else torch.cuda.current_device()
+    return f"cuda:{index}"
+
+
+def to_wp(t: torch.Tensor, dtype=None) -> wp.array:
+    """Zero-copy Warp view of a contiguous tensor; Warp allocates no gradient for it."""
+    return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
+
+
+def launch(kernel, dim, inputs, device: torch.device | str) -> None:
+    """Launch ``kernel`` over ``dim`` on the tensors' device, on torch's current stream.
+
+    ``inputs`` may hold torch tensors (converted zero-copy) or plain scalars / Warp values.
+    """
+    device = torch.device(device)
+    args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    if device.type == "cuda":
+        wdev = f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+        wp.launch(kernel, dim=dim, inputs=args, device=wdev, stream=stream)
+    else:
+        wp.launch(kernel, dim=dim, inputs=args, device="cpu")
+
+
+def scalar(value: float, dtype: torch.dtype):
+    """A Python float as the Warp scalar matching ``dtype`` (for generic kernels)."""
+    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
+
+
+# ----------------------------------------------------------------------------------------------
+# input checks
+
+
+def _describe(t: torch.Tensor) -> str:
+    return f"shape {tuple(t.shape)}, dtype {t.dtype}, device {t.device}"
+
+
+def check_tensor(
+    name: str,
+    t,
+    ndim: int | None = 4,
+    channels: int | tuple[int, ...] | None = None,
+    float_only: bool = True,
+    layout: str = "(B, C, H, W)",
+) -> torch.Tensor:
+    """Check one tensor argument and return it contiguous.
+
+    Raises:
+        TypeError: not a tensor, or not float32/float64 when ``float_only``.
+        ValueError: wrong rank, wrong channel count, or empty.
+    """
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor {layout}, got {type(t).__name__}")
+    if float_only and t.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name} must be float32 or float64, got {_describe(t)}")
+    if ndim is not None and t.dim() != ndim:
+        raise ValueError(f"{name} must be {ndim}-D {layout}, got {_describe(t)}")
+    if channels is not None:
+        allowed = (channels,) if isinstance(channels, int) else tuple(channels)
+        if t.shape[1] not in allowed:
+            want = " or ".join(str(c) for c in allowed)
+            raise ValueError(f"{name} must have {want} channel(s) in dim 1 {layout}, got {_describe(t)}")
+    if t.numel() == 0:
+        raise ValueError(f"{name} must not be empty, got {_describe(t)}")
+    if t.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} must be on a CPU or CUDA device, got {_describe(t)}")
+    return t.contiguous()
+
+
+def check_like(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor, dims=(0, 2, 3)) -> None:
+    """Check that ``t`` matches ``ref`` in dtype, device and the listed dimensions."""
+    if t.device != ref.device:
+        raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}; put them on one device")
+    if t.dtype != ref.dtype:
+        raise TypeError(f"{name} has dtype {t.dtype} but {ref_name} has {ref.dtype}; use one dtype")
+    for d in dims:
+        if t.shape[d] != ref.shape[d]:
+            what = {0: "batch size", 2: "height", 3: "width"}.get(d, f"size of dim {d}")
+            raise ValueError(
+                f"{name} {what} (dim {d}) is {t.shape[d]} but {ref_name}'s is {ref.shape[d]}: "
+                f"{name} has {_describe(t)}, {ref_name} has {_describe(ref)}"
+            )
+
+
+def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor) -> torch.Tensor:
+    """Check a (B, n, n) matrix argument (intrinsics, poses): shape, dtype, device, finiteness."""
+    t = check_tensor(name, t, ndim=3, layout=f"(B, {n}, {n})")
+    if tuple(t.shape[1:]) != (n, n):
+        raise ValueError(f"{name} must be (B, {n}, {n}), got {_describe(t)}")
+    check_like(name, t, "the image argument", ref, dims=())
+    if t.shape[0] != batch:
+        raise ValueError(f"{name} batch size is {t.shape[0]} but the image argument's is {batch}")
+    # A host check costs a sync, and is illegal while a CUDA graph is being captured or a graph is
+    # being traced by torch.compile: skip it there.
+    tracing = torch.compiler.is_compiling() or (t.is_cuda and torch.cuda.is_current_stream_capturing())
+    if not tracing and not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite, got NaN or Inf in {_describe(t)}")
+    return t
+
+
+def check_min_size(name: str, t: torch.Tensor, min_h: int, min_w: int, why: str) -> None:
+    if t.shape[-2] < min_h or t.shape[-1] < min_w:
+        raise ValueError(f"{name} must be at least {min_h}x{min_w} pixels ({why}), got {_describe(t)}")
