@@ -51,6 +51,21 @@ _HOME = {
 __all__ = sorted(_HOME)
 
 
+def ops(backend: str = "warp"):
+    """The op set by name, as a namespace with one attribute per op (same names, same signatures).
+
+    ``"warp"``: the Warp kernels of this package; ``"torch"``: their plain-torch references.
+    """
+    import types
+
+    if backend == "warp":
+        return types.SimpleNamespace(**{n: __getattr__(n) for n in __all__})
+    if backend == "torch":
+        ref = importlib.import_module(f"{__name__}.reference")
+        return types.SimpleNamespace(**{n: getattr(ref, f"{n}_ref") for n in __all__})
+    raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
+
+
 def __getattr__(name: str):
     if name in _HOME:
         return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
