@@ -1,13 +1,15 @@
 """Camera geometry ops: depth backprojection, rigid flow, surface normals.
 
-All backwards are per-pixel Warp kernels plus, for the small camera-parameter gradients, one
-reduction over pixels done as a batched matmul in torch: no atomics, bit-reproducible.
+All backwards are per-pixel Warp kernels (gather form for the normals' stencil) plus, for the
+small camera-parameter gradients, one reduction over pixels done as a batched matmul in torch: no
+atomics, bit-reproducible.
 """
 from __future__ import annotations
 
 import torch
 
-from ._warp import check_matrices, check_tensor, launch, wp
+from ._warp import check_matrices, check_min_size, check_tensor, launch, scalar, wp
+from .reference import MIN_DEPTH_Z, NORMAL_EPS
 
 # ----------------------------------------------------------------------------------------------
 # backproject
@@ -113,3 +115,331 @@ def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     depth = check_tensor("depth", depth, channels=1)
     K_inv = check_matrices("K_inv", K_inv, 3, depth.shape[0], depth)
     return _backproject(depth, K_inv)
+
+
+# ----------------------------------------------------------------------------------------------
+# shared device functions
+
+
+@wp.func
+def load_mat33(M: wp.array3d(dtype=wp.Float), b: int):
+    return wp.matrix(
+        M[b, 0, 0], M[b, 0, 1], M[b, 0, 2],
+        M[b, 1, 0], M[b, 1, 1], M[b, 1, 2],
+        M[b, 2, 0], M[b, 2, 1], M[b, 2, 2],
+        shape=(3, 3),
+    )  # fmt: skip
+
+
+@wp.func
+def pixel_ray(K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
+    """K_inv [x, y, 1]^T."""
+    one = K_inv.dtype(1.0)
+    return load_mat33(K_inv, b) @ wp.vector(K_inv.dtype(x), K_inv.dtype(y), one)
+
+
+@wp.func
+def point_at(depth: wp.array4d(dtype=wp.Float), K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
+    return depth[b, 0, y, x] * pixel_ray(K_inv, b, y, x)
+
+
+# ----------------------------------------------------------------------------------------------
+# rigid_flow
+
+
+@wp.kernel(enable_backward=False)
+def rigid_flow_fwd(
+    depth: wp.array4d(dtype=wp.Float),
+    K: wp.array3d(dtype=wp.Float),
+    K_inv: wp.array3d(dtype=wp.Float),
+    T_src_tgt: wp.array3d(dtype=wp.Float),
+    min_z: wp.Float,
+    # outputs
+    flow: wp.array4d(dtype=wp.Float),
+    valid: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    R = load_mat33(T_src_tgt, b)  # the upper-left 3x3 block
+    t = wp.vector(T_src_tgt[b, 0, 3], T_src_tgt[b, 1, 3], T_src_tgt[b, 2, 3])
+    Xs = R @ point_at(depth, K_inv, b, y, x) + t
+    z = Xs[2]
+    num = load_mat33(K, b) @ Xs
+    zc = wp.max(z, min_z)
+    flow[b, 0, y, x] = num[0] / zc - depth.dtype(x)
+    flow[b, 1, y, x] = num[1] / zc - depth.dtype(y)
+    valid[b, 0, y, x] = wp.where(z > min_z, depth.dtype(1.0), depth.dtype(0.0))
+
+
+@wp.kernel(enable_backward=False)
+def rigid_flow_bwd(
+    grad_flow: wp.array4d(dtype=wp.Float),
+    depth: wp.array4d(dtype=wp.Float),
+    K: wp.array3d(dtype=wp.Float),
+    K_inv: wp.array3d(dtype=wp.Float),
+    T_src_tgt: wp.array3d(dtype=wp.Float),
+    min_z: wp.Float,
+    # outputs
+    grad_depth: wp.array4d(dtype=wp.Float),
+    grad_Xs: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    zero = depth.dtype(0.0)
+    R = load_mat33(T_src_tgt, b)
+    t = wp.vector(T_src_tgt[b, 0, 3], T_src_tgt[b, 1, 3], T_src_tgt[b, 2, 3])
+    ray = pixel_ray(K_inv, b, y, x)
+    Xs = R @ (depth[b, 0, y, x] * ray) + t
+    z = Xs[2]
+    Km = load_mat33(K, b)
+    num = Km @ Xs
+    zc = wp.max(z, min_z)
+    g0 = grad_flow[b, 0, y, x]
+    g1 = grad_flow[b, 1, y, x]
+    # flow_i = num_i / zc, num = K Xs: the numerator path, then the denominator path, which (like
+    # torch.clamp's gradient) is open where z >= min_z.
+    g = wp.transpose(Km) @ wp.vector(g0 / zc, g1 / zc, zero)
+    gz = wp.where(z >= min_z, -(g0 * num[0] + g1 * num[1]) / (zc * zc), zero)
+    g = g + wp.vector(zero, zero, gz)
+    for i in range(3):
+        grad_Xs[b, i, y, x] = g[i]
+    grad_depth[b, 0, y, x] = wp.dot(wp.transpose(R) @ g, ray)
+
+
+def _inverse(K: torch.Tensor) -> torch.Tensor:
+    # inv_ex does not check for singular matrices, so it never synchronises with the host.
+    return torch.linalg.inv_ex(K).inverse
+
+
+@torch.library.custom_op("movingindoor::rigid_flow", mutates_args=())
+def _rigid_flow(depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    B, _, H, W = depth.shape
+    flow = torch.empty((B, 2, H, W), dtype=depth.dtype, device=depth.device)
+    valid = torch.empty_like(depth)
+    min_z = scalar(MIN_DEPTH_Z, depth.dtype)
+    launch(rigid_flow_fwd, (B, H, W), [depth, K, _inverse(K), T_src_tgt, min_z, flow, valid], depth.device)
+    return flow, valid
+
+
+@_rigid_flow.register_fake
+def _(depth, K, T_src_tgt):
+    B, _, H, W = depth.shape
+    return depth.new_empty((B, 2, H, W)), depth.new_empty((B, 1, H, W))
+
+
+@torch.library.custom_op("movingindoor::rigid_flow_bwd", mutates_args=())
+def _rigid_flow_backward(
+    grad_flow: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    B, _, H, W = depth.shape
+    K_inv = _inverse(K)
+    grad_depth = torch.empty_like(depth)
+    grad_Xs = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
+    min_z = scalar(MIN_DEPTH_Z, depth.dtype)
+    launch(rigid_flow_bwd, (B, H, W), [grad_flow, depth, K, K_inv, T_src_tgt, min_z, grad_depth, grad_Xs], depth.device)
+    # X_s = R X + t with X = d K_inv h: dL/dR = sum_p g(p) X(p)^T = (sum_p g d h^T) K_inv^T and
+    # dL/dt = sum_p g(p): batched matmuls and sums over pixels, deterministic.
+    g = grad_Xs.reshape(B, 3, H * W)
+    grad_R = ((g * depth.reshape(B, 1, H * W)) @ _homogeneous_grid(H, W, depth).T) @ K_inv.transpose(1, 2)
+    top = torch.cat([grad_R, g.sum(-1, keepdim=True)], -1)
+    grad_T = torch.cat([top, top.new_zeros((B, 1, 4))], 1)
+    return grad_depth, grad_T
+
+
+@_rigid_flow_backward.register_fake
+def _(grad_flow, depth, K, T_src_tgt):
+    return torch.empty_like(depth), torch.empty_like(T_src_tgt)
+
+
+def _rigid_flow_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+    ctx.mark_non_differentiable(output[1])
+
+
+def _rigid_flow_grad(ctx, grad_flow, grad_valid):
+    depth, K, T_src_tgt = ctx.saved_tensors
+    grad_depth, grad_T = _rigid_flow_backward(grad_flow.contiguous(), depth, K, T_src_tgt)
+    return grad_depth, None, grad_T
+
+
+_rigid_flow.register_autograd(_rigid_flow_grad, setup_context=_rigid_flow_setup)
+
+
+def rigid_flow(
+    depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Optical flow of the target pixels into the source view induced by depth and camera motion.
+
+    X = depth(p) K^-1 [x, y, 1]^T; X_s = R X + t (R, t from ``T_src_tgt``);
+    p_s = K X_s / max(z_s, 1e-3); flow = p_s - p; valid = z_s > 1e-3.
+
+    Backprojection, transform and projection are one per-pixel Warp kernel (K^-1 is a 3x3 per
+    batch inverted in torch). The backward is one per-pixel kernel (dL/ddepth and dL/dX_s) plus a
+    batched matmul reduction over pixels in torch for dL/dT_src_tgt: no atomics, deterministic. At
+    the clamp the gradient follows ``torch.clamp``'s convention (it flows through z_s where
+    z_s >= 1e-3).
+
+    Args:
+        depth: (B, 1, H, W) target depth along the optical axis.
+        K: (B, 3, 3) intrinsics in pixels, finite and invertible.
+        T_src_tgt: (B, 4, 4) pose mapping target-camera points to source-camera points, finite
+            (only its top 3x4 block is read).
+
+    Returns:
+        flow (B, 2, H, W) with channel 0 = x, and valid (B, 1, H, W) in {0, 1} (not
+        differentiable). Gradients flow to ``depth`` and ``T_src_tgt``; ``K`` gets none.
+    """
+    depth = check_tensor("depth", depth, channels=1)
+    K = check_matrices("K", K, 3, depth.shape[0], depth)
+    T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
+    return _rigid_flow(depth, K, T_src_tgt)
+
+
+# ----------------------------------------------------------------------------------------------
+# depth_normals
+
+
+@wp.func
+def tangents_at(depth: wp.array4d(dtype=wp.Float), K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
+    """Forward-difference tangents (t_x, t_y) of the backprojected points; the last column / row
+    reuses the difference before it."""
+    x0 = wp.min(x, depth.shape[3] - 2)
+    y0 = wp.min(y, depth.shape[2] - 2)
+    tx = point_at(depth, K_inv, b, y, x0 + 1) - point_at(depth, K_inv, b, y, x0)
+    ty = point_at(depth, K_inv, b, y0 + 1, x) - point_at(depth, K_inv, b, y0, x)
+    return tx, ty
+
+
+@wp.func
+def tangent_grads_at(
+    grad_normals: wp.array4d(dtype=wp.Float),
+    depth: wp.array4d(dtype=wp.Float),
+    K_inv: wp.array3d(dtype=wp.Float),
+    eps: wp.Float,
+    b: int,
+    y: int,
+    x: int,
+):
+    """(dL/dt_x, dL/dt_y) at pixel (y, x), recomputed from the depth."""
+    tx, ty = tangents_at(depth, K_inv, b, y, x)
+    n = wp.cross(ty, tx)
+    length = wp.length(n)
+    g = wp.vector(grad_normals[b, 0, y, x], grad_normals[b, 1, y, x], grad_normals[b, 2, y, x])
+    # u = n / max(|n|, eps); like torch.clamp, the norm's gradient is open where |n| >= eps.
+    gn = g / eps
+    if length >= eps:
+        u = n / length
+        gn = (g - u * wp.dot(u, g)) / length
+    # n = t_y x t_x  =>  dL/dt_x = gn x t_y, dL/dt_y = t_x x gn.
+    return wp.cross(gn, ty), wp.cross(tx, gn)
+
+
+@wp.kernel(enable_backward=False)
+def depth_normals_fwd(
+    depth: wp.array4d(dtype=wp.Float),
+    K_inv: wp.array3d(dtype=wp.Float),
+    eps: wp.Float,
+    # outputs
+    normals: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    tx, ty = tangents_at(depth, K_inv, b, y, x)
+    n = wp.cross(ty, tx)
+    n = n / wp.max(wp.length(n), eps)
+    for i in range(3):
+        normals[b, i, y, x] = n[i]
+
+
+@wp.kernel(enable_backward=False)
+def depth_normals_bwd(
+    grad_normals: wp.array4d(dtype=wp.Float),
+    depth: wp.array4d(dtype=wp.Float),
+    K_inv: wp.array3d(dtype=wp.Float),
+    eps: wp.Float,
+    # outputs
+    grad_depth: wp.array4d(dtype=wp.Float),
+):
+    # Gather form: X(y, x) enters t_x of pixels (y, x-1) [+], (y, x) [- or, in the last column, +]
+    # and, in column W-2, (y, W-1) [-]; the same along y for t_y.
+    b, y, x = wp.tid()
+    H = depth.shape[2]
+    W = depth.shape[3]
+    gtx, gty = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, x)
+    gX = wp.where(x < W - 1, -gtx, gtx) + wp.where(y < H - 1, -gty, gty)
+    if x >= 1:
+        gl, _gy = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, x - 1)
+        gX = gX + gl
+    if x == W - 2:
+        gr, _gy = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, W - 1)
+        gX = gX - gr
+    if y >= 1:
+        _gx, gu = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y - 1, x)
+        gX = gX + gu
+    if y == H - 2:
+        _gx, gd = tangent_grads_at(grad_normals, depth, K_inv, eps, b, H - 1, x)
+        gX = gX - gd
+    grad_depth[b, 0, y, x] = wp.dot(gX, pixel_ray(K_inv, b, y, x))
+
+
+@torch.library.custom_op("movingindoor::depth_normals", mutates_args=())
+def _depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
+    B, _, H, W = depth.shape
+    normals = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
+    eps = scalar(NORMAL_EPS, depth.dtype)
+    launch(depth_normals_fwd, (B, H, W), [depth, K_inv, eps, normals], depth.device)
+    return normals
+
+
+@_depth_normals.register_fake
+def _(depth, K_inv):
+    B, _, H, W = depth.shape
+    return depth.new_empty((B, 3, H, W))
+
+
+@torch.library.custom_op("movingindoor::depth_normals_bwd", mutates_args=())
+def _depth_normals_backward(grad_normals: torch.Tensor, depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
+    B, _, H, W = depth.shape
+    grad_depth = torch.empty_like(depth)
+    eps = scalar(NORMAL_EPS, depth.dtype)
+    launch(depth_normals_bwd, (B, H, W), [grad_normals, depth, K_inv, eps, grad_depth], depth.device)
+    return grad_depth
+
+
+@_depth_normals_backward.register_fake
+def _(grad_normals, depth, K_inv):
+    return torch.empty_like(depth)
+
+
+def _depth_normals_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _depth_normals_grad(ctx, grad_normals):
+    depth, K_inv = ctx.saved_tensors
+    return _depth_normals_backward(grad_normals.contiguous(), depth, K_inv), None
+
+
+_depth_normals.register_autograd(_depth_normals_grad, setup_context=_depth_normals_setup)
+
+
+def depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
+    """Unit surface normals of the backprojected depth map, facing the camera.
+
+    X = backproject(depth, K_inv); t_x(y, x) = X(y, x+1) - X(y, x), t_y(y, x) = X(y+1, x) - X(y, x)
+    (the last column / row reuses the difference before it); n = t_y x t_x / max(|t_y x t_x|, 1e-12).
+    A fronto-parallel plane gives (0, 0, -1).
+
+    The forward is one per-pixel kernel. The backward is one gather-form kernel: each depth pixel
+    recomputes the tangent gradients of the (up to five) pixels whose tangents it enters and sums
+    them; no atomics, bit-reproducible.
+
+    Args:
+        depth: (B, 1, H, W) depth, H and W >= 2.
+        K_inv: (B, 3, 3) inverse intrinsics, finite.
+
+    Returns:
+        (B, 3, H, W) unit normals. Differentiable in ``depth`` only: ``K_inv`` gets no gradient
+        (it is a camera constant in training).
+    """
+    depth = check_tensor("depth", depth, channels=1)
+    check_min_size("depth", depth, 2, 2, "normals take forward differences along x and y")
+    K_inv = check_matrices("K_inv", K_inv, 3, depth.shape[0], depth)
+    return _depth_normals(depth, K_inv)

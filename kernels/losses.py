@@ -1,0 +1,349 @@
+"""Losses: reverse Huber (berHu) regression and edge-aware smoothness.
+
+Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) is a torch
+reduction, and the backwards are written in gather form, so forward and backward are
+deterministic. Neither op synchronises with the host, so both can be captured in a CUDA graph.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ._warp import _describe, check_like, check_tensor, launch, scalar, wp
+
+
+@wp.func
+def signum(v: wp.Float):
+    """sign(v) with sign(0) = 0, the subgradient torch uses for |v| (wp.sign(0) is 1)."""
+    zero = type(v)(0.0)
+    one = type(v)(1.0)
+    return wp.where(v > zero, one, wp.where(v < zero, -one, zero))
+
+
+# ----------------------------------------------------------------------------------------------
+# berhu
+
+
+@wp.kernel(enable_backward=False)
+def berhu_abs_diff(
+    pred: wp.array4d(dtype=wp.Float),
+    target: wp.array4d(dtype=wp.Float),
+    mask: wp.array4d(dtype=wp.Float),
+    has_mask: int,
+    # outputs
+    diff: wp.array4d(dtype=wp.Float),
+):
+    b, c, y, x = wp.tid()
+    d = wp.abs(pred[b, c, y, x] - target[b, c, y, x])
+    if has_mask != 0:
+        # A one-channel mask broadcasts over the channels.
+        if mask[b, wp.min(c, mask.shape[1] - 1), y, x] <= pred.dtype(0.5):
+            d = pred.dtype(0.0)
+    diff[b, c, y, x] = d
+
+
+@wp.kernel(enable_backward=False)
+def berhu_per_element(
+    c: wp.array1d(dtype=wp.Float),
+    # outputs
+    diff: wp.array4d(dtype=wp.Float),
+):
+    # In place: diff (zero where not masked) becomes the per-element loss, and 0 stays 0.
+    b, ch, y, x = wp.tid()
+    cc = c[0]
+    d = diff[b, ch, y, x]
+    out = diff.dtype(0.0)
+    if cc > diff.dtype(0.0):
+        out = wp.where(d <= cc, d, (d * d + cc * cc) / (diff.dtype(2.0) * cc))
+    diff[b, ch, y, x] = out
+
+
+@wp.kernel(enable_backward=False)
+def berhu_bwd(
+    pred: wp.array4d(dtype=wp.Float),
+    target: wp.array4d(dtype=wp.Float),
+    mask: wp.array4d(dtype=wp.Float),
+    has_mask: int,
+    c: wp.array1d(dtype=wp.Float),
+    scale: wp.array1d(dtype=wp.Float),
+    # outputs
+    grad_pred: wp.array4d(dtype=wp.Float),
+    grad_target: wp.array4d(dtype=wp.Float),
+):
+    b, ch, y, x = wp.tid()
+    zero = pred.dtype(0.0)
+    cc = c[0]
+    e = pred[b, ch, y, x] - target[b, ch, y, x]
+    d = wp.abs(e)
+    g = zero
+    if cc > zero:
+        # d/dd of the loss: 1 on the L1 branch, d / c on the L2 branch (c is a constant).
+        g = signum(e) * wp.where(d <= cc, pred.dtype(1.0), d / cc) * scale[0]
+    if has_mask != 0:
+        if mask[b, wp.min(ch, mask.shape[1] - 1), y, x] <= pred.dtype(0.5):
+            g = zero
+    grad_pred[b, ch, y, x] = g
+    grad_target[b, ch, y, x] = -g
+
+
+def _mask_arg(mask: torch.Tensor | None, pred: torch.Tensor) -> tuple[torch.Tensor, int]:
+    # Without a mask the kernels get pred as a placeholder they never read.
+    return (pred, 0) if mask is None else (mask, 1)
+
+
+@torch.library.custom_op("movingindoor::berhu", mutates_args=())
+def _berhu(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None, threshold: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Returns (loss, c, count) with c and count (>= 1) shape (1,), kept for the backward."""
+    B, C, H, W = pred.shape
+    m, has_mask = _mask_arg(mask, pred)
+    diff = torch.empty_like(pred)
+    launch(berhu_abs_diff, (B, C, H, W), [pred, target, m, has_mask, diff], pred.device)
+    c = (threshold * diff.amax()).reshape(1)
+    if mask is None:
+        count = pred.new_full((1,), float(pred.numel()))
+    else:
+        count = ((mask > 0.5).sum() * (C // mask.shape[1])).to(pred.dtype).clamp_min(1).reshape(1)
+    launch(berhu_per_element, (B, C, H, W), [c, diff], pred.device)
+    return diff.sum() / count[0], c, count
+
+
+@_berhu.register_fake
+def _(pred, target, mask, threshold):
+    return pred.new_empty(()), pred.new_empty((1,)), pred.new_empty((1,))
+
+
+@torch.library.custom_op("movingindoor::berhu_bwd", mutates_args=())
+def _berhu_backward(
+    grad_loss: torch.Tensor,
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None,
+    c: torch.Tensor,
+    count: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    B, C, H, W = pred.shape
+    m, has_mask = _mask_arg(mask, pred)
+    scale = (grad_loss / count[0]).reshape(1)
+    grad_pred = torch.empty_like(pred)
+    grad_target = torch.empty_like(pred)
+    launch(berhu_bwd, (B, C, H, W), [pred, target, m, has_mask, c, scale, grad_pred, grad_target], pred.device)
+    return grad_pred, grad_target
+
+
+@_berhu_backward.register_fake
+def _(grad_loss, pred, target, mask, c, count):
+    return torch.empty_like(pred), torch.empty_like(pred)
+
+
+def _berhu_setup(ctx, inputs, output):
+    pred, target, mask, _ = inputs
+    _, c, count = output
+    ctx.mark_non_differentiable(c, count)
+    ctx.save_for_backward(pred, target, mask, c, count)
+
+
+def _berhu_grad(ctx, grad_loss, grad_c, grad_count):
+    pred, target, mask, c, count = ctx.saved_tensors
+    grad_pred, grad_target = _berhu_backward(grad_loss.contiguous(), pred, target, mask, c, count)
+    return grad_pred, grad_target, None, None
+
+
+_berhu.register_autograd(_berhu_grad, setup_context=_berhu_setup)
+
+
+def berhu(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, threshold: float = 0.2
+) -> torch.Tensor:
+    """Reverse Huber (berHu) loss, the mean over the masked elements.
+
+    d = |pred - target|; c = threshold * max d over the masked elements (no gradient through c);
+    loss = mean over masked elements of (d if d <= c else (d^2 + c^2) / (2 c)); 0 when c = 0 or
+    nothing is masked.
+
+    Three per-element Warp kernels (|pred - target| with the mask applied, the per-element loss,
+    the backward); the max and the sums are torch reductions, so the op is deterministic, and it
+    never synchronises with the host (c = 0 and the empty mask are handled on the device), so it
+    can be captured in a CUDA graph.
+
+    Args:
+        pred: (B, C, H, W) prediction.
+        target: (B, C, H, W) target, same dtype and device.
+        mask: optional (B, 1 or C, H, W); elements where it is > 0.5 count (bool or any real dtype;
+            a one-channel mask broadcasts over the channels).
+        threshold: c as a fraction of the largest residual, > 0.
+
+    Returns:
+        Scalar loss. Gradients flow to ``pred`` and ``target`` (``mask`` gets none).
+    """
+    pred = check_tensor("pred", pred)
+    target = check_tensor("target", target)
+    check_like("target", target, "pred", pred, dims=())
+    if target.shape != pred.shape:
+        raise ValueError(f"target must have pred's shape {tuple(pred.shape)}, got {_describe(target)}")
+    if not isinstance(threshold, (int, float)) or not math.isfinite(threshold) or threshold <= 0:
+        raise ValueError(f"threshold must be a finite number > 0, got {threshold!r}")
+    if mask is not None:
+        mask = check_tensor("mask", mask, channels=(1, pred.shape[1]), float_only=False)
+        check_like("mask", mask.to(pred.dtype), "pred", pred)
+        mask = mask.to(pred.dtype)
+    return _berhu(pred, target, mask, float(threshold))[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# edge_aware_smoothness
+
+
+@wp.func
+def edge_weight(image: wp.array4d(dtype=wp.Float), b: int, y: int, x: int, dy: int, dx: int):
+    """exp(-mean_c |I(y + dy, x + dx) - I(y, x)|)."""
+    s = image.dtype(0.0)
+    for c in range(image.shape[1]):
+        s += wp.abs(image[b, c, y + dy, x + dx] - image[b, c, y, x])
+    return wp.exp(-s / image.dtype(image.shape[1]))
+
+
+@wp.kernel(enable_backward=False)
+def smoothness_fwd(
+    field: wp.array4d(dtype=wp.Float),
+    image: wp.array4d(dtype=wp.Float),
+    inv_nx: wp.Float,
+    inv_ny: wp.Float,
+    # outputs
+    terms: wp.array4d(dtype=wp.Float),
+):
+    # terms(y, x): the weighted differences starting at (y, x), pre-divided by their counts, so
+    # that their sum is the loss.
+    b, y, x = wp.tid()
+    H = field.shape[2]
+    W = field.shape[3]
+    out = field.dtype(0.0)
+    if x < W - 1:
+        s = field.dtype(0.0)
+        for c in range(field.shape[1]):
+            s += wp.abs(field[b, c, y, x + 1] - field[b, c, y, x])
+        out += s * edge_weight(image, b, y, x, 0, 1) * inv_nx
+    if y < H - 1:
+        s = field.dtype(0.0)
+        for c in range(field.shape[1]):
+            s += wp.abs(field[b, c, y + 1, x] - field[b, c, y, x])
+        out += s * edge_weight(image, b, y, x, 1, 0) * inv_ny
+    terms[b, 0, y, x] = out
+
+
+@wp.kernel(enable_backward=False)
+def smoothness_bwd(
+    grad_loss: wp.array1d(dtype=wp.Float),
+    field: wp.array4d(dtype=wp.Float),
+    image: wp.array4d(dtype=wp.Float),
+    inv_nx: wp.Float,
+    inv_ny: wp.Float,
+    # outputs
+    grad_field: wp.array4d(dtype=wp.Float),
+):
+    # Gather form: F(y, x) enters the differences (x-1 -> x), (x -> x+1), (y-1 -> y), (y -> y+1).
+    b, y, x = wp.tid()
+    H = field.shape[2]
+    W = field.shape[3]
+    zero = field.dtype(0.0)
+    g = grad_loss[0]
+    w_left = zero
+    w_right = zero
+    w_up = zero
+    w_down = zero
+    if x >= 1:
+        w_left = edge_weight(image, b, y, x - 1, 0, 1) * inv_nx * g
+    if x < W - 1:
+        w_right = edge_weight(image, b, y, x, 0, 1) * inv_nx * g
+    if y >= 1:
+        w_up = edge_weight(image, b, y - 1, x, 1, 0) * inv_ny * g
+    if y < H - 1:
+        w_down = edge_weight(image, b, y, x, 1, 0) * inv_ny * g
+    for c in range(field.shape[1]):
+        f = field[b, c, y, x]
+        acc = zero
+        if x >= 1:
+            acc += signum(f - field[b, c, y, x - 1]) * w_left
+        if x < W - 1:
+            acc -= signum(field[b, c, y, x + 1] - f) * w_right
+        if y >= 1:
+            acc += signum(f - field[b, c, y - 1, x]) * w_up
+        if y < H - 1:
+            acc -= signum(field[b, c, y + 1, x] - f) * w_down
+        grad_field[b, c, y, x] = acc
+
+
+def _inverse_counts(field: torch.Tensor) -> tuple[float, float]:
+    """1 / (number of x differences), 1 / (number of y differences); 0 where there are none."""
+    B, C, H, W = field.shape
+    nx = B * C * H * (W - 1)
+    ny = B * C * (H - 1) * W
+    return (1.0 / nx if nx else 0.0), (1.0 / ny if ny else 0.0)
+
+
+@torch.library.custom_op("movingindoor::edge_aware_smoothness", mutates_args=())
+def _edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    B, _, H, W = field.shape
+    inv_nx, inv_ny = _inverse_counts(field)
+    terms = torch.empty((B, 1, H, W), dtype=field.dtype, device=field.device)
+    args = [field, image, scalar(inv_nx, field.dtype), scalar(inv_ny, field.dtype), terms]
+    launch(smoothness_fwd, (B, H, W), args, field.device)
+    return terms.sum()
+
+
+@_edge_aware_smoothness.register_fake
+def _(field, image):
+    return field.new_empty(())
+
+
+@torch.library.custom_op("movingindoor::edge_aware_smoothness_bwd", mutates_args=())
+def _edge_aware_smoothness_backward(grad_loss: torch.Tensor, field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    B, _, H, W = field.shape
+    inv_nx, inv_ny = _inverse_counts(field)
+    grad_field = torch.empty_like(field)
+    args = [grad_loss.reshape(1), field, image, scalar(inv_nx, field.dtype), scalar(inv_ny, field.dtype), grad_field]
+    launch(smoothness_bwd, (B, H, W), args, field.device)
+    return grad_field
+
+
+@_edge_aware_smoothness_backward.register_fake
+def _(grad_loss, field, image):
+    return torch.empty_like(field)
+
+
+def _smoothness_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _smoothness_grad(ctx, grad_loss):
+    field, image = ctx.saved_tensors
+    return _edge_aware_smoothness_backward(grad_loss.contiguous(), field, image), None
+
+
+_edge_aware_smoothness.register_autograd(_smoothness_grad, setup_context=_smoothness_setup)
+
+
+def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware first-order smoothness of a field (depth, disparity, flow) guided by an image.
+
+    loss = mean |d_x F| exp(-mean_c |d_x I|) + mean |d_y F| exp(-mean_c |d_y I|), forward
+    differences, the means over all (B, C_F) and difference positions; an axis of size 1 adds 0.
+
+    One per-pixel forward kernel (weighted terms, summed in torch) and one gather-form backward
+    kernel (each field pixel gathers from the two differences it enters per axis): no atomics,
+    deterministic.
+
+    Args:
+        field: (B, C_F, H, W) field to smooth.
+        image: (B, C_I, H, W) guide image, same dtype and device.
+
+    Returns:
+        Scalar loss. Differentiable in ``field`` only: ``image`` is treated as data and gets no
+        gradient (its gradient is None even if it requires one).
+    """
+    field = check_tensor("field", field)
+    image = check_tensor("image", image)
+    check_like("image", image, "field", field)
+    return _edge_aware_smoothness(field, image)
