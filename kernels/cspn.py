@@ -1,0 +1,344 @@
+"""CSPN propagation: a 3x3 affinity diffusion of a field with seeds re-imposed at every step.
+
+Kernels (all ``enable_backward=False``, generic over ``wp.Float``, one thread per (b, y, x) looping
+over the channels, so the nine weights of a pixel are read once for all channels):
+
+* ``cspn_prepare``      normalised 3x3 weights ``w`` (B, 9, H, W) from the raw affinity, and the
+  seeded initial state ``(1 - m) x + m s`` (or the masked ``(1 - m) x`` upstream gradient).
+* ``cspn_step``         one propagation step with the seeds re-imposed on its output.
+* ``cspn_step_bwd``     the adjoint of one step in gather form, plus the per-pixel weight gradient.
+* ``cspn_weights_bwd``  the per-pixel adjoint of the normalisation (through ``|a|`` and the max).
+
+The weights are stored as a 3x3 stencil, channel ``k`` at offset ``(k // 3 - 1, k % 3 - 1)``, so
+the centre weight is channel 4 and the affinity channel ``n`` is stencil channel ``n + n // 4``.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+
+import torch
+
+from ._warp import check_like, check_tensor, launch, wp
+
+CSPN_EPS = 1e-8  # the floor of the normaliser sum_m |a_m|, as in kernels.reference
+
+# ----------------------------------------------------------------------------------------------
+# kernels
+
+
+@wp.kernel(enable_backward=False)
+def cspn_prepare(
+    affinity: wp.array4d(dtype=wp.Float),
+    x: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    use_seeds: int,
+    # outputs
+    w: wp.array4d(dtype=wp.Float),
+    x_seeded: wp.array4d(dtype=wp.Float),
+):
+    b, y, px = wp.tid()
+    zero = x.dtype(0.0)
+    one = x.dtype(1.0)
+    total = zero
+    for n in range(8):
+        total += wp.abs(affinity[b, n, y, px])
+    norm = wp.max(total, x.dtype(CSPN_EPS))
+    wsum = zero
+    for n in range(8):
+        wn = affinity[b, n, y, px] / norm
+        wsum += wn
+        w[b, n + n // 4, y, px] = wn
+    w[b, 4, y, px] = one - wsum
+    m = seed_mask[b, 0, y, px]
+    for c in range(x.shape[1]):
+        v = (one - m) * x[b, c, y, px]
+        if use_seeds != 0:
+            v = v + m * seeds[b, c, y, px]
+        x_seeded[b, c, y, px] = v
+
+
+@wp.kernel(enable_backward=False)
+def cspn_step(
+    f: wp.array4d(dtype=wp.Float),
+    w: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    # outputs
+    f_next: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    H = f.shape[2]
+    W = f.shape[3]
+    one = f.dtype(1.0)
+    m = seed_mask[b, 0, y, x]
+    for c in range(f.shape[1]):
+        acc = f.dtype(0.0)
+        for k in range(9):
+            yy = wp.clamp(y + k // 3 - 1, 0, H - 1)
+            xx = wp.clamp(x + k % 3 - 1, 0, W - 1)
+            acc += w[b, k, y, x] * f[b, c, yy, xx]
+        f_next[b, c, y, x] = (one - m) * acc + m * seeds[b, c, y, x]
+
+
+@wp.func
+def clamp_source(p: int, d: int, slot: int, n: int) -> int:
+    """The ``slot``-th index q in [0, n) with clamp(q + d, 0, n - 1) == p, or -1.
+
+    Slot 0 is the interior solution q = p - d. Slot 1 is the border pixel q = p itself when its
+    offset d leaves the image and replicate padding clamps it back onto p. These are all solutions.
+    """
+    if slot == 0:
+        q = p - d
+        if q >= 0 and q < n:
+            return q
+        return -1
+    if d != 0 and (p + d < 0 or p + d >= n):
+        return p
+    return -1
+
+
+@wp.kernel(enable_backward=False)
+def cspn_step_bwd(
+    u_next: wp.array4d(dtype=wp.Float),
+    f: wp.array4d(dtype=wp.Float),
+    w: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    # outputs
+    u: wp.array4d(dtype=wp.Float),
+    grad_w: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    C = f.shape[1]
+    H = f.shape[2]
+    W = f.shape[3]
+    zero = f.dtype(0.0)
+    # grad_w[k](p) += sum_c u_next(p) f(clamp(p + off_k)): the weight sits at p, so this is per pixel.
+    for k in range(9):
+        yy = wp.clamp(y + k // 3 - 1, 0, H - 1)
+        xx = wp.clamp(x + k % 3 - 1, 0, W - 1)
+        g = zero
+        for c in range(C):
+            g += u_next[b, c, y, x] * f[b, c, yy, xx]
+        grad_w[b, k, y, x] = grad_w[b, k, y, x] + g
+    # u(p) = (1 - m(p)) sum over every (k, q) whose clamped tap lands on p of w_k(q) u_next(q).
+    keep = f.dtype(1.0) - seed_mask[b, 0, y, x]
+    for c in range(C):
+        acc = zero
+        for k in range(9):
+            for sy in range(2):
+                qy = clamp_source(y, k // 3 - 1, sy, H)
+                for sx in range(2):
+                    qx = clamp_source(x, k % 3 - 1, sx, W)
+                    if qy >= 0 and qx >= 0:
+                        acc += w[b, k, qy, qx] * u_next[b, c, qy, qx]
+        u[b, c, y, x] = keep * acc
+
+
+@wp.kernel(enable_backward=False)
+def cspn_weights_bwd(
+    affinity: wp.array4d(dtype=wp.Float),
+    w: wp.array4d(dtype=wp.Float),
+    grad_w: wp.array4d(dtype=wp.Float),
+    # outputs
+    grad_affinity: wp.array4d(dtype=wp.Float),
+):
+    b, y, x = wp.tid()
+    zero = w.dtype(0.0)
+    total = zero
+    for n in range(8):
+        total += wp.abs(affinity[b, n, y, x])
+    eps = w.dtype(CSPN_EPS)
+    norm = wp.max(total, eps)
+    # w_c = 1 - sum_n w_n, so the total gradient of w_n is h_n = g_n - g_c.
+    gc = grad_w[b, 4, y, x]
+    hw = zero
+    for n in range(8):
+        hw += (grad_w[b, n + n // 4, y, x] - gc) * w[b, n + n // 4, y, x]
+    for n in range(8):
+        a = affinity[b, n, y, x]
+        g = grad_w[b, n + n // 4, y, x] - gc
+        # d norm / d a_n = sign(a_n) while the floor is inactive (torch: sign(0) = 0, clamp passes at ==).
+        if total >= eps:
+            if a > zero:
+                g = g - hw
+            elif a < zero:
+                g = g + hw
+        grad_affinity[b, n, y, x] = g / norm
+
+
+# Declare the float32 and float64 overloads up front, so the module compiles once with both instead
+# of being rebuilt the first time each dtype is launched.
+for _kernel in (cspn_prepare, cspn_step, cspn_step_bwd, cspn_weights_bwd):
+    for _dtype in (wp.float32, wp.float64):
+        wp.overload(_kernel, {a.label: wp.array4d(dtype=_dtype) for a in _kernel.adj.args if wp.types.is_array(a.type)})
+
+# ----------------------------------------------------------------------------------------------
+# checkpoint schedule
+
+
+def checkpoint_interval(steps: int) -> int:
+    """Checkpoint spacing k = ceil(sqrt(steps)), which minimises ceil(steps / k) + k - 1 buffers."""
+    return max(1, math.ceil(math.sqrt(steps)))
+
+
+def _n_checkpoints(steps: int) -> int:
+    return -(-steps // checkpoint_interval(steps))
+
+
+# ----------------------------------------------------------------------------------------------
+# torch ops
+
+
+@torch.library.custom_op("movingindoor::cspn_propagate", mutates_args=())
+def _cspn(
+    flow0: torch.Tensor, affinity: torch.Tensor, seeds: torch.Tensor, seed_mask: torch.Tensor, steps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Returns the output F_S and the checkpoints (ceil(S / k), B, C, H, W) = F_0, F_k, F_2k, ..."""
+    B, C, H, W = flow0.shape
+    dev = flow0.device
+    k = checkpoint_interval(steps)
+    ckpt = flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
+    w = flow0.new_empty((B, 9, H, W))
+    launch(cspn_prepare, (B, H, W), [affinity, flow0, seeds, seed_mask, 1, w, ckpt[0]], dev)
+    out = torch.empty_like(flow0)
+    tmp = [torch.empty_like(flow0) for _ in range(min(2, k - 1))]
+    src = ckpt[0]
+    for t in range(steps):
+        if t + 1 == steps:
+            dst = out
+        elif (t + 1) % k == 0:
+            dst = ckpt[(t + 1) // k]
+        else:
+            dst = tmp[t % len(tmp)]  # never src: src is the previous tmp or a checkpoint
+        launch(cspn_step, (B, H, W), [src, w, seeds, seed_mask, dst], dev)
+        src = dst
+    return out, ckpt
+
+
+@_cspn.register_fake
+def _(flow0, affinity, seeds, seed_mask, steps):
+    B, C, H, W = flow0.shape
+    return flow0.new_empty(flow0.shape), flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
+
+
+@torch.library.custom_op("movingindoor::cspn_propagate_bwd", mutates_args=())
+def _cspn_backward(
+    grad_out: torch.Tensor,
+    affinity: torch.Tensor,
+    seeds: torch.Tensor,
+    seed_mask: torch.Tensor,
+    ckpt: torch.Tensor,
+    steps: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    B, C, H, W = grad_out.shape
+    dev = grad_out.device
+    k = checkpoint_interval(steps)
+    w = grad_out.new_empty((B, 9, H, W))
+    u_cur = torch.empty_like(grad_out)
+    u_free = torch.empty_like(grad_out)
+    # U_S = (1 - m) grad_out: the gradient of the last step's propagated value.
+    launch(cspn_prepare, (B, H, W), [affinity, grad_out, seeds, seed_mask, 0, w, u_cur], dev)
+    grad_w = torch.zeros_like(w)
+    segment = [torch.empty_like(grad_out) for _ in range(k - 1)]
+    for j in reversed(range(ckpt.shape[0])):
+        start = j * k
+        end = min(start + k, steps)
+        states = [ckpt[j]]
+        for i in range(end - start - 1):  # recompute F_{start+1} .. F_{end-1} from the checkpoint
+            launch(cspn_step, (B, H, W), [states[-1], w, seeds, seed_mask, segment[i]], dev)
+            states.append(segment[i])
+        for t in reversed(range(start, end)):
+            launch(cspn_step_bwd, (B, H, W), [u_cur, states[t - start], w, seed_mask, u_free, grad_w], dev)
+            u_cur, u_free = u_free, u_cur
+    grad_affinity = torch.empty_like(affinity)
+    launch(cspn_weights_bwd, (B, H, W), [affinity, w, grad_w, grad_affinity], dev)
+    return u_cur, grad_affinity  # U_0 = (1 - m) dL/dF_0 is the gradient of flow0
+
+
+@_cspn_backward.register_fake
+def _(grad_out, affinity, seeds, seed_mask, ckpt, steps):
+    return torch.empty_like(grad_out), torch.empty_like(affinity)
+
+
+def _cspn_setup(ctx, inputs, output):
+    _, affinity, seeds, seed_mask, steps = inputs
+    _, ckpt = output
+    ctx.mark_non_differentiable(ckpt)
+    ctx.save_for_backward(affinity, seeds, seed_mask, ckpt)
+    ctx.steps = steps
+
+
+def _cspn_grad(ctx, grad_out, _grad_ckpt):
+    affinity, seeds, seed_mask, ckpt = ctx.saved_tensors
+    grad_flow0, grad_affinity = _cspn_backward(grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps)
+    return grad_flow0, grad_affinity, None, None, None
+
+
+_cspn.register_autograd(_cspn_grad, setup_context=_cspn_setup)
+
+
+# ----------------------------------------------------------------------------------------------
+# public function
+
+
+def cspn_propagate(
+    flow0: torch.Tensor,
+    affinity: torch.Tensor,
+    seeds: torch.Tensor,
+    seed_mask: torch.Tensor,
+    steps: int = 16,
+) -> torch.Tensor:
+    """Convolutional spatial propagation (CSPN, 3x3, replicate padding) with seeds re-imposed.
+
+    With the neighbour offsets (dy, dx) of the affinity channels n = 0..7 in row-major order
+    (-1,-1), (-1,0), (-1,1), (0,-1), (0,1), (1,-1), (1,0), (1,1)::
+
+        w_n = a_n / max(sum_m |a_m|, 1e-8),   w_c = 1 - sum_n w_n
+        F <- (1 - m) F + m seeds                                     (before every step)
+        F'(y, x) = w_c F(y, x) + sum_n w_n F(clamp(y + dy_n), clamp(x + dx_n))
+        output = (1 - m) F_S + m seeds
+
+    so the output equals ``seeds`` exactly where ``seed_mask == 1``. Equals
+    :func:`kernels.reference.cspn_propagate_ref`.
+
+    Backward (gather form, bit-reproducible): with U_S = (1 - m) dL/doutput, each step back is
+    U_t(p) = (1 - m(p)) sum_{k, q : clamp(q + off_k) = p} w_k(q) U_{t+1}(q), k over the 3x3 stencil
+    with the centre, which folds the replicate padding in (a border pixel also receives the taps
+    that clamp onto it); dL/dflow0 = U_0 and dL/dw_k(q) = sum_t sum_c U_{t+1}(q) F_t(clamp(q + off_k)),
+    then chained through the normalisation per pixel. Every output element is written by one thread
+    in a fixed order: no atomics, and the same inputs give bitwise-identical gradients.
+
+    Memory (S = steps, k = ceil(sqrt(S)), one buffer = B*C*H*W elements): the forward keeps
+    ceil(S / k) seeded states F_0, F_k, F_2k, ... for the backward (4 buffers for S = 16, against
+    16 for storing every step) plus references to ``affinity``, ``seeds``, ``seed_mask``; the
+    backward recomputes each segment from its checkpoint into k - 1 buffers and needs two gradient
+    buffers and 9/C + 9/C buffers for the weights and their gradient. Compute: S forward steps,
+    then S - ceil(S / k) recomputed steps and S adjoint steps in the backward (S + 2 + 2S -
+    ceil(S / k) kernel launches for forward plus backward).
+
+    Args:
+        flow0: (B, C, H, W) initial field.
+        affinity: (B, 8, H, W) raw neighbour affinities, any sign.
+        seeds: (B, C, H, W) values imposed where the mask is set.
+        seed_mask: (B, 1, H, W) in [0, 1] (binary in CSPN), broadcast over the channels.
+        steps: number of propagation steps, an int >= 1.
+
+    Returns:
+        (B, C, H, W) propagated field. Differentiable in ``flow0`` and ``affinity`` (``seeds`` and
+        ``seed_mask`` get no gradient). All inputs share one float dtype and one device;
+        non-contiguous inputs are made contiguous.
+    """
+    flow0 = check_tensor("flow0", flow0)
+    affinity = check_tensor("affinity", affinity, channels=8)
+    seeds = check_tensor("seeds", seeds, channels=flow0.shape[1])
+    seed_mask = check_tensor("seed_mask", seed_mask, channels=1)
+    for name, t in (("affinity", affinity), ("seeds", seeds), ("seed_mask", seed_mask)):
+        check_like(name, t, "flow0", flow0)
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral):
+        raise TypeError(f"steps must be an int >= 1, got {type(steps).__name__} {steps!r}")
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps}")
+    return _cspn(flow0, affinity, seeds.detach(), seed_mask.detach(), steps)[0]
