@@ -1,0 +1,263 @@
+"""Run configuration: nested frozen dataclasses loaded from YAML.
+
+``load_config(path, overrides)`` reads a YAML file with ``yaml.safe_load``, applies ``--set a.b=v``
+overrides, and builds the dataclasses. Unknown keys and values of the wrong type raise
+``ConfigError`` naming the key. A YAML file may name a ``base:`` file (relative to itself) whose
+values it overrides. Modules receive the part of the config they need, never the whole thing.
+
+The paper's ablation (Table 2) is spanned by three switches:
+``supervision`` (photometric | flow_noprop | flow_prop), ``pose.input`` (rgb | flow) and
+``filter.enabled``; each row has a file ``configs/ablation/*.yaml``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parent
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not match the schema."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    dataset: str = "synthetic"  # synthetic | nyu_raw | scannet | kitti | tum
+    root: str = ""  # dataset folder; "" with dataset=synthetic: generate `preset` into the cache
+    preset: str = "quick"  # synthetic preset generated when root is ""
+    generate_seed: int = 0  # seed of the generated synthetic set
+    device: str = "auto"  # where the synthetic renderer runs
+    height: int = 96  # training resolution
+    width: int = 128
+    offsets: tuple[int, ...] = (-1, 1)  # source frames relative to the target (paper: +-10 on NYU)
+    batch_size: int = 4
+    num_workers: int = 0
+    cache_dir: str = ""  # seeds and generated data; "" -> ~/.cache/movingindoor
+
+
+@dataclass(frozen=True)
+class SeedConfig:
+    detector: str = "sift"  # sift | surf | auto | orb | akaze
+    ratio: float = 0.8  # Lowe's ratio test
+    mutual: bool = True
+    ransac: bool = True  # fundamental-matrix RANSAC
+    upscale: float = 1.0  # match on images upsampled by this factor (small training sizes)
+
+
+@dataclass(frozen=True)
+class SFNetConfig:
+    base_channels: int = 32
+    cspn_steps: int = 16
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    num_layers: int = 18
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    normalize: str = "mean"  # mean | none (the paper's scale normalisation)
+    pretrained_path: str = ""  # torchvision-format ResNet weights
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    input: str = "flow"  # flow (F-PoseNet) | rgb (R-PoseNet)
+    base_channels: int = 16
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    steps: int = 1000
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    log_every: int = 20
+    ckpt_every: int = 200
+    vis_every: int = 500
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    ssim_alpha: float = 0.85  # photometric: alpha * SSIM + (1 - alpha) * L1 (the paper states 0.5)
+    sf_smooth: float = 0.1  # SF-Net edge-aware flow smoothness (stage 1, on flow / image size)
+    flow: float = 1.0  # lambda1: berHu rigid flow vs SF-Net flow (stage 3)
+    photo: float = 1.0  # lambda2: photometric (stage 3)
+    depth_smooth: float = 1e-3  # lambda3
+    normal_smooth: float = 1e-3  # lambda4
+    berhu_threshold: float = 0.2
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    enabled: bool = True
+    threshold: float = 0.2  # outlier ratio under which a pair is a pure rotation (paper: 20%)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    crop: str = "none"  # none | nyu (rows 44:471, cols 40:601 at 640x480, scaled) | garg (KITTI)
+    median_scaling: bool = True
+    collapse_cv: float = 0.05  # depth coefficient of variation under which a model has collapsed
+    max_images: int = 0  # 0 = all
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "run"
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    ops: str = "warp"  # warp | torch: the Warp kernels or their plain-torch references
+    deterministic: bool = False
+    supervision: str = "flow_prop"  # photometric | flow_noprop | flow_prop
+    data: DataConfig = field(default_factory=DataConfig)
+    seeds: SeedConfig = field(default_factory=SeedConfig)
+    sfnet: SFNetConfig = field(default_factory=SFNetConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    stage1: StageConfig = field(default_factory=StageConfig)
+    stage3: StageConfig = field(default_factory=StageConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    @property
+    def needs_sfnet(self) -> bool:
+        """SF-Net is trained when it supervises, feeds F-PoseNet, or drives the rotation filter."""
+        return self.supervision != "photometric" or self.pose.input == "flow" or self.filter.enabled
+
+
+CHOICES = {
+    "device": None,
+    "ops": ("warp", "torch"),
+    "supervision": ("photometric", "flow_noprop", "flow_prop"),
+    "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum"),
+    "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
+    "depth.normalize": ("mean", "none"),
+    "depth.num_layers": (18, 34),
+    "pose.input": ("flow", "rgb"),
+    "eval.crop": ("none", "nyu", "garg"),
+}
+
+
+def _coerce(value, tp, key: str):
+    """Check (and gently convert) one YAML value against a field type."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (inner, *_rest) = typing.get_args(tp)
+        if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return tuple(_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true/false, got {value!r} ({type(value).__name__})")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected an integer, got {value!r} ({type(value).__name__})")
+    if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{key}: expected a number, got {value!r} ({type(value).__name__})")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{key}: expected a string, got {value!r} ({type(value).__name__})")
+    raise ConfigError(f"{key}: unsupported field type {tp}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from a nested dict; unknown keys and wrong types raise."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown config key(s) {', '.join(prefix + k for k in unknown)}; "
+            f"known in {prefix.rstrip('.') or 'the top level'}: {', '.join(sorted(names))}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        key = prefix + name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = from_dict(tp, value, key + ".")
+        else:
+            kwargs[name] = _coerce(value, tp, key)
+            allowed = CHOICES.get(key)
+            if allowed and kwargs[name] not in allowed:
+                raise ConfigError(f"{key}: must be one of {', '.join(map(str, allowed))}, got {value!r}")
+    return cls(**kwargs)
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (tuples as lists) for YAML/JSON/checkpoints."""
+
+    def conv(v):
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        return v
+
+    return {k: (to_dict(v) if dataclasses.is_dataclass(v) else conv(v)) for k, v in dataclasses.asdict(cfg).items()}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_yaml(path: Path, seen: tuple = ()) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    if path in seen:
+        raise ConfigError(f"config {path} includes itself through 'base'")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        data = _merge(_read_yaml((path.parent / base).resolve(), seen + (path,)), data)
+    return data
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    """Apply ``a.b=v`` strings (v parsed as YAML) to a nested dict."""
+    data = dict(data)
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = data
+        for p in parts[:-1]:
+            child = node.get(p, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {key}: {p} is not a section")
+            node[p] = dict(child)
+            node = node[p]
+        node[parts[-1]] = yaml.safe_load(raw)
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides=()) -> Config:
+    """Load and validate a config (defaults when ``path`` is None), then apply overrides."""
+    data = _read_yaml(Path(path).resolve()) if path else {}
+    return from_dict(Config, apply_overrides(data, overrides))

@@ -1,0 +1,105 @@
+"""The paper's training objectives, written as named stages over an op set (``kernels.ops(...)``).
+
+Stage 1 (SF-Net):      L = L_ph + lambda_s * L_smooth                                  (paper eq. 10-12)
+Stage 3 (Depth+Pose):  L = l1 L_flow + l2 L_ph + l3 L_s_depth + l4 L_s_normal           (paper eq. 13-14)
+
+L_ph is the per-pixel minimum over the source views of alpha * SSIM + (1 - alpha) * L1 (monodepth2's
+"per-pixel minimum"); L_flow is the berHu norm of the rigid flow minus SF-Net's flow; the
+smoothness terms are edge-aware (weighted by exp(-|grad I|)). Flow smoothness is taken on flow
+divided by the image size so that its weight does not depend on the resolution.
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import torch
+
+
+def photometric_min(
+    ops: SimpleNamespace, image_tgt: torch.Tensor, warped: list[torch.Tensor], alpha: float
+) -> torch.Tensor:
+    """Per-pixel minimum over sources of the photometric error, (B, 1, H, W)."""
+    errors = torch.cat([ops.photometric_error(image_tgt, w, alpha) for w in warped], dim=1)
+    return errors.min(dim=1, keepdim=True).values
+
+
+def sfnet_loss(
+    ops: SimpleNamespace,
+    image_tgt: torch.Tensor,
+    images_src: list[torch.Tensor],
+    flows: list[torch.Tensor],
+    ssim_alpha: float,
+    smooth_weight: float,
+) -> dict[str, torch.Tensor]:
+    """Stage-1 loss of SF-Net from its flows ``flow_tgt_src`` for each source (B, 2, H, W)."""
+    H, W = image_tgt.shape[-2:]
+    warped = [ops.bilinear_warp(src, flow, "border")[0] for src, flow in zip(images_src, flows)]
+    photo = photometric_min(ops, image_tgt, warped, ssim_alpha).mean()
+    scale = torch.tensor([W, H], dtype=image_tgt.dtype, device=image_tgt.device).view(1, 2, 1, 1)
+    smooth = sum(ops.edge_aware_smoothness(f / scale, image_tgt) for f in flows) / len(flows)
+    total = photo + smooth_weight * smooth
+    return {"loss": total, "photo": photo.detach(), "smooth": smooth.detach()}
+
+
+def depth_pose_loss(
+    ops: SimpleNamespace,
+    image_tgt: torch.Tensor,
+    images_src: list[torch.Tensor],
+    depths: list[torch.Tensor],
+    T_src_tgt: list[torch.Tensor],
+    K: torch.Tensor,
+    teacher_flows: list[torch.Tensor] | None,
+    weights,
+) -> dict[str, torch.Tensor]:
+    """Stage-3 loss over the depth scales (each upsampled to full resolution) and sources.
+
+    Args:
+        depths: per scale, (B, 1, H, W) depth at full resolution.
+        T_src_tgt: per source, (B, 4, 4).
+        K: (B, 3, 3) intrinsics at full resolution.
+        teacher_flows: per source, SF-Net's flow (B, 2, H, W), or None for photometric-only training.
+        weights: a LossConfig (flow, photo, depth_smooth, normal_smooth, ssim_alpha, berhu_threshold).
+    """
+    K_inv = torch.linalg.inv(K)
+    terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
+    for depth in depths:
+        rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
+        if teacher_flows is not None and weights.flow > 0:
+            terms["flow"] = terms["flow"] + sum(
+                ops.berhu(r, f, None, weights.berhu_threshold) for r, f in zip(rigid, teacher_flows)
+            ) / len(rigid)
+        if weights.photo > 0:
+            warped = [ops.bilinear_warp(src, r, "border")[0] for src, r in zip(images_src, rigid)]
+            terms["photo"] = terms["photo"] + photometric_min(ops, image_tgt, warped, weights.ssim_alpha).mean()
+        norm_depth = depth / depth.mean(dim=(2, 3), keepdim=True)
+        terms["depth_smooth"] = terms["depth_smooth"] + ops.edge_aware_smoothness(norm_depth, image_tgt)
+        if weights.normal_smooth > 0:
+            normals = ops.depth_normals(depth, K_inv)
+            terms["normal_smooth"] = terms["normal_smooth"] + ops.edge_aware_smoothness(normals, image_tgt)
+    n = len(depths)
+    terms = {k: (v / n if torch.is_tensor(v) else torch.zeros((), device=image_tgt.device)) for k, v in terms.items()}
+    total = (
+        weights.flow * terms["flow"]
+        + weights.photo * terms["photo"]
+        + weights.depth_smooth * terms["depth_smooth"]
+        + weights.normal_smooth * terms["normal_smooth"]
+    )
+    out = {k: v.detach() for k, v in terms.items()}
+    out["loss"] = total
+    return out
+
+
+def depth_variation(depth: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Collapse statistic: per-image coefficient of variation std(d) / mean(d), averaged over the batch.
+
+    A collapsed depth model (paper: "all the predictions of depth converge to a constant value")
+    has a variation near 0; real indoor depth maps have 0.2-0.6. The threshold is
+    ``eval.collapse_cv`` (0.05 by default).
+    """
+    d = depth.flatten(1)
+    if valid is not None:
+        m = valid.flatten(1).to(d.dtype)
+        mean = (d * m).sum(1) / m.sum(1).clamp(min=1)
+        var = (((d - mean[:, None]) ** 2) * m).sum(1) / m.sum(1).clamp(min=1)
+        return (var.sqrt() / mean.clamp(min=1e-12)).mean()
+    return (d.std(1) / d.mean(1).clamp(min=1e-12)).mean()

@@ -1,0 +1,584 @@
+"""Train Moving Indoor: stage 1 SF-Net -> stage 2 pure-rotation filter -> stage 3 DepthNet + PoseNet.
+
+    python train.py --config configs/quick.yaml --out runs/quick [--resume] [--set key=value ...]
+
+The run folder receives the resolved config (``config.yaml``), ``meta.json`` (git commit, package
+versions, device), one checkpoint per stage (``stage1.pt``, ``stage3.pt``: models, optimizer, step,
+config, RNG state; written to a temporary file and renamed), the filter's decisions
+(``filter.json``), ``metrics.jsonl`` (one line per logged step) and PNG pictures under ``vis/``.
+``--resume`` continues a killed run from its last complete checkpoint; finished stages are skipped.
+Runs under ``torchrun`` with DistributedDataParallel (one process per GPU, gloo on the CPU).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+import yaml
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+import kernels
+from configs import Config, ConfigError, load_config, to_dict
+from models.losses import depth_pose_loss, depth_variation, sfnet_loss
+
+log = logging.getLogger("train")
+ROOT = Path(__file__).resolve().parent
+
+
+# ----------------------------------------------------------------------------------------------
+# run folder, checkpoints, runtime
+
+
+class Runtime:
+    """Device and process-group facts of this process (single process or one rank of torchrun)."""
+
+    def __init__(self, device: str):
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.distributed = self.world_size > 1
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device == "cuda":
+            device = f"cuda:{self.local_rank}" if self.distributed else "cuda"
+        self.device = torch.device(device)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        if self.distributed and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.distributed:
+            dist.barrier()
+
+    def wrap(self, model: torch.nn.Module) -> torch.nn.Module:
+        if not self.distributed:
+            return model
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to a temporary file in the same folder, fsync, then rename over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
+    """Load a checkpoint safely (``weights_only=True``); check it was made with a compatible config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a corrupt or foreign file
+        raise RuntimeError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or "models" not in ckpt or "step" not in ckpt:
+        raise RuntimeError(f"checkpoint {path} is not a movingindoor checkpoint (no 'models'/'step')")
+    if cfg is not None and "config" in ckpt:
+        mine, theirs = _arch_signature(to_dict(cfg)), _arch_signature(ckpt["config"])
+        if mine != theirs:
+            diff = {k: (theirs.get(k), mine.get(k)) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k)}
+            raise RuntimeError(f"checkpoint {path} was made with another model config: {diff} (checkpoint, now)")
+    return ckpt
+
+
+def _arch_signature(cfgd: dict) -> dict:
+    """The config entries that change parameter shapes."""
+    return {
+        "supervision": cfgd.get("supervision"),
+        "sfnet": cfgd.get("sfnet"),
+        "depth.num_layers": cfgd.get("depth", {}).get("num_layers"),
+        "pose": cfgd.get("pose"),
+    }
+
+
+def run_meta(rt: Runtime) -> dict:
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "unknown", False
+    import cv2
+    import numpy
+    import warp
+
+    return {
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "warp": warp.__version__,
+        "numpy": numpy.__version__,
+        "opencv": cv2.__version__,
+        "device": str(rt.device),
+        "device_name": torch.cuda.get_device_name(rt.device) if rt.device.type == "cuda" else "cpu",
+        "world_size": rt.world_size,
+        "argv": sys.argv,
+    }
+
+
+class MetricsLog:
+    def __init__(self, path: Path, enabled: bool):
+        self.path, self.enabled = path, enabled
+
+    def write(self, record: dict) -> None:
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+def default_cache_dir(cfg: Config) -> Path:
+    return Path(cfg.data.cache_dir or os.environ.get("MOVINGINDOOR_CACHE", Path.home() / ".cache" / "movingindoor"))
+
+
+def dataset_root(cfg: Config, rt: Runtime) -> Path:
+    """The dataset folder; for ``synthetic`` without a root, generate the preset once (rank 0)."""
+    if cfg.data.root:
+        return Path(cfg.data.root)
+    if cfg.data.dataset != "synthetic":
+        raise ConfigError(f"data.root must name the {cfg.data.dataset} dataset folder")
+    from data import synthetic
+
+    out = default_cache_dir(cfg) / "synthetic" / f"{cfg.data.preset}_seed{cfg.data.generate_seed}"
+    if rt.is_main and not (out / "meta.json").exists():
+        device = cfg.data.device
+        if device == "auto":
+            device = "cuda" if rt.device.type == "cuda" else "cpu"
+        log.info("generating the synthetic '%s' set into %s", cfg.data.preset, out)
+        synthetic.generate(cfg.data.preset, cfg.data.generate_seed, out, device=device, progress=True)
+    rt.barrier()
+    return out
+
+
+def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
+    from data.registry import build_dataset as build
+
+    return build(
+        cfg.data.dataset,
+        root,
+        size=(cfg.data.height, cfg.data.width),
+        offsets=tuple(cfg.data.offsets),
+        split=split,
+        keep=keep,
+    )
+
+
+class WithSeeds(Dataset):
+    """Adds the cached sparse seeds of each (target, source) pair to a dataset's items."""
+
+    def __init__(self, base: Dataset, seeds: dict | None):
+        self.base, self.seeds = base, seeds
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        item = dict(self.base[i])
+        if self.seeds is not None:
+            item["seeds"], item["seed_mask"] = self.seeds[item["key"]]
+        return item
+
+
+def compute_seeds(cfg: Config, dataset: Dataset, rt: Runtime) -> dict:
+    """Sparse seeds for every (target, source) pair of ``dataset``, through the on-disk cache."""
+    from data.seeds import SeedCache
+
+    cache = SeedCache(default_cache_dir(cfg) / "seeds", cfg.seeds)
+    if rt.is_main:
+        cache.fill(dataset)  # computes what is missing, with a progress bar
+    rt.barrier()
+    return cache.load_all(dataset)
+
+
+def infinite_batches(loader: DataLoader, start_step: int, seed: int):
+    """Batches in a deterministic order that depends only on (seed, step), so a resumed run
+    sees exactly the batches an uninterrupted one would have."""
+    n = len(loader)
+    epoch, offset = divmod(start_step, n)
+    while True:
+        if isinstance(loader.sampler, DistributedSampler):
+            loader.sampler.set_epoch(epoch)
+        else:
+            loader.generator.manual_seed(seed + epoch)
+        for i, batch in enumerate(loader):
+            if epoch == start_step // n and i < offset:
+                continue
+            yield batch
+        epoch += 1
+
+
+def make_loader(cfg: Config, dataset: Dataset, rt: Runtime, shuffle=True) -> DataLoader:
+    per_rank = max(1, cfg.data.batch_size // rt.world_size)
+    if rt.distributed:
+        sampler = DistributedSampler(dataset, rt.world_size, rt.rank, shuffle=shuffle, seed=cfg.seed, drop_last=True)
+        return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    drop = len(dataset) >= per_rank
+    return DataLoader(dataset, per_rank, shuffle=shuffle, generator=gen, num_workers=cfg.data.num_workers, drop_last=drop)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# models
+
+
+def build_sfnet(cfg: Config):
+    from models.sfnet import SFNet
+
+    return SFNet(
+        base_channels=cfg.sfnet.base_channels,
+        propagation=cfg.supervision != "flow_noprop",
+        cspn_steps=cfg.sfnet.cspn_steps,
+        ops=cfg.ops,
+    )
+
+
+def build_depth_pose(cfg: Config):
+    from models.depthnet import DepthNet
+    from models.posenet import PoseNet
+
+    depth = DepthNet(
+        num_layers=cfg.depth.num_layers,
+        min_depth=cfg.depth.min_depth,
+        max_depth=cfg.depth.max_depth,
+        normalize=cfg.depth.normalize,
+        pretrained_path=cfg.depth.pretrained_path or None,
+    )
+    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels)
+    return depth, pose
+
+
+def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
+    """SF-Net's flow_tgt_src for each source of the batch."""
+    flows = []
+    for s in range(batch["images_src"].shape[1]):
+        seeds = batch["seeds"][:, s] if "seeds" in batch else None
+        mask = batch["seed_mask"][:, s] if "seed_mask" in batch else None
+        flows.append(sfnet(batch["image_tgt"], batch["images_src"][:, s], seeds, mask)["flow"])
+    return flows
+
+
+def full_res_depths(out: dict, size) -> list[torch.Tensor]:
+    return [
+        d if tuple(d.shape[-2:]) == tuple(size) else torch.nn.functional.interpolate(d, size, mode="bilinear", align_corners=False)
+        for d in out["depth"]
+    ]
+
+
+# ----------------------------------------------------------------------------------------------
+# the training loop shared by stages 1 and 3
+
+
+class Stage:
+    """One training stage: its models, optimizer, checkpoint file and loop."""
+
+    def __init__(self, name: str, models: dict, scfg, run: Path, cfg: Config, rt: Runtime):
+        self.name, self.models, self.scfg, self.run, self.cfg, self.rt = name, models, scfg, run, cfg, rt
+        params = [p for m in models.values() for p in m.parameters()]
+        self.optimizer = torch.optim.Adam(params, lr=scfg.lr, weight_decay=scfg.weight_decay)
+        self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
+        self.step = 0
+        self.done = False
+        self.path = run / f"{name}.pt"
+
+    def state(self) -> dict:
+        return {
+            "models": {k: _unwrap(m).state_dict() for k, m in self.models.items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "step": self.step,
+            "done": self.done,
+            "stage": self.name,
+            "config": to_dict(self.cfg),
+            "rng": torch.get_rng_state(),
+        }
+
+    def save(self) -> None:
+        if self.rt.is_main:
+            atomic_save(self.state(), self.path)
+        self.rt.barrier()
+
+    def try_resume(self) -> bool:
+        if not self.path.exists():
+            return False
+        ckpt = load_checkpoint(self.path, self.cfg)
+        for k, m in self.models.items():
+            _unwrap(m).load_state_dict(ckpt["models"][k])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.step, self.done = int(ckpt["step"]), bool(ckpt["done"])
+        torch.set_rng_state(ckpt["rng"])
+        log.info("%s: resumed at step %d%s", self.name, self.step, " (done)" if self.done else "")
+        return True
+
+    def train(self, loader: DataLoader, step_fn, metrics: MetricsLog, vis_fn=None) -> None:
+        from data.progress import progress
+
+        if self.done:
+            return
+        for m in self.models.values():
+            m.train()
+        batches = infinite_batches(loader, self.step, self.cfg.seed)
+        bar = progress(range(self.step, self.scfg.steps), desc=self.name, total=self.scfg.steps - self.step,
+                       disable=not self.rt.is_main)
+        t0, seen, nan_run = time.time(), 0, 0
+        for _ in bar:
+            batch = to_device(next(batches), self.rt.device)
+            out = step_fn(batch)
+            loss = out["loss"]
+            if not torch.isfinite(loss):
+                # A NaN/Inf loss never reaches the weights: skip the step, and stop if it persists.
+                nan_run += 1
+                log.warning("%s step %d: non-finite loss (%s); step skipped", self.name, self.step, float(loss))
+                self.optimizer.zero_grad(set_to_none=True)
+                if nan_run >= 20:
+                    raise FloatingPointError(f"{self.name}: 20 consecutive non-finite losses at step {self.step}")
+                self.step += 1
+                continue
+            nan_run = 0
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            params = [p for m in self.models.values() for p in m.parameters()]
+            torch.nn.utils.clip_grad_norm_(params, self.scfg.grad_clip)
+            self.optimizer.step()
+            self.sched.step()
+            self.step += 1
+            seen += batch["image_tgt"].shape[0] * self.rt.world_size
+            if self.step % self.scfg.log_every == 0 or self.step == self.scfg.steps:
+                rate = seen / max(time.time() - t0, 1e-9)
+                record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.sched.get_last_lr()[0]}
+                record.update({f"train/{k}": float(v) for k, v in out.items()})
+                metrics.write(record)
+                bar.set_postfix(loss=f"{float(loss):.4f}", ex_s=f"{rate:.1f}")
+            if vis_fn is not None and self.rt.is_main and self.step % self.scfg.vis_every == 0:
+                vis_fn(batch, self.step)
+            if self.step % self.scfg.ckpt_every == 0 and self.step < self.scfg.steps:
+                self.save()
+        self.done = True
+        self.save()
+
+
+def _unwrap(m: torch.nn.Module) -> torch.nn.Module:
+    return m.module if hasattr(m, "module") else m
+
+
+# ----------------------------------------------------------------------------------------------
+# the three stages
+
+
+def stage1_sfnet(cfg, rt, run, train_set, metrics):
+    ops = kernels.ops(cfg.ops)
+    sfnet = rt.wrap(build_sfnet(cfg).to(rt.device))
+    stage = Stage("stage1", {"sfnet": sfnet}, cfg.stage1, run, cfg, rt)
+    stage.try_resume()
+
+    def step(batch):
+        src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
+        return sfnet_loss(ops, batch["image_tgt"], src, sfnet_flows(sfnet, batch), cfg.loss.ssim_alpha, cfg.loss.sf_smooth)
+
+    stage.train(make_loader(cfg, train_set, rt), step, metrics, vis_fn=lambda b, s: _vis_flow(run, sfnet, b, s))
+    sfnet = _unwrap(sfnet).eval()
+    for p in sfnet.parameters():
+        p.requires_grad_(False)
+    return sfnet
+
+
+def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
+    """Drop training samples with a pure-rotation pair (RANSAC homography on SF-Net's flow)."""
+    path = run / "filter.json"
+    if not cfg.filter.enabled:
+        return None
+    if path.exists():
+        return json.loads(path.read_text())["kept"]
+    from data.progress import progress
+    from data.rotation import is_pure_rotation
+
+    kept, ratios = [], {}
+    if rt.is_main:
+        loader = DataLoader(train_set, batch_size=max(1, cfg.data.batch_size), shuffle=False)
+        with torch.no_grad():
+            for batch in progress(loader, desc="filter"):
+                batch = to_device(batch, rt.device)
+                flows = sfnet_flows(sfnet, batch)
+                for b, key in enumerate(batch["key"]):
+                    r = [is_pure_rotation(f[b].float().cpu().numpy(), cfg.filter.threshold) for f in flows]
+                    ratios[key] = [float(x[1]) for x in r]
+                    if not any(x[0] for x in r):
+                        kept.append(key)
+        total = len(ratios)
+        record = {
+            "threshold": cfg.filter.threshold,
+            "total": total,
+            "kept_count": len(kept),
+            "dropped_fraction": 1 - len(kept) / max(total, 1),
+            "kept": kept,
+            "outlier_ratios": ratios,
+        }
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=1))
+        os.replace(tmp, path)
+        log.info("filter: dropped %.1f%% of %d samples as pure rotations", 100 * record["dropped_fraction"], total)
+    rt.barrier()
+    return json.loads(path.read_text())["kept"]
+
+
+def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
+    ops = kernels.ops(cfg.ops)
+    depthnet, posenet = build_depth_pose(cfg)
+    depthnet, posenet = rt.wrap(depthnet.to(rt.device)), rt.wrap(posenet.to(rt.device))
+    stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt)
+    stage.try_resume()
+    use_flow = cfg.supervision != "photometric"
+
+    def step(batch):
+        tgt = batch["image_tgt"]
+        src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
+        flows = None
+        if sfnet is not None:
+            with torch.no_grad():
+                flows = [f.detach() for f in sfnet_flows(sfnet, batch)]
+        out = depthnet(tgt)
+        depths = full_res_depths(out, tgt.shape[-2:])
+        poses = [posenet(tgt, s_img, f)["T_src_tgt"] for s_img, f in zip(src, flows or [None] * len(src))]
+        losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss)
+        losses["depth_cv"] = depth_variation(depths[0].detach())
+        return losses
+
+    stage.train(make_loader(cfg, train_set, rt), step, metrics, vis_fn=lambda b, s: _vis_depth(run, depthnet, b, s))
+    return _unwrap(depthnet).eval(), _unwrap(posenet).eval()
+
+
+def _vis_flow(run: Path, sfnet, batch, step):
+    from data.visualize import flow_to_rgb, save_grid
+
+    with torch.no_grad():
+        flow = sfnet_flows(_unwrap(sfnet), batch)[0][0].float().cpu().numpy()
+    img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
+    (run / "vis").mkdir(exist_ok=True)
+    save_grid([[img, flow_to_rgb(flow)]], run / "vis" / f"stage1_{step:06d}.png")
+
+
+def _vis_depth(run: Path, depthnet, batch, step):
+    from data.visualize import depth_to_rgb, save_grid
+
+    with torch.no_grad():
+        d = _unwrap(depthnet)(batch["image_tgt"][:1])["depth"][0][0, 0].float().cpu().numpy()
+    img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
+    row = [img, depth_to_rgb(d)]
+    if "depth_tgt" in batch:
+        row.append(depth_to_rgb(batch["depth_tgt"][0, 0].float().cpu().numpy()))
+    (run / "vis").mkdir(exist_ok=True)
+    save_grid([row], run / "vis" / f"stage3_{step:06d}.png")
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, help="YAML config (configs/*.yaml)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    p.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
+    return p.parse_args(argv)
+
+
+def setup_logging(rank: int = 0) -> None:
+    logging.basicConfig(
+        level=logging.INFO if rank == 0 else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+
+
+def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
+    run = Path(args.out)
+    resolved = yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    if rt.is_main:
+        if run.exists() and (run / "config.yaml").exists() and not args.resume:
+            raise SystemExit(f"error: run folder {run} already holds a run; pass --resume to continue it or pick another --out")
+        if args.resume and (run / "config.yaml").exists():
+            old = load_config(run / "config.yaml")
+            if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):
+                raise SystemExit(f"error: --resume with a config whose models differ from the run in {run}")
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "config.yaml").write_text(resolved)
+        (run / "meta.json").write_text(json.dumps(run_meta(rt), indent=1))
+    rt.barrier()
+    return run
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    rt = Runtime("auto")
+    setup_logging(rt.rank)
+    try:
+        cfg = load_config(args.config, args.set)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    rt = Runtime(cfg.device) if cfg.device != "auto" else rt
+    torch.manual_seed(cfg.seed + rt.rank)
+    if cfg.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    run = prepare_run(args, cfg, rt)
+    metrics = MetricsLog(run / "metrics.jsonl", rt.is_main)
+    log.info("run %s: %s, ops=%s, supervision=%s, pose=%s, filter=%s, device=%s x%d", run, cfg.name, cfg.ops,
+             cfg.supervision, cfg.pose.input, cfg.filter.enabled, rt.device, rt.world_size)
+
+    root = dataset_root(cfg, rt)
+    train_set = build_dataset(cfg, root, "train")
+    seeds = compute_seeds(cfg, train_set, rt) if cfg.needs_sfnet and cfg.supervision != "flow_noprop" else None
+    train_seeded = WithSeeds(train_set, seeds)
+
+    sfnet = stage1_sfnet(cfg, rt, run, train_seeded, metrics) if cfg.needs_sfnet else None
+    kept = stage2_filter(cfg, rt, run, train_seeded, sfnet) if sfnet is not None else None
+    if kept is not None:
+        train_seeded = WithSeeds(build_dataset(cfg, root, "train", keep=set(kept)), seeds)
+    stage3_depth_pose(cfg, rt, run, train_seeded, sfnet, metrics)
+
+    if rt.is_main and not args.no_eval:
+        import eval as evaluate
+
+        result = evaluate.evaluate_run(run)
+        print(evaluate.markdown_table(result))
+    if rt.distributed:
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
