@@ -1,0 +1,123 @@
+"""SF-Net: sparse-to-dense optical flow by an encoder-decoder and CSPN propagation (paper section 3.2)."""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+import kernels
+
+from .layers import ConvAct, check_image, upsample_to
+
+__all__ = ["SFNet"]
+
+# Channel multipliers of the encoder levels (full resolution, then strides 2, 4, 8, 16, 32).
+_WIDTHS = (1, 2, 4, 8, 8, 8)
+# Init scale of the flow head, so the initial coarse flow is ~1e-3 of max_flow (near zero)
+# while every layer still receives a gradient through it.
+_FLOW_INIT_SCALE = 0.01
+_AFFINITY_CHANNELS = 8
+
+
+class SFNet(nn.Module):
+    """U-Net predicting the target-to-source flow from an RGB pair and sparse seed matches.
+
+    Input: the stacked pair (6 ch, [0, 1] RGB, shifted by 0.45 and scaled by 1/0.225), and with
+    propagation the seed flow normalised by the image size, (sx / W, sy / H), times its mask (2 ch) and the
+    mask (1 ch). Encoder: a full-resolution stem, then five levels of (stride-2 conv, conv), down to 1/32;
+    decoder: conv, upsample to the skip's size (so any H, W works), concat the skip, conv; LeakyReLU(0.1).
+    Head: 2 flow channels, coarse = max_flow * (W, H) * tanh(raw), and 8 CSPN affinity channels. The
+    refined flow is ``cspn_propagate(coarse, affinity, seeds, seed_mask, cspn_steps)``, which equals the
+    seeds where seed_mask = 1.
+
+    With ``propagation=False`` (the paper's "without propagation" ablation) the input is the RGB pair
+    only, the head has 2 channels and flow = coarse.
+
+    Args:
+        base_channels: width of the full-resolution level; deeper levels use base * (2, 4, 8, 8, 8).
+        propagation: seeds as input, affinity output and CSPN refinement.
+        cspn_steps: CSPN iterations (the paper: 16).
+        max_flow: largest coarse flow as a fraction of the image width (x) and height (y).
+        ops: kernel backend of the propagation, "warp" or "torch" (see ``kernels.ops``).
+    """
+
+    def __init__(
+        self,
+        base_channels: int = 32,
+        propagation: bool = True,
+        cspn_steps: int = 16,
+        max_flow: float = 0.5,
+        ops: str = "warp",
+    ):
+        super().__init__()
+        if ops not in ("warp", "torch"):
+            raise ValueError(f"ops must be 'warp' or 'torch', got {ops!r}")
+        if base_channels < 1 or cspn_steps < 0 or not max_flow > 0:
+            raise ValueError(
+                f"need base_channels >= 1, cspn_steps >= 0, max_flow > 0; got {base_channels}, {cspn_steps}, {max_flow}"
+            )
+        self.propagation = bool(propagation)
+        self.cspn_steps = int(cspn_steps)
+        self.max_flow = float(max_flow)
+        self.ops = ops
+        w = [base_channels * m for m in _WIDTHS]
+        cin = 6 + (3 if self.propagation else 0)
+        self.encoder = nn.ModuleList(
+            [nn.Sequential(ConvAct(cin, w[0], act="lrelu"), ConvAct(w[0], w[0], act="lrelu"))]
+            + [
+                nn.Sequential(ConvAct(w[i - 1], w[i], stride=2, act="lrelu"), ConvAct(w[i], w[i], act="lrelu"))
+                for i in range(1, len(w))
+            ]
+        )
+        self.up = nn.ModuleList([ConvAct(w[i + 1], w[i], act="lrelu") for i in range(len(w) - 1)])
+        self.fuse = nn.ModuleList([ConvAct(2 * w[i], w[i], act="lrelu") for i in range(len(w) - 1)])
+        self.head = nn.Conv2d(w[0], 2 + (_AFFINITY_CHANNELS if self.propagation else 0), 3, padding=1)
+        with torch.no_grad():
+            self.head.weight[:2] *= _FLOW_INIT_SCALE
+            self.head.bias[:2].zero_()
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        image_src: torch.Tensor,
+        seeds: torch.Tensor | None = None,
+        seed_mask: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor | None]:
+        """Flow from the target to the source image.
+
+        Args:
+            image_tgt, image_src: (B, 3, H, W) RGB in [0, 1].
+            seeds: (B, 2, H, W) sparse flow_tgt_src in pixels (any finite value where seed_mask = 0).
+            seed_mask: (B, 1, H, W), 1 at seed pixels, else 0. Both required with propagation, ignored
+                without it.
+
+        Returns:
+            dict with ``flow`` (B, 2, H, W) flow_tgt_src in pixels (x, y): target pixel p matches source
+            pixel p + flow(p); ``coarse`` (B, 2, H, W) the flow before propagation; ``affinity``
+            (B, 8, H, W) raw CSPN affinities, or None without propagation.
+        """
+        check_image("image_tgt", image_tgt, 3)
+        check_image("image_src", image_src, 3, like=image_tgt)
+        B, _, H, W = image_tgt.shape
+        size = image_tgt.new_tensor([W, H]).view(1, 2, 1, 1)
+        x = (torch.cat([image_tgt, image_src], 1) - 0.45) / 0.225
+        if self.propagation:
+            if seeds is None or seed_mask is None:
+                raise ValueError("SFNet(propagation=True) needs seeds (B, 2, H, W) and seed_mask (B, 1, H, W)")
+            check_image("seeds", seeds, 2, like=image_tgt)
+            check_image("seed_mask", seed_mask, 1, like=image_tgt)
+            x = torch.cat([x, seeds * seed_mask / size, seed_mask], 1)
+        feats = []
+        for level in self.encoder:
+            x = level(x)
+            feats.append(x)
+        for i in reversed(range(len(self.up))):
+            x = upsample_to(self.up[i](x), feats[i].shape[-2:])
+            x = self.fuse[i](torch.cat([x, feats[i]], 1))
+        out = self.head(x)
+        coarse = torch.tanh(out[:, :2]) * (self.max_flow * size)
+        if not self.propagation:
+            return {"flow": coarse, "coarse": coarse, "affinity": None}
+        affinity = out[:, 2:]
+        cspn = kernels.ops(self.ops).cspn_propagate
+        flow = cspn(coarse, affinity, seeds, seed_mask, steps=self.cspn_steps)
+        return {"flow": flow, "coarse": coarse, "affinity": affinity}
