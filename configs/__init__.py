@@ -257,7 +257,19 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
     return data
 
 
-def load_config(path: str | Path | None = None, overrides=()) -> Config:
-    """Load and validate a config (defaults when ``path`` is None), then apply overrides."""
-    data = _read_yaml(Path(path).resolve()) if path else {}
+def load_config(paths=None, overrides=()) -> Config:
+    """Load and validate a config, then apply overrides.
+
+    Args:
+        paths: None (defaults), one YAML path, or a list of them merged in order (later files
+            override earlier ones: e.g. a dataset config, then an ablation row).
+        overrides: ``key=value`` strings.
+    """
+    if paths is None:
+        paths = []
+    elif isinstance(paths, (str, Path)):
+        paths = [paths]
+    data: dict = {}
+    for p in paths:
+        data = _merge(data, _read_yaml(Path(p).resolve()))
     return from_dict(Config, apply_overrides(data, overrides))

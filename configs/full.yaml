@@ -1,0 +1,7 @@
+# GPU training on the `full` synthetic set at the paper's 192x256.
+name: full
+data: {dataset: synthetic, preset: full, height: 192, width: 256, batch_size: 8, num_workers: 4}
+sfnet: {base_channels: 32, cspn_steps: 16}
+pose: {base_channels: 16}
+stage1: {steps: 4000, lr: 2.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
+stage3: {steps: 6000, lr: 1.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}

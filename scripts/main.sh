@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# The main job on the embedded default: generate the `quick` synthetic set, train SF-Net (stage 1),
+# filter pure rotations (stage 2), train DepthNet + PoseNet (stage 3), evaluate, print the metrics.
+# Re-running continues an interrupted run. Extra arguments go to train.py (e.g. --set ops=torch).
+source "$(dirname "$0")/env.sh"
+out="${RUN_DIR:-runs/quick}"
+resume=()
+[ -f "$out/config.yaml" ] && resume=(--resume)
+python train.py --config configs/quick.yaml --out "$out" "${resume[@]}" "$@"
