@@ -1,0 +1,80 @@
+"""Config loading: schema validation, overrides, merging, every shipped YAML file."""
+from pathlib import Path
+
+import pytest
+
+from configs import Config, ConfigError, load_config, to_dict, from_dict
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def write(tmp_path, text, name="c.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_defaults_and_values(tmp_path):
+    cfg = load_config(write(tmp_path, "name: x\nstage1: {steps: 7}\nloss: {flow: 2}\n"))
+    assert cfg.name == "x" and cfg.stage1.steps == 7 and cfg.loss.flow == 2.0
+    assert isinstance(cfg.loss.flow, float)
+    assert cfg.stage3.steps == Config().stage3.steps
+
+
+def test_unknown_key_names_the_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"stage1\.stepz"):
+        load_config(write(tmp_path, "stage1: {stepz: 3}\n"))
+    with pytest.raises(ConfigError, match="bogus"):
+        load_config(write(tmp_path, "bogus: 1\n"))
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [("stage1: {steps: 1.5}", "stage1.steps"), ("filter: {enabled: 1}", "filter.enabled"),
+     ("name: 3", "name"), ("loss: {flow: abc}", "loss.flow"), ("data: 5", "data"),
+     ("supervision: nope", "supervision"), ("pose: {input: depth}", "pose.input")],
+)
+def test_wrong_types_and_choices(tmp_path, text, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config(write(tmp_path, text + "\n"))
+
+
+def test_overrides(tmp_path):
+    cfg = load_config(write(tmp_path, "name: x\n"), ["loss.flow=1e-3", "data.offsets=[-2, 2]", "ops=torch"])
+    assert cfg.loss.flow == pytest.approx(1e-3) and cfg.data.offsets == (-2, 2) and cfg.ops == "torch"
+    with pytest.raises(ConfigError, match="key=value"):
+        load_config(None, ["loss.flow"])
+    with pytest.raises(ConfigError, match="loss.nope"):
+        load_config(None, ["loss.nope=1"])
+
+
+def test_merge_and_base(tmp_path):
+    write(tmp_path, "name: base\nstage1: {steps: 5, lr: 0.1}\n", "base.yaml")
+    child = write(tmp_path, "base: base.yaml\nstage1: {steps: 9}\n", "child.yaml")
+    row = write(tmp_path, "pose: {input: rgb}\n", "row.yaml")
+    cfg = load_config([child, row])
+    assert (cfg.name, cfg.stage1.steps, cfg.stage1.lr, cfg.pose.input) == ("base", 9, 0.1, "rgb")
+
+
+def test_frozen_and_roundtrip():
+    cfg = load_config(None)
+    with pytest.raises(Exception):
+        cfg.name = "y"
+    assert from_dict(Config, to_dict(cfg)) == cfg
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "ablation").glob("*.yaml")),
+                         ids=lambda p: p.name)
+def test_shipped_configs_load(path):
+    cfg = load_config([CONFIGS / "quick.yaml", path])
+    assert isinstance(cfg, Config)
+
+
+def test_ablation_rows_span_table2():
+    rows = {}
+    for p in sorted((CONFIGS / "ablation").glob("*.yaml")):
+        c = load_config(p)
+        rows[p.name] = (c.supervision, c.pose.input, c.filter.enabled)
+    assert set(rows.values()) == {
+        ("photometric", "rgb", False), ("photometric", "rgb", True), ("flow_noprop", "flow", False),
+        ("flow_noprop", "flow", True), ("flow_prop", "rgb", True), ("flow_prop", "flow", True)}

@@ -1,0 +1,79 @@
+"""eval.py's metric functions against hand-computed values."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eval import crop_mask, depth_metrics, flow_epe, mean_metrics, pose_errors, textureless_mask
+
+
+def test_depth_metrics_hand_computed():
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]])  # one invalid pixel
+    pred = np.array([[1.1, 2.0], [2.0, 5.0]])
+    m = depth_metrics(pred, gt, median_scaling=False)
+    p, g = np.array([1.1, 2.0, 2.0]), np.array([1.0, 2.0, 4.0])
+    assert m["n"] == 3 and m["scale"] == 1.0
+    assert m["abs_rel"] == pytest.approx(np.mean(np.abs(p - g) / g))
+    assert m["sq_rel"] == pytest.approx(np.mean((p - g) ** 2 / g))
+    assert m["rms"] == pytest.approx(math.sqrt(np.mean((p - g) ** 2)))
+    assert m["log10"] == pytest.approx(np.mean(np.abs(np.log10(p) - np.log10(g))))
+    # ratios 1.1, 1, 2 -> d1 = 2/3, d2 (1.5625) = 2/3, d3 (1.953) = 2/3
+    assert m["d1"] == pytest.approx(2 / 3) and m["d3"] == pytest.approx(2 / 3)
+
+
+def test_median_scaling_and_caps():
+    gt = np.full((4, 4), 2.0)
+    m = depth_metrics(np.full((4, 4), 0.5), gt)  # any constant scale is undone by the median
+    assert m["scale"] == pytest.approx(4.0) and m["abs_rel"] == pytest.approx(0.0) and m["d1"] == 1.0
+    m = depth_metrics(np.full((4, 4), 50.0), gt, median_scaling=False, max_depth=10.0)  # clamped to 10
+    assert m["abs_rel"] == pytest.approx(4.0)
+    assert depth_metrics(np.ones((2, 2)), np.zeros((2, 2)))["n"] == 0
+
+
+def test_crop_mask_nyu():
+    m = crop_mask(480, 640, "nyu")
+    assert m.sum() == (471 - 44) * (601 - 40) and m[44, 40] and not m[43, 40] and not m[44, 601]
+    with pytest.raises(ValueError, match="crop"):
+        crop_mask(4, 4, "bad")
+
+
+def test_mean_metrics_skips_empty():
+    rows = [{"abs_rel": 1.0, "n": 3}, {"abs_rel": 3.0, "n": 1}, {"abs_rel": float("nan"), "n": 0}]
+    assert mean_metrics(rows) == {"abs_rel": 2.0, "images": 2}
+
+
+def test_flow_epe():
+    gt = torch.zeros(2, 3, 4)
+    flow = torch.zeros(2, 3, 4)
+    flow[0] = 3.0
+    flow[1] = 4.0  # EPE 5 everywhere
+    assert flow_epe(flow, gt) == pytest.approx(5.0)
+    valid = torch.zeros(1, 3, 4)
+    valid[0, 0, 0] = 1
+    flow[:, 0, 0] = 0
+    assert flow_epe(flow, gt, valid) == 0.0
+    region = torch.ones(1, 3, 4, dtype=torch.bool)
+    assert math.isnan(flow_epe(flow, gt, valid, ~region))
+
+
+def test_pose_errors():
+    def T(angle_deg, t):
+        a = math.radians(angle_deg)
+        M = torch.eye(4, dtype=torch.float64)
+        M[:3, :3] = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float64)
+        M[:3, 3] = torch.tensor(t, dtype=torch.float64)
+        return M
+
+    pred = torch.stack([T(10, [2.0, 0, 0]), T(0, [0, 1.0, 0])])
+    gt = torch.stack([T(13, [1.0, 0, 0]), T(0, [1.0, 0, 0])])
+    e = pose_errors(pred, gt)
+    assert e["rot_deg"] == pytest.approx(1.5)  # (3 + 0) / 2
+    assert e["trans_deg"] == pytest.approx(45.0)  # (0 + 90) / 2
+
+
+def test_textureless_mask():
+    img = torch.full((3, 10, 12), 0.5)
+    img[:, :, 6:] = torch.rand(3, 10, 6)
+    m = textureless_mask(img)
+    assert m[:, :4].all() and m[:, 7:].mean() < 0.5
