@@ -81,7 +81,8 @@ class DepthNet(nn.Module):
 
     Decoder stage i = 4..0 (monodepth2's layout): conv + ELU, nearest upsampling to the size of the
     stride-2^i encoder feature (the input size for i = 0), concat that skip, conv + ELU; at the scales
-    in ``scales`` a 3x3 conv + sigmoid gives disp_i. Convs use reflection padding. Each disp_i is
+    in ``scales`` a 3x3 conv + sigmoid gives disp_i. Convs pad by replication (monodepth2 reflects, which
+    fails on the 1x1 maps of small inputs; either avoids the dark borders of zero padding). Each disp_i is
     upsampled bilinearly to the input resolution (``upsample=True``, monodepth2's choice, so every scale
     is compared at full resolution), or left at its native size H / 2^i (``upsample=False``).
     depth = 1 / (1/max + (1/min - 1/max) disp) lies in [min_depth, max_depth]; then per image and scale,
@@ -133,13 +134,13 @@ class DepthNet(nn.Module):
         enc = self.encoder.channels
         dec = [decoder_channels * 2**i for i in range(5)]
         self.upconv0 = nn.ModuleList(
-            [ConvAct(enc[4] if i == 4 else dec[i + 1], dec[i], pad="reflect") for i in range(5)]
+            [ConvAct(enc[4] if i == 4 else dec[i + 1], dec[i], pad="replicate") for i in range(5)]
         )
         self.upconv1 = nn.ModuleList(
-            [ConvAct(dec[i] + (enc[i - 1] if i > 0 else 0), dec[i], pad="reflect") for i in range(5)]
+            [ConvAct(dec[i] + (enc[i - 1] if i > 0 else 0), dec[i], pad="replicate") for i in range(5)]
         )
         self.dispconv = nn.ModuleDict(
-            {str(s): nn.Conv2d(dec[s], 1, 3, padding=1, padding_mode="reflect") for s in self.scales}
+            {str(s): nn.Conv2d(dec[s], 1, 3, padding=1, padding_mode="replicate") for s in self.scales}
         )
         if pretrained_path is not None:
             if encoder_width != 64:

@@ -17,8 +17,8 @@ __all__ = ["ConvAct", "upsample_to", "check_image", "pixel_coords", "load_state"
 class ConvAct(nn.Sequential):
     """Conv2d (k x k, 'same' padding for stride 1) followed by an activation.
 
-    ``act``: "elu", "lrelu" (slope 0.1), "relu" or "none". ``pad``: "zeros" or "reflect"
-    (monodepth2 pads its decoder by reflection to avoid dark borders in the disparity).
+    ``act``: "elu", "lrelu" (slope 0.1), "relu" or "none". ``pad``: a ``Conv2d`` padding_mode
+    ("zeros", "replicate", "reflect"); decoders of dense outputs avoid "zeros", which darkens borders.
     """
 
     def __init__(self, cin: int, cout: int, k: int = 3, stride: int = 1, act: str = "elu", pad: str = "zeros"):

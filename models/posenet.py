@@ -73,24 +73,27 @@ class PoseNet(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Pose of the source view(s).
 
+        Only the inputs of the net's ``input`` mode are read (images for "rgb", flow for "flow"); the
+        others may be given and are ignored, so one call serves both variants.
+
         Args:
-            image_tgt: (B, 3, H, W), with ``input="rgb"``.
-            image_src: (B, 3, H, W), N of them in a sequence or one (B, 3 N, H, W), with ``input="rgb"``.
-            flow: flow_tgt_src in pixels, (B, 2, H, W) per source, same forms, with ``input="flow"``.
+            image_tgt: (B, 3, H, W), needed with ``input="rgb"``.
+            image_src: (B, 3, H, W), N of them in a sequence or one (B, 3 N, H, W), needed with "rgb".
+            flow: flow_tgt_src in pixels, (B, 2, H, W) per source, same forms, needed with "flow".
 
         Returns:
             dict with ``T_src_tgt`` (B, 4, 4) and ``pose_vec`` (B, 6) = (axis-angle, translation) when
             num_sources = 1, else (B, N, 4, 4) and (B, N, 6).
         """
         if self.input == "rgb":
-            if image_tgt is None or image_src is None or flow is not None:
-                raise ValueError("PoseNet(input='rgb') takes image_tgt and image_src, not flow")
+            if image_tgt is None or image_src is None:
+                raise ValueError("PoseNet(input='rgb') needs image_tgt and image_src")
             check_image("image_tgt", image_tgt, 3)
             x = torch.cat([image_tgt, _stack("image_src", image_src, 3, self.num_sources, image_tgt)], 1)
             x = (x - 0.45) / 0.225
         else:
-            if flow is None or image_tgt is not None or image_src is not None:
-                raise ValueError("PoseNet(input='flow') takes flow, not images")
+            if flow is None:
+                raise ValueError("PoseNet(input='flow') needs flow (SF-Net's flow_tgt_src)")
             f = _stack("flow", flow, 2, self.num_sources, None)
             B, _, H, W = f.shape
             unit = f.new_tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)]).repeat(self.num_sources)
