@@ -1,0 +1,149 @@
+"""Benchmark of kernels.cspn.cspn_propagate against the plain-torch reference.
+
+Times the forward, the backward (of a forward done beforehand) and both, at the paper's
+8x192x256, at 32x192x256 and at 4x480x640, C = 2, 16 steps, float32, for
+
+* ``warp``           the Warp op, eager;
+* ``torch``          ``kernels.reference.cspn_propagate_ref``, eager;
+* on CUDA also ``warp+graph`` / ``torch+graph`` (the same call captured once per input set in a
+  CUDA graph and replayed) and ``torch.compile`` (the reference compiled by inductor).
+
+Each case first checks the Warp op against the reference (max relative error of the output and of
+both gradients), so a first run on a new device doubles as a smoke test.
+
+    PYTHONPATH=. python bench/bench_cspn.py --tiny           # CPU, tiny size, seconds
+    PYTHONPATH=. python bench/bench_cspn.py --out            # GPU, JSON into bench/results/
+"""
+from __future__ import annotations
+
+import logging
+
+import torch
+
+from bench._common import cuda_graph, n_sets_for, parse_args, print_table, tensor_bytes, time_ms, write_json
+
+log = logging.getLogger("bench_cspn")
+
+CASES = [(8, 2, 192, 256), (32, 2, 192, 256), (4, 2, 480, 640)]
+TINY_CASES = [(2, 2, 12, 16)]
+STEPS = 16
+MODES = ("fwd", "bwd", "fwd+bwd")
+
+
+def make_inputs(
+    B, C, H, W, dtype=torch.float32, device="cpu", seed_ratio=0.1, requires_grad=True, seed=0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """flow0 (B, C, H, W) ~ N(0, 1), affinity (B, 8, H, W) ~ N(0, 1) (random sign), seeds ~ N(0, 1),
+    seed_mask (B, 1, H, W) binary with about ``seed_ratio`` ones. flow0 and affinity require grad."""
+    g = torch.Generator().manual_seed(seed)
+    flow0 = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    affinity = torch.randn(B, 8, H, W, generator=g, dtype=dtype)
+    seeds = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    seed_mask = (torch.rand(B, 1, H, W, generator=g) < seed_ratio).to(dtype)
+    flow0, affinity, seeds, seed_mask = (t.to(device) for t in (flow0, affinity, seeds, seed_mask))
+    return flow0.requires_grad_(requires_grad), affinity.requires_grad_(requires_grad), seeds, seed_mask
+
+
+def _max_rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach(), b.detach()
+    return float((a - b).abs().max()) / max(float(b.abs().max()), 1.0)
+
+
+def check_case(impl, ref, inputs, steps) -> dict:
+    """Max relative error of the op's output and gradients against the reference on one input set."""
+    out_ref = ref(*inputs, steps)
+    grad_out = torch.randn_like(out_ref)
+    g_ref = torch.autograd.grad(out_ref, inputs[:2], grad_out)
+    out = impl(*inputs, steps)
+    g = torch.autograd.grad(out, inputs[:2], grad_out)
+    return {
+        "err_out": _max_rel_err(out, out_ref),
+        "err_grad_flow0": _max_rel_err(g[0], g_ref[0]),
+        "err_grad_affinity": _max_rel_err(g[1], g_ref[1]),
+    }
+
+
+def runners(impl, sets, grads, steps, mode):
+    """``fn(i)`` running ``mode`` of ``impl`` on input set ``i``."""
+    if mode == "fwd":
+        return lambda i: impl(*sets[i], steps)
+    if mode == "fwd+bwd":
+        return lambda i: torch.autograd.grad(impl(*sets[i], steps), sets[i][:2], grads[i])
+    if mode == "bwd":
+        outs = [impl(*s, steps) for s in sets]  # on the current stream: the graph capture's, if any
+        return lambda i: torch.autograd.grad(outs[i], sets[i][:2], grads[i], retain_graph=True)
+    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+
+
+def implementations(device: torch.device) -> dict:
+    from kernels.cspn import cspn_propagate
+    from kernels.reference import cspn_propagate_ref
+
+    impls = {"warp": (cspn_propagate, False), "torch": (cspn_propagate_ref, False)}
+    if device.type == "cuda":
+        impls["warp+graph"] = (cspn_propagate, True)
+        impls["torch+graph"] = (cspn_propagate_ref, True)
+        impls["torch.compile"] = (torch.compile(cspn_propagate_ref, dynamic=False), False)
+    return impls
+
+
+def bench_case(shape, steps, args, impls) -> list[dict]:
+    device = args.device
+    B, C, H, W = shape
+    probe = make_inputs(B, C, H, W, device=device)
+    n_sets = n_sets_for(tensor_bytes(*probe) + tensor_bytes(probe[0]), device)
+    sets = [probe] + [make_inputs(B, C, H, W, device=device, seed=i) for i in range(1, n_sets)]
+    grads = [torch.randn_like(s[0]) for s in sets]
+    base = {"B": B, "C": C, "H": H, "W": W, "steps": steps, "dtype": "float32", "n_sets": n_sets}
+    errs = check_case(impls["warp"][0], impls["torch"][0], sets[0], steps)
+    log.info("%s: warp vs reference max rel. error %s", shape, {k: f"{v:.1e}" for k, v in errs.items()})
+    rows = []
+    for name, (impl, graphed) in impls.items():
+        for mode in MODES:
+            row = dict(base, impl=name, mode=mode)
+            fn = None
+            try:
+                if graphed:
+                    # Capture on the graph's side stream; "bwd" runs its untimed forward there too, so
+                    # autograd puts the backward on the capturing stream.
+                    stream = torch.cuda.Stream(device)
+                    stream.wait_stream(torch.cuda.current_stream(device))
+                    with torch.cuda.stream(stream):
+                        fn = runners(impl, sets, grads, steps, mode)
+                    torch.cuda.current_stream(device).wait_stream(stream)
+                    fn = cuda_graph(fn, n_sets, device, stream=stream)
+                else:
+                    fn = runners(impl, sets, grads, steps, mode)
+                row.update(time_ms(fn, n_sets, device, args.reps, args.warmup))
+            except Exception as e:  # one failing variant (say a capture) must not lose the others
+                log.exception("%s %s %s failed", shape, name, mode)
+                row["error"] = f"{type(e).__name__}: {e}"
+            rows.append(row)
+            del fn
+    ref_ms = {r["mode"]: r.get("median_ms") for r in rows if r["impl"] == "torch"}
+    for r in rows:
+        if r.get("median_ms") and ref_ms.get(r["mode"]):
+            r["speedup_vs_torch"] = ref_ms[r["mode"]] / r["median_ms"]
+        r.update(errs)
+    return rows
+
+
+def main(argv=None):
+    args = parse_args(__doc__.splitlines()[0], argv)
+    cases = TINY_CASES if args.tiny else CASES
+    impls = implementations(args.device)
+    rows = []
+    for shape in cases:
+        rows += bench_case(shape, STEPS, args, impls)
+        if args.device.type == "cuda":
+            torch.cuda.empty_cache()
+    cols = ["B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "error"]
+    print_table(rows, cols)
+    if args.tiny:
+        log.info("(--tiny: CPU timings of a tiny size, a smoke test, not a speed measurement)")
+    write_json(args.out, "cspn", rows, args)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""kernels.cspn.cspn_propagate against the plain-torch reference, on the CPU backend."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import assert_close, noncontig
+
+from bench.bench_cspn import make_inputs
+from kernels.cspn import cspn_propagate
+from kernels.reference import cspn_propagate_ref
+
+DTYPES = (torch.float32, torch.float64)
+
+
+def _fwd_bwd(fn, inputs, steps, grad_out):
+    """Output and (d flow0, d affinity) of ``fn`` for the upstream gradient ``grad_out``."""
+    flow0, affinity, seeds, seed_mask = inputs
+    out = fn(flow0, affinity, seeds, seed_mask, steps)
+    grads = torch.autograd.grad(out, (flow0, affinity), grad_out)
+    return out, grads
+
+
+def _check_against_reference(inputs, steps, dtype):
+    grad_out = torch.randn_like(inputs[0])
+    out_ref, grads_ref = _fwd_bwd(cspn_propagate_ref, inputs, steps, grad_out)
+    out, grads = _fwd_bwd(cspn_propagate, inputs, steps, grad_out)
+    assert_close(out.detach(), out_ref.detach(), dtype, "output")
+    assert_close(grads[0], grads_ref[0], dtype, "grad flow0")
+    assert_close(grads[1], grads_ref[1], dtype, "grad affinity")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("steps", [1, 2, 5, 16])
+@pytest.mark.parametrize("shape", [(2, 2, 13, 17), (2, 1, 13, 17), (1, 3, 11, 9)])
+def test_matches_reference(shape, steps, dtype):
+    flow0, affinity, seeds, seed_mask = make_inputs(*shape, dtype=dtype)
+    # Non-contiguous leaves: the op makes them contiguous, the gradients must still reach them.
+    inputs = [noncontig(t).requires_grad_(t.requires_grad) for t in (flow0, affinity, seeds, seed_mask)]
+    _check_against_reference(inputs, steps, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("hw", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 7), (6, 1), (2, 5)])
+def test_tiny_images(hw, dtype):
+    _check_against_reference(make_inputs(2, 2, *hw, dtype=dtype), 5, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_zero_affinity_floor(dtype):
+    """Pixels whose affinities are all 0 hit the 1e-8 floor of the normaliser (and its gradient)."""
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 7, 8, dtype=dtype)
+    with torch.no_grad():
+        affinity[:, :, 2:5, 3:6] = 0
+        affinity[:, :, 0, 0] = 1e-10  # below the floor, nonzero: the floor's own gradient is 0
+    _check_against_reference((flow0, affinity, seeds, seed_mask), 4, dtype)
+
+
+def test_gradcheck_float64():
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64, seed_ratio=0.2)
+    assert torch.autograd.gradcheck(
+        lambda f, a: cspn_propagate(f, a, seeds, seed_mask, 3), (flow0, affinity), eps=1e-6, atol=1e-7
+    )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_output_equals_seeds_on_mask(dtype):
+    flow0, affinity, seeds, seed_mask = make_inputs(2, 3, 13, 17, dtype=dtype)
+    out = cspn_propagate(flow0, affinity, seeds, seed_mask, 16)
+    on = (seed_mask == 1).expand_as(out)
+    assert on.any() and (~on).any()
+    assert torch.equal(out[on], seeds[on])
+    assert not torch.equal(out[~on], seeds[~on])
+
+
+def test_backward_bitwise_reproducible():
+    inputs = make_inputs(2, 2, 13, 17, dtype=torch.float32)
+    grad_out = torch.randn(2, 2, 13, 17)
+    _, first = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
+    _, second = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
+    # The same graph backpropagated twice (saved checkpoints must not be consumed).
+    out = cspn_propagate(*inputs, 16)
+    third = torch.autograd.grad(out, inputs[:2], grad_out, retain_graph=True)
+    fourth = torch.autograd.grad(out, inputs[:2], grad_out)
+    for g in (second, third, fourth):
+        assert all(torch.equal(a, b) for a, b in zip(first, g))
+
+
+def test_seeds_and_mask_get_no_gradient():
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64)
+    seeds.requires_grad_(True)
+    cspn_propagate(flow0, affinity, seeds, seed_mask, 2).sum().backward()
+    assert seeds.grad is None and flow0.grad is not None and affinity.grad is not None
+
+
+def test_custom_op_registration():
+    """Schema, fake (meta) implementation and autograd registration, as torch.compile sees them."""
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64)
+    torch.library.opcheck(
+        torch.ops.movingindoor.cspn_propagate.default,
+        (flow0, affinity, seeds, seed_mask, 3),
+        test_utils=("test_schema", "test_autograd_registration", "test_faketensor"),
+    )
+
+
+def _bad(**changes):
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 4, 5, dtype=torch.float32, requires_grad=False)
+    kwargs = dict(flow0=flow0, affinity=affinity, seeds=seeds, seed_mask=seed_mask, steps=3)
+    kwargs.update({k: (v(kwargs[k]) if callable(v) else v) for k, v in changes.items()})
+    return kwargs
+
+
+BAD_INPUTS = [
+    (dict(flow0=lambda t: t[0]), ValueError, "flow0 must be 4-D"),
+    (dict(flow0=lambda t: t.tolist()), TypeError, "flow0 must be a torch.Tensor"),
+    (dict(flow0=lambda t: t.to(torch.int32)), TypeError, "flow0 must be float32 or float64"),
+    (dict(affinity=lambda t: t[:, :7]), ValueError, "affinity must have 8 channel"),
+    (dict(affinity=lambda t: t.double()), TypeError, "affinity has dtype torch.float64"),
+    (dict(affinity=lambda t: t[..., :4]), ValueError, "affinity width"),
+    (dict(affinity=lambda t: t.to("meta")), ValueError, "affinity must be on a CPU or CUDA device"),
+    (dict(seeds=lambda t: t[:, :1]), ValueError, "seeds must have 2 channel"),
+    (dict(seeds=lambda t: torch.cat([t, t])), ValueError, "seeds batch size"),
+    (dict(seed_mask=lambda t: torch.cat([t, t], 1)), ValueError, "seed_mask must have 1 channel"),
+    (dict(seed_mask=lambda t: t[:, :, :3]), ValueError, "seed_mask height"),
+    (dict(seed_mask=lambda t: t.bool()), TypeError, "seed_mask must be float32 or float64"),
+    (dict(steps=0), ValueError, "steps must be an int >= 1"),
+    (dict(steps=2.0), TypeError, "steps must be an int >= 1"),
+    (dict(steps=True), TypeError, "steps must be an int >= 1"),
+]
+
+
+@pytest.mark.parametrize("changes, error, match", BAD_INPUTS)
+def test_bad_inputs_raise(changes, error, match):
+    with pytest.raises(error, match=match):
+        cspn_propagate(**_bad(**changes))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_device_mismatch_raises():
+    with pytest.raises(ValueError, match="seeds is on"):
+        cspn_propagate(**_bad(seeds=lambda t: t.cuda()))
