@@ -154,7 +154,7 @@ class NYURawDataset(SequenceDataset):
             return img, seq.K
         return resize_image(img, size), scale_intrinsics(seq.K, img.shape[:2], size)
 
-    def _read_depth(self, seq, frame, hw):
+    def _read_depth(self, seq, frame, hw, K):
         return resize_depth_nearest(read_nyu_raw_depth(frame.depth, self.byte_order), hw)
 
 

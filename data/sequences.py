@@ -296,8 +296,8 @@ class SequenceDataset(SkippingDataset):
             return img, seq.K
         return resize_image(img, size), scale_intrinsics(seq.K, hw0, size)
 
-    def _read_depth(self, seq: Sequence, frame: Frame, hw) -> np.ndarray:
-        """(H, W) float32 metres at the image size ``hw``, 0 = invalid."""
+    def _read_depth(self, seq: Sequence, frame: Frame, hw, K: np.ndarray) -> np.ndarray:
+        """(H, W) float32 metres at the image size ``hw`` (whose intrinsics are ``K``), 0 = invalid."""
         depth = read_depth_png(frame.depth, self.depth_units_per_metre)
         return resize_depth_nearest(depth, hw)
 
@@ -321,7 +321,7 @@ class SequenceDataset(SkippingDataset):
             "K": torch.from_numpy(np.asarray(K, dtype=np.float32)),
         }
         if self.has_depth:
-            item["depth_tgt"] = torch.from_numpy(np.ascontiguousarray(self._read_depth(seq, ft, hw), np.float32))[None]
+            item["depth_tgt"] = torch.from_numpy(np.ascontiguousarray(self._read_depth(seq, ft, hw, K), np.float32))[None]
         if self.has_poses:
             T = np.stack([relative_pose(seq.frames[j].T_wc, ft.T_wc) for j in src]) if src else np.zeros((0, 4, 4))
             item["T_src_tgt"] = torch.from_numpy(T.astype(np.float32))

@@ -1,0 +1,33 @@
+"""``build_dataset(kind, root, **kwargs)``: one name per supported on-disk format."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from torch.utils.data import Dataset
+
+from data.kitti import KITTIRawDataset
+from data.nyu import NYULabeledDataset, NYURawDataset
+from data.scannet import ScanNetDataset
+from data.sequences import SyntheticSequences
+from data.tum import TUMDataset
+
+__all__ = ["DATASETS", "build_dataset"]
+
+DATASETS: dict[str, type[Dataset]] = {
+    "synthetic": SyntheticSequences,
+    "nyu_raw": NYURawDataset,
+    "nyu_labeled": NYULabeledDataset,
+    "scannet": ScanNetDataset,
+    "kitti": KITTIRawDataset,
+    "tum": TUMDataset,
+}
+
+
+def build_dataset(kind: str, root: str | Path, **kwargs) -> Dataset:
+    """The dataset of format ``kind`` (a key of :data:`DATASETS`) at ``root``; kwargs go to its constructor.
+
+    Common kwargs: ``size=(H, W)``, ``offsets`` (not for nyu_labeled), ``keep``; see each class.
+    """
+    if kind not in DATASETS:
+        raise ValueError(f"unknown dataset kind {kind!r}; expected one of {sorted(DATASETS)}")
+    return DATASETS[kind](root, **kwargs)
