@@ -74,6 +74,9 @@ def test_berhu_hand_computed():
     # Masking out the 5 makes c = 0.2 * 2 = 0.4: 0, (1 + 0.16) / 0.8, (4 + 0.16) / 0.8 over 3 elements.
     mask = torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64).reshape(1, 1, 2, 2)
     assert berhu(pred, target, mask).item() == pytest.approx((1.45 + 5.2) / 3, rel=1e-12)
+    # A single masked element is always on the L2 branch: (d^2 + (0.2 d)^2) / (0.4 d) = 2.6 d.
+    mask = torch.tensor([0.0, 0.0, 1.0, 0.0], dtype=torch.float64).reshape(1, 1, 2, 2)
+    assert berhu(pred, target, mask).item() == pytest.approx(2.6 * 2, rel=1e-12)
 
 
 def test_berhu_gradcheck():
