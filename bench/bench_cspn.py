@@ -3,10 +3,11 @@
 Times the forward, the backward (of a forward done beforehand) and both, at the paper's
 8x192x256, at 32x192x256 and at 4x480x640, C = 2, 16 steps, float32, for
 
-* ``warp``           the Warp op, eager;
+* ``warp``           the Warp op, eager (two forward steps per launch, the default);
 * ``torch``          ``kernels.reference.cspn_propagate_ref``, eager;
 * on CUDA also ``warp+graph`` / ``torch+graph`` (the same call captured once per input set in a
-  CUDA graph and replayed) and ``torch.compile`` (the reference compiled by inductor).
+  CUDA graph and replayed), ``warp-1step+graph`` (one forward step per launch, to compare the
+  fused forward against) and ``torch.compile`` (the reference compiled by inductor).
 
 Each case first checks the Warp op against the reference (max relative error of the output and of
 both gradients), so a first run on a new device doubles as a smoke test.
@@ -75,13 +76,27 @@ def runners(impl, sets, grads, steps, mode):
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
+def _single_step_launches(*args):
+    """The Warp op with one step per forward launch (``kernels.cspn.STEPS_PER_LAUNCH = 1``)."""
+    from kernels import cspn
+
+    saved = cspn.STEPS_PER_LAUNCH
+    cspn.STEPS_PER_LAUNCH = 1
+    try:
+        return cspn.cspn_propagate(*args)
+    finally:
+        cspn.STEPS_PER_LAUNCH = saved
+
+
 def implementations(device: torch.device) -> dict:
+    """name -> (function, captured in a CUDA graph)."""
     from kernels.cspn import cspn_propagate
     from kernels.reference import cspn_propagate_ref
 
     impls = {"warp": (cspn_propagate, False), "torch": (cspn_propagate_ref, False)}
     if device.type == "cuda":
         impls["warp+graph"] = (cspn_propagate, True)
+        impls["warp-1step+graph"] = (_single_step_launches, True)
         impls["torch+graph"] = (cspn_propagate_ref, True)
         impls["torch.compile"] = (torch.compile(cspn_propagate_ref, dynamic=False), False)
     return impls

@@ -6,6 +6,7 @@ over the channels, so the nine weights of a pixel are read once for all channels
 * ``cspn_prepare``      normalised 3x3 weights ``w`` (B, 9, H, W) from the raw affinity, and the
   seeded initial state ``(1 - m) x + m s`` (or the masked ``(1 - m) x`` upstream gradient).
 * ``cspn_step``         one propagation step with the seeds re-imposed on its output.
+* ``cspn_step2``        two steps per launch (per-thread recompute of the 3x3 halo), forward only.
 * ``cspn_step_bwd``     the adjoint of one step in gather form, plus the per-pixel weight gradient.
 * ``cspn_weights_bwd``  the per-pixel adjoint of the normalisation (through ``|a|`` and the max).
 
@@ -22,6 +23,9 @@ import torch
 from ._warp import check_like, check_tensor, launch, wp
 
 CSPN_EPS = 1e-8  # the floor of the normaliser sum_m |a_m|, as in kernels.reference
+# Forward steps per launch between stored states: 2 (cspn_step2) or 1 (cspn_step). A module
+# setting, read at call time, so benchmarks can compare the two; results agree to rounding.
+STEPS_PER_LAUNCH = 2
 
 # ----------------------------------------------------------------------------------------------
 # kernels
@@ -59,6 +63,27 @@ def cspn_prepare(
         x_seeded[b, c, y, px] = v
 
 
+@wp.func
+def propagate_at(
+    f: wp.array4d(dtype=wp.Float),
+    w: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    b: int,
+    c: int,
+    y: int,
+    x: int,
+):
+    """One step at one pixel: (1 - m) sum_k w_k f(clamp(p + off_k)) + m seeds."""
+    acc = f.dtype(0.0)
+    for k in range(9):
+        yy = wp.clamp(y + k // 3 - 1, 0, f.shape[2] - 1)
+        xx = wp.clamp(x + k % 3 - 1, 0, f.shape[3] - 1)
+        acc += w[b, k, y, x] * f[b, c, yy, xx]
+    m = seed_mask[b, 0, y, x]
+    return (f.dtype(1.0) - m) * acc + m * seeds[b, c, y, x]
+
+
 @wp.kernel(enable_backward=False)
 def cspn_step(
     f: wp.array4d(dtype=wp.Float),
@@ -69,17 +94,35 @@ def cspn_step(
     f_next: wp.array4d(dtype=wp.Float),
 ):
     b, y, x = wp.tid()
+    for c in range(f.shape[1]):
+        f_next[b, c, y, x] = propagate_at(f, w, seeds, seed_mask, b, c, y, x)
+
+
+@wp.kernel(enable_backward=False)
+def cspn_step2(
+    f: wp.array4d(dtype=wp.Float),
+    w: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    # outputs
+    f_next2: wp.array4d(dtype=wp.Float),
+):
+    """Two steps in one launch: each thread recomputes the first step at its 3x3 (clamped) taps.
+
+    Nine times the arithmetic of the second step, half the launches and half the global-memory
+    round trips of two ``cspn_step``; the same expression per pixel as two ``cspn_step``.
+    """
+    b, y, x = wp.tid()
     H = f.shape[2]
     W = f.shape[3]
-    one = f.dtype(1.0)
     m = seed_mask[b, 0, y, x]
     for c in range(f.shape[1]):
         acc = f.dtype(0.0)
         for k in range(9):
             yy = wp.clamp(y + k // 3 - 1, 0, H - 1)
             xx = wp.clamp(x + k % 3 - 1, 0, W - 1)
-            acc += w[b, k, y, x] * f[b, c, yy, xx]
-        f_next[b, c, y, x] = (one - m) * acc + m * seeds[b, c, y, x]
+            acc += w[b, k, y, x] * propagate_at(f, w, seeds, seed_mask, b, c, yy, xx)
+        f_next2[b, c, y, x] = (f.dtype(1.0) - m) * acc + m * seeds[b, c, y, x]
 
 
 @wp.func
@@ -170,7 +213,7 @@ def cspn_weights_bwd(
 
 # Declare the float32 and float64 overloads up front, so the module compiles once with both instead
 # of being rebuilt the first time each dtype is launched.
-for _kernel in (cspn_prepare, cspn_step, cspn_step_bwd, cspn_weights_bwd):
+for _kernel in (cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_weights_bwd):
     for _dtype in (wp.float32, wp.float64):
         wp.overload(_kernel, {a.label: wp.array4d(dtype=_dtype) for a in _kernel.adj.args if wp.types.is_array(a.type)})
 
@@ -203,17 +246,24 @@ def _cspn(
     w = flow0.new_empty((B, 9, H, W))
     launch(cspn_prepare, (B, H, W), [affinity, flow0, seeds, seed_mask, 1, w, ckpt[0]], dev)
     out = torch.empty_like(flow0)
+    # The states the backward needs are F_k, F_2k, ... (checkpoints) and the output F_S; between
+    # two of them the steps go through scratch buffers, two at a time when fused.
+    stops = [(j * k, ckpt[j]) for j in range(1, ckpt.shape[0])] + [(steps, out)]
     tmp = [torch.empty_like(flow0) for _ in range(min(2, k - 1))]
+    n_tmp = 0
     src = ckpt[0]
-    for t in range(steps):
-        if t + 1 == steps:
-            dst = out
-        elif (t + 1) % k == 0:
-            dst = ckpt[(t + 1) // k]
-        else:
-            dst = tmp[t % len(tmp)]  # never src: src is the previous tmp or a checkpoint
-        launch(cspn_step, (B, H, W), [src, w, seeds, seed_mask, dst], dev)
-        src = dst
+    t = 0
+    for stop, target in stops:
+        while t < stop:
+            n = 2 if STEPS_PER_LAUNCH == 2 and stop - t >= 2 else 1
+            if t + n == stop:
+                dst = target
+            else:  # never src: src is the previous scratch buffer or a checkpoint
+                dst = tmp[n_tmp % len(tmp)]
+                n_tmp += 1
+            launch(cspn_step2 if n == 2 else cspn_step, (B, H, W), [src, w, seeds, seed_mask, dst], dev)
+            src = dst
+            t += n
     return out, ckpt
 
 
@@ -310,13 +360,16 @@ def cspn_propagate(
     then chained through the normalisation per pixel. Every output element is written by one thread
     in a fixed order: no atomics, and the same inputs give bitwise-identical gradients.
 
-    Memory (S = steps, k = ceil(sqrt(S)), one buffer = B*C*H*W elements): the forward keeps
-    ceil(S / k) seeded states F_0, F_k, F_2k, ... for the backward (4 buffers for S = 16, against
-    16 for storing every step) plus references to ``affinity``, ``seeds``, ``seed_mask``; the
-    backward recomputes each segment from its checkpoint into k - 1 buffers and needs two gradient
-    buffers and 9/C + 9/C buffers for the weights and their gradient. Compute: S forward steps,
-    then S - ceil(S / k) recomputed steps and S adjoint steps in the backward (S + 2 + 2S -
-    ceil(S / k) kernel launches for forward plus backward).
+    Memory and compute (S = steps, k = ceil(sqrt(S)), one buffer = B*C*H*W elements): exact
+    checkpointing. The forward keeps only ceil(S / k) seeded states F_0, F_k, F_2k, ... for the
+    backward (4 buffers for S = 16, instead of the 16 of storing every step; the plain-torch
+    reference's autograd graph keeps several per step), besides references to ``affinity``,
+    ``seeds`` and ``seed_mask``. The backward walks the segments last to first, recomputes each
+    segment's states from its checkpoint into k - 1 scratch buffers and runs the adjoint steps; its
+    scratch is those, two gradient buffers and two (B, 9, H, W) weight buffers. Cost: the forward
+    does S steps (``STEPS_PER_LAUNCH`` = 2 fuses pairs: 8 launches for S = 16), the backward
+    S - ceil(S / k) recomputed steps and S adjoint steps, plus one normalisation kernel each way and
+    one weight-gradient kernel: about 2S - sqrt(S) step evaluations per training step.
 
     Args:
         flow0: (B, C, H, W) initial field.

@@ -55,6 +55,20 @@ def test_zero_affinity_floor(dtype):
     _check_against_reference((flow0, affinity, seeds, seed_mask), 4, dtype)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("steps", [2, 5, 16])
+def test_fused_forward_matches_single_steps(steps, dtype, monkeypatch):
+    """Two steps per launch (per-thread halo recompute) evaluate the same expression as two launches."""
+    import kernels.cspn as cspn
+
+    inputs = make_inputs(2, 2, 13, 17, dtype=dtype, requires_grad=False)
+    monkeypatch.setattr(cspn, "STEPS_PER_LAUNCH", 2)
+    fused = cspn_propagate(*inputs, steps)
+    monkeypatch.setattr(cspn, "STEPS_PER_LAUNCH", 1)
+    single = cspn_propagate(*inputs, steps)
+    assert torch.equal(fused, single)  # bitwise on the CPU backend (a GPU compiler may contract differently)
+
+
 def test_gradcheck_float64():
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64, seed_ratio=0.2)
     assert torch.autograd.gradcheck(
