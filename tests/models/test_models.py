@@ -292,7 +292,9 @@ def _torchvision_resnet_spec(blocks):
     return spec
 
 
-@pytest.mark.parametrize("num_layers, blocks, n_params", [(18, (2, 2, 2, 2), 11_689_512), (34, (3, 4, 6, 3), 21_797_672)])
+@pytest.mark.parametrize(
+    "num_layers, blocks, n_params", [(18, (2, 2, 2, 2), 11_689_512), (34, (3, 4, 6, 3), 21_797_672)]
+)
 def test_resnet_encoder_has_torchvision_keys(num_layers, blocks, n_params):
     spec = _torchvision_resnet_spec(blocks)
     if num_layers == 18:
