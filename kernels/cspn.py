@@ -215,7 +215,8 @@ def cspn_weights_bwd(
 # of being rebuilt the first time each dtype is launched.
 for _kernel in (cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_weights_bwd):
     for _dtype in (wp.float32, wp.float64):
-        wp.overload(_kernel, {a.label: wp.array4d(dtype=_dtype) for a in _kernel.adj.args if wp.types.is_array(a.type)})
+        _arrays = [a.label for a in _kernel.adj.args if wp.types.is_array(a.type)]
+        wp.overload(_kernel, {name: wp.array4d(dtype=_dtype) for name in _arrays})
 
 # ----------------------------------------------------------------------------------------------
 # checkpoint schedule
@@ -358,7 +359,8 @@ def cspn_propagate(
     with the centre, which folds the replicate padding in (a border pixel also receives the taps
     that clamp onto it); dL/dflow0 = U_0 and dL/dw_k(q) = sum_t sum_c U_{t+1}(q) F_t(clamp(q + off_k)),
     then chained through the normalisation per pixel. Every output element is written by one thread
-    in a fixed order: no atomics, and the same inputs give bitwise-identical gradients.
+    in a fixed order: no atomics, and the same inputs give bitwise-identical outputs and gradients.
+    First-order only (the backward op is not itself differentiable).
 
     Memory and compute (S = steps, k = ceil(sqrt(S)), one buffer = B*C*H*W elements): exact
     checkpointing. The forward keeps only ceil(S / k) seeded states F_0, F_k, F_2k, ... for the
@@ -369,7 +371,8 @@ def cspn_propagate(
     scratch is those, two gradient buffers and two (B, 9, H, W) weight buffers. Cost: the forward
     does S steps (``STEPS_PER_LAUNCH`` = 2 fuses pairs: 8 launches for S = 16), the backward
     S - ceil(S / k) recomputed steps and S adjoint steps, plus one normalisation kernel each way and
-    one weight-gradient kernel: about 2S - sqrt(S) step evaluations per training step.
+    one weight-gradient kernel: about 2S - sqrt(S) step evaluations per training step. The
+    checkpoints are written under ``torch.no_grad()`` too (they are an output of the custom op).
 
     Args:
         flow0: (B, C, H, W) initial field.
@@ -382,6 +385,11 @@ def cspn_propagate(
         (B, C, H, W) propagated field. Differentiable in ``flow0`` and ``affinity`` (``seeds`` and
         ``seed_mask`` get no gradient). All inputs share one float dtype and one device;
         non-contiguous inputs are made contiguous.
+
+    Raises:
+        TypeError: a non-tensor or non-float input, mixed dtypes, or ``steps`` not an int.
+        ValueError: wrong rank or channel count (affinity 8, seed_mask 1, seeds as flow0), batch /
+            height / width or device mismatch against ``flow0``, or ``steps`` < 1.
     """
     flow0 = check_tensor("flow0", flow0)
     affinity = check_tensor("affinity", affinity, channels=8)

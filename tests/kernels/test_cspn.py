@@ -69,6 +69,20 @@ def test_fused_forward_matches_single_steps(steps, dtype, monkeypatch):
     assert torch.equal(fused, single)  # bitwise on the CPU backend (a GPU compiler may contract differently)
 
 
+@pytest.mark.parametrize("steps", [1, 5, 16])
+def test_forward_keeps_sqrt_checkpoints(steps):
+    """The op saves ceil(S / k) states, k = ceil(sqrt(S)): the seeded states F_0, F_k, F_2k, ..."""
+    import math
+
+    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 7, 9, dtype=torch.float64, requires_grad=False)
+    out, ckpt = torch.ops.movingindoor.cspn_propagate(flow0, affinity, seeds, seed_mask, steps)
+    k = math.ceil(math.sqrt(steps))
+    assert ckpt.shape == (math.ceil(steps / k), 1, 2, 7, 9)
+    for j in range(ckpt.shape[0]):
+        assert_close(ckpt[j], cspn_propagate_ref(flow0, affinity, seeds, seed_mask, j * k), name=f"F_{j * k}")
+    assert_close(out, cspn_propagate_ref(flow0, affinity, seeds, seed_mask, steps), name="output")
+
+
 def test_gradcheck_float64():
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64, seed_ratio=0.2)
     assert torch.autograd.gradcheck(
