@@ -147,11 +147,28 @@ def point_at(depth: wp.array4d(dtype=wp.Float), K_inv: wp.array3d(dtype=wp.Float
 # rigid_flow
 
 
+@wp.func
+def source_point(
+    depth: wp.array4d(dtype=wp.Float),
+    Km: wp.types.matrix(shape=(3, 3), dtype=wp.Float),
+    T_src_tgt: wp.array3d(dtype=wp.Float),
+    b: int,
+    y: int,
+    x: int,
+):
+    """(ray, X_s): the ray K^-1 [x, y, 1]^T and the backprojected point in the source camera."""
+    # K^-1 per thread: 3x3 arithmetic is free next to the memory traffic, and it keeps the op
+    # clear of torch's linalg (whose CUDA paths may not be capturable in a CUDA graph).
+    ray = wp.inverse(Km) @ wp.vector(depth.dtype(x), depth.dtype(y), depth.dtype(1.0))
+    R = load_mat33(T_src_tgt, b)  # the upper-left 3x3 block
+    t = wp.vector(T_src_tgt[b, 0, 3], T_src_tgt[b, 1, 3], T_src_tgt[b, 2, 3])
+    return ray, R @ (depth[b, 0, y, x] * ray) + t
+
+
 @wp.kernel(enable_backward=False)
 def rigid_flow_fwd(
     depth: wp.array4d(dtype=wp.Float),
     K: wp.array3d(dtype=wp.Float),
-    K_inv: wp.array3d(dtype=wp.Float),
     T_src_tgt: wp.array3d(dtype=wp.Float),
     min_z: wp.Float,
     # outputs
@@ -159,11 +176,10 @@ def rigid_flow_fwd(
     valid: wp.array4d(dtype=wp.Float),
 ):
     b, y, x = wp.tid()
-    R = load_mat33(T_src_tgt, b)  # the upper-left 3x3 block
-    t = wp.vector(T_src_tgt[b, 0, 3], T_src_tgt[b, 1, 3], T_src_tgt[b, 2, 3])
-    Xs = R @ point_at(depth, K_inv, b, y, x) + t
+    Km = load_mat33(K, b)
+    _ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
     z = Xs[2]
-    num = load_mat33(K, b) @ Xs
+    num = Km @ Xs
     zc = wp.max(z, min_z)
     flow[b, 0, y, x] = num[0] / zc - depth.dtype(x)
     flow[b, 1, y, x] = num[1] / zc - depth.dtype(y)
@@ -175,38 +191,33 @@ def rigid_flow_bwd(
     grad_flow: wp.array4d(dtype=wp.Float),
     depth: wp.array4d(dtype=wp.Float),
     K: wp.array3d(dtype=wp.Float),
-    K_inv: wp.array3d(dtype=wp.Float),
     T_src_tgt: wp.array3d(dtype=wp.Float),
     min_z: wp.Float,
     # outputs
     grad_depth: wp.array4d(dtype=wp.Float),
     grad_Xs: wp.array4d(dtype=wp.Float),
+    points_h: wp.array4d(dtype=wp.Float),
 ):
     b, y, x = wp.tid()
     zero = depth.dtype(0.0)
-    R = load_mat33(T_src_tgt, b)
-    t = wp.vector(T_src_tgt[b, 0, 3], T_src_tgt[b, 1, 3], T_src_tgt[b, 2, 3])
-    ray = pixel_ray(K_inv, b, y, x)
-    Xs = R @ (depth[b, 0, y, x] * ray) + t
-    z = Xs[2]
     Km = load_mat33(K, b)
+    ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
+    z = Xs[2]
     num = Km @ Xs
     zc = wp.max(z, min_z)
     g0 = grad_flow[b, 0, y, x]
     g1 = grad_flow[b, 1, y, x]
-    # flow_i = num_i / zc, num = K Xs: the numerator path, then the denominator path, which (like
-    # torch.clamp's gradient) is open where z >= min_z.
+    # flow_i = num_i / zc with num = K X_s: the numerator path, then the denominator path, which
+    # (as torch.clamp's gradient) is open where z >= min_z.
     g = wp.transpose(Km) @ wp.vector(g0 / zc, g1 / zc, zero)
     gz = wp.where(z >= min_z, -(g0 * num[0] + g1 * num[1]) / (zc * zc), zero)
     g = g + wp.vector(zero, zero, gz)
+    X = depth[b, 0, y, x] * ray
     for i in range(3):
         grad_Xs[b, i, y, x] = g[i]
-    grad_depth[b, 0, y, x] = wp.dot(wp.transpose(R) @ g, ray)
-
-
-def _inverse(K: torch.Tensor) -> torch.Tensor:
-    # inv_ex does not check for singular matrices, so it never synchronises with the host.
-    return torch.linalg.inv_ex(K).inverse
+        points_h[b, i, y, x] = X[i]
+    points_h[b, 3, y, x] = depth.dtype(1.0)
+    grad_depth[b, 0, y, x] = wp.dot(wp.transpose(load_mat33(T_src_tgt, b)) @ g, ray)
 
 
 @torch.library.custom_op("movingindoor::rigid_flow", mutates_args=())
@@ -215,7 +226,7 @@ def _rigid_flow(depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor) -
     flow = torch.empty((B, 2, H, W), dtype=depth.dtype, device=depth.device)
     valid = torch.empty_like(depth)
     min_z = scalar(MIN_DEPTH_Z, depth.dtype)
-    launch(rigid_flow_fwd, (B, H, W), [depth, K, _inverse(K), T_src_tgt, min_z, flow, valid], depth.device)
+    launch(rigid_flow_fwd, (B, H, W), [depth, K, T_src_tgt, min_z, flow, valid], depth.device)
     return flow, valid
 
 
@@ -230,18 +241,15 @@ def _rigid_flow_backward(
     grad_flow: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     B, _, H, W = depth.shape
-    K_inv = _inverse(K)
     grad_depth = torch.empty_like(depth)
     grad_Xs = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
+    points_h = torch.empty((B, 4, H, W), dtype=depth.dtype, device=depth.device)
     min_z = scalar(MIN_DEPTH_Z, depth.dtype)
-    launch(rigid_flow_bwd, (B, H, W), [grad_flow, depth, K, K_inv, T_src_tgt, min_z, grad_depth, grad_Xs], depth.device)
-    # X_s = R X + t with X = d K_inv h: dL/dR = sum_p g(p) X(p)^T = (sum_p g d h^T) K_inv^T and
-    # dL/dt = sum_p g(p): batched matmuls and sums over pixels, deterministic.
-    g = grad_Xs.reshape(B, 3, H * W)
-    grad_R = ((g * depth.reshape(B, 1, H * W)) @ _homogeneous_grid(H, W, depth).T) @ K_inv.transpose(1, 2)
-    top = torch.cat([grad_R, g.sum(-1, keepdim=True)], -1)
-    grad_T = torch.cat([top, top.new_zeros((B, 1, 4))], 1)
-    return grad_depth, grad_T
+    args = [grad_flow, depth, K, T_src_tgt, min_z, grad_depth, grad_Xs, points_h]
+    launch(rigid_flow_bwd, (B, H, W), args, depth.device)
+    # X_s = R X + t: [dL/dR | dL/dt] = sum_p g(p) [X(p); 1]^T, one batched matmul, deterministic.
+    grad_Rt = grad_Xs.reshape(B, 3, H * W) @ points_h.reshape(B, 4, H * W).transpose(1, 2)
+    return grad_depth, torch.nn.functional.pad(grad_Rt, (0, 0, 0, 1))
 
 
 @_rigid_flow_backward.register_fake
@@ -271,8 +279,8 @@ def rigid_flow(
     X = depth(p) K^-1 [x, y, 1]^T; X_s = R X + t (R, t from ``T_src_tgt``);
     p_s = K X_s / max(z_s, 1e-3); flow = p_s - p; valid = z_s > 1e-3.
 
-    Backprojection, transform and projection are one per-pixel Warp kernel (K^-1 is a 3x3 per
-    batch inverted in torch). The backward is one per-pixel kernel (dL/ddepth and dL/dX_s) plus a
+    Backprojection, transform and projection are one per-pixel Warp kernel (K is inverted in the
+    kernel, a 3x3 per thread). The backward is one per-pixel kernel (dL/ddepth and dL/dX_s) plus a
     batched matmul reduction over pixels in torch for dL/dT_src_tgt: no atomics, deterministic. At
     the clamp the gradient follows ``torch.clamp``'s convention (it flows through z_s where
     z_s >= 1e-3).
