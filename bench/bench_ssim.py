@@ -144,7 +144,10 @@ def main(argv=None):
             rows += bench_case(op, shape, args, impls)
             if args.device.type == "cuda":
                 torch.cuda.empty_cache()
-    cols = ["op", "B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "speedup_vs_best_torch", "error"]
+    cols = [
+        "op", "B", "H", "W", "impl", "mode",
+        "median_ms", "min_ms", "speedup_vs_torch", "speedup_vs_best_torch", "error",
+    ]
     print_table(rows, cols)
     if args.tiny:
         log.info("(--tiny: CPU timings of a tiny size, a smoke test, not a speed measurement)")

@@ -10,7 +10,14 @@ from conftest import assert_close, noncontig
 
 from bench.bench_ssim import make_inputs
 from kernels.reference import SSIM_C1, SSIM_C2, photometric_error_ref, ssim_ref
-from kernels.ssim import photometric_error, ssim
+from kernels.ssim import (
+    _photometric_error,
+    _photometric_error_backward,
+    _ssim,
+    _ssim_backward,
+    photometric_error,
+    ssim,
+)
 
 DTYPES = (torch.float32, torch.float64)
 OPS = {"ssim": (ssim, ssim_ref), "photometric_error": (photometric_error, photometric_error_ref)}
@@ -125,6 +132,16 @@ def test_backward_bitwise_reproducible(op):
     first = torch.autograd.grad(fn(a, b), (a, b), grad_out)
     second = torch.autograd.grad(fn(a, b), (a, b), grad_out)
     assert all(torch.equal(g1, g2) for g1, g2 in zip(first, second))
+
+
+def test_custom_op_registration():
+    """Schema, fake (meta) kernels, autograd registration and AOT dispatch of the four custom ops."""
+    a, b = make_inputs(2, 3, 4, 5, dtype=torch.float64)
+    torch.library.opcheck(_ssim, (a, b))
+    torch.library.opcheck(_photometric_error, (a, b, 0.85))
+    a, b = a.detach(), b.detach()
+    torch.library.opcheck(_ssim_backward, (torch.randn_like(a), a, b))
+    torch.library.opcheck(_photometric_error_backward, (torch.randn(2, 1, 4, 5, dtype=a.dtype), a, b, 0.85))
 
 
 def _bad_inputs():

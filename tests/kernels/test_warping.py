@@ -8,7 +8,7 @@ from conftest import assert_close, noncontig
 
 from bench.bench_warping import make_inputs
 from kernels.reference import bilinear_warp_ref
-from kernels.warping import bilinear_warp
+from kernels.warping import _bilinear_warp, _bilinear_warp_backward, bilinear_warp
 
 DTYPES = (torch.float32, torch.float64)
 PADDINGS = ("zeros", "border")
@@ -120,6 +120,16 @@ def test_flow_gradient_deterministic():
     assert torch.equal(first, second)
 
 
+@pytest.mark.parametrize("image_grad", [True, False])
+def test_custom_op_registration(image_grad):
+    """Schema, fake (meta) kernels, autograd registration and AOT dispatch of both custom ops."""
+    image, flow = make_inputs(2, 3, 5, 6, dtype=torch.float64, flow_scale=2.0)
+    image.requires_grad_(image_grad)
+    torch.library.opcheck(_bilinear_warp, (image, flow, True))
+    grad_out = torch.randn_like(image.detach())
+    torch.library.opcheck(_bilinear_warp_backward, (grad_out, image.detach(), flow.detach(), False, image_grad))
+
+
 def _bad_inputs():
     image = torch.rand(2, 3, 6, 7)
     flow = torch.rand(2, 2, 6, 7)
@@ -136,7 +146,9 @@ def _bad_inputs():
     yield "padding_type", (image, flow), {"padding": 0}, ValueError, r"^padding must be one of"
 
 
-@pytest.mark.parametrize("args, kwargs, error, match", [c[1:] for c in _bad_inputs()], ids=[c[0] for c in _bad_inputs()])
+@pytest.mark.parametrize(
+    "args, kwargs, error, match", [c[1:] for c in _bad_inputs()], ids=[c[0] for c in _bad_inputs()]
+)
 def test_bad_inputs(args, kwargs, error, match):
     with pytest.raises(error, match=match):
         bilinear_warp(*args, **kwargs)
