@@ -5,7 +5,8 @@ warped(p) = image sampled bilinearly at p + flow(p): the Warp twin of
 
 Backward: the flow gradient is per pixel and deterministic; the image gradient is a scatter (each
 output pixel feeds the 4 source pixels it read) done with atomic adds, so it is not bit-reproducible
-on the GPU in float32 (the order of the additions varies between runs).
+on the GPU: the order of the additions varies between runs (visible in float32 at ~1e-7 relative;
+the single-threaded CPU backend is reproducible).
 """
 from __future__ import annotations
 
@@ -240,8 +241,8 @@ def bilinear_warp(
         ``(warped, valid)``: (B, C, H, W) and (B, 1, H, W) in ``image``'s dtype.
 
     Gradients flow to ``image`` and ``flow``. The flow gradient is per pixel and deterministic. The
-    image gradient is a scatter with atomic adds: not bit-reproducible on the GPU in float32. It is
-    computed only when ``image`` requires grad.
+    image gradient is a scatter with atomic adds: not bit-reproducible on the GPU (float32 above
+    all). It is computed only when ``image`` requires grad.
     """
     image = check_tensor("image", image)
     flow = check_tensor("flow", flow, channels=2, layout="(B, 2, H, W)")
