@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
 wp.init()
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
