@@ -7,7 +7,8 @@ over the channels, so the nine weights of a pixel are read once for all channels
   seeded initial state ``(1 - m) x + m s`` (or the masked ``(1 - m) x`` upstream gradient).
 * ``cspn_step``         one propagation step with the seeds re-imposed on its output.
 * ``cspn_step2``        two steps per launch (per-thread recompute of the 3x3 halo), forward only.
-* ``cspn_step_bwd``     the adjoint of one step in gather form, plus the per-pixel weight gradient.
+* ``cspn_step_bwd``     the adjoint of one step in gather form.
+* ``cspn_grad_weights`` the per-pixel gradient of the 3x3 weights, accumulated over one segment.
 * ``cspn_weights_bwd``  the per-pixel adjoint of the normalisation (through ``|a|`` and the max).
 
 The weights are stored as a 3x3 stencil, channel ``k`` at offset ``(k // 3 - 1, k % 3 - 1)``, so
@@ -145,30 +146,18 @@ def clamp_source(p: int, d: int, slot: int, n: int) -> int:
 @wp.kernel(enable_backward=False)
 def cspn_step_bwd(
     u_next: wp.array4d(dtype=wp.Float),
-    f: wp.array4d(dtype=wp.Float),
     w: wp.array4d(dtype=wp.Float),
     seed_mask: wp.array4d(dtype=wp.Float),
     # outputs
     u: wp.array4d(dtype=wp.Float),
-    grad_w: wp.array4d(dtype=wp.Float),
 ):
+    """u(p) = (1 - m(p)) sum over every (k, q) whose clamped tap lands on p of w_k(q) u_next(q)."""
     b, y, x = wp.tid()
-    C = f.shape[1]
-    H = f.shape[2]
-    W = f.shape[3]
-    zero = f.dtype(0.0)
-    # grad_w[k](p) += sum_c u_next(p) f(clamp(p + off_k)): the weight sits at p, so this is per pixel.
-    for k in range(9):
-        yy = wp.clamp(y + k // 3 - 1, 0, H - 1)
-        xx = wp.clamp(x + k % 3 - 1, 0, W - 1)
-        g = zero
-        for c in range(C):
-            g += u_next[b, c, y, x] * f[b, c, yy, xx]
-        grad_w[b, k, y, x] = grad_w[b, k, y, x] + g
-    # u(p) = (1 - m(p)) sum over every (k, q) whose clamped tap lands on p of w_k(q) u_next(q).
-    keep = f.dtype(1.0) - seed_mask[b, 0, y, x]
-    for c in range(C):
-        acc = zero
+    H = u.shape[2]
+    W = u.shape[3]
+    keep = u.dtype(1.0) - seed_mask[b, 0, y, x]
+    for c in range(u.shape[1]):
+        acc = u.dtype(0.0)
         for k in range(9):
             for sy in range(2):
                 qy = clamp_source(y, k // 3 - 1, sy, H)
@@ -177,6 +166,37 @@ def cspn_step_bwd(
                     if qy >= 0 and qx >= 0:
                         acc += w[b, k, qy, qx] * u_next[b, c, qy, qx]
         u[b, c, y, x] = keep * acc
+
+
+@wp.kernel(enable_backward=False)
+def cspn_grad_weights(
+    u_seg: wp.array4d(dtype=wp.Float),
+    f_seg: wp.array4d(dtype=wp.Float),
+    n_steps: int,
+    accumulate: int,
+    # outputs
+    grad_w: wp.array4d(dtype=wp.Float),
+):
+    """grad_w_k(p) (+)= sum_i sum_c U_{s+i+1}(p) F_{s+i}(clamp(p + off_k)) over one segment.
+
+    ``u_seg`` and ``f_seg`` hold the segment's steps i = 0..n_steps-1 stacked along the batch
+    dimension (row i * B + b). The weight sits at p, so this is per pixel; one read-modify-write of
+    ``grad_w`` per segment instead of one per step.
+    """
+    b, y, x = wp.tid()
+    B = grad_w.shape[0]
+    H = grad_w.shape[2]
+    W = grad_w.shape[3]
+    for k in range(9):
+        yy = wp.clamp(y + k // 3 - 1, 0, H - 1)
+        xx = wp.clamp(x + k % 3 - 1, 0, W - 1)
+        g = grad_w.dtype(0.0)
+        for i in range(n_steps):
+            for c in range(u_seg.shape[1]):
+                g += u_seg[i * B + b, c, y, x] * f_seg[i * B + b, c, yy, xx]
+        if accumulate != 0:
+            g = grad_w[b, k, y, x] + g
+        grad_w[b, k, y, x] = g
 
 
 @wp.kernel(enable_backward=False)
@@ -213,7 +233,8 @@ def cspn_weights_bwd(
 
 # Declare the float32 and float64 overloads up front, so the module compiles once with both instead
 # of being rebuilt the first time each dtype is launched.
-for _kernel in (cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_weights_bwd):
+_KERNELS = (cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_grad_weights, cspn_weights_bwd)
+for _kernel in _KERNELS:
     for _dtype in (wp.float32, wp.float64):
         _arrays = [a.label for a in _kernel.adj.args if wp.types.is_array(a.type)]
         wp.overload(_kernel, {name: wp.array4d(dtype=_dtype) for name in _arrays})
@@ -286,26 +307,33 @@ def _cspn_backward(
     B, C, H, W = grad_out.shape
     dev = grad_out.device
     k = checkpoint_interval(steps)
+    n_seg = ckpt.shape[0]
+    # One segment's states F_s .. F_{s+L-1} and gradients U_{s+1} .. U_{s+L} (slot i = step s + i).
+    f_seg = grad_out.new_empty((k, B, C, H, W))
+    u_seg = grad_out.new_empty((k, B, C, H, W))
     w = grad_out.new_empty((B, 9, H, W))
-    u_cur = torch.empty_like(grad_out)
-    u_free = torch.empty_like(grad_out)
-    # U_S = (1 - m) grad_out: the gradient of the last step's propagated value.
-    launch(cspn_prepare, (B, H, W), [affinity, grad_out, seeds, seed_mask, 0, w, u_cur], dev)
-    grad_w = torch.zeros_like(w)
-    segment = [torch.empty_like(grad_out) for _ in range(k - 1)]
-    for j in reversed(range(ckpt.shape[0])):
+    grad_w = grad_out.new_empty((B, 9, H, W))
+    grad_flow0 = torch.empty_like(grad_out)
+    # U_S = (1 - m) grad_out, the gradient of the last step's propagated value, tops the last segment.
+    last = steps - (n_seg - 1) * k
+    launch(cspn_prepare, (B, H, W), [affinity, grad_out, seeds, seed_mask, 0, w, u_seg[last - 1]], dev)
+    for j in reversed(range(n_seg)):
         start = j * k
-        end = min(start + k, steps)
-        states = [ckpt[j]]
-        for i in range(end - start - 1):  # recompute F_{start+1} .. F_{end-1} from the checkpoint
-            launch(cspn_step, (B, H, W), [states[-1], w, seeds, seed_mask, segment[i]], dev)
-            states.append(segment[i])
-        for t in reversed(range(start, end)):
-            launch(cspn_step_bwd, (B, H, W), [u_cur, states[t - start], w, seed_mask, u_free, grad_w], dev)
-            u_cur, u_free = u_free, u_cur
+        n = min(k, steps - start)
+        f_seg[0].copy_(ckpt[j])
+        for i in range(1, n):  # recompute the segment's states from its checkpoint
+            launch(cspn_step, (B, H, W), [f_seg[i - 1], w, seeds, seed_mask, f_seg[i]], dev)
+        for i in reversed(range(1, n)):  # U_{s+i} from U_{s+i+1}
+            launch(cspn_step_bwd, (B, H, W), [u_seg[i], w, seed_mask, u_seg[i - 1]], dev)
+        u_flat, f_flat = u_seg.view(k * B, C, H, W), f_seg.view(k * B, C, H, W)
+        launch(cspn_grad_weights, (B, H, W), [u_flat, f_flat, n, int(j != n_seg - 1), grad_w], dev)
+        # U_s tops the previous (full) segment, whose slot k - 1 this segment no longer needs;
+        # U_0 = (1 - m) dL/dF_0 is the gradient of flow0. (k = 1 only for S = 1, where j = 0.)
+        dst = grad_flow0 if j == 0 else u_seg[k - 1]
+        launch(cspn_step_bwd, (B, H, W), [u_seg[0], w, seed_mask, dst], dev)
     grad_affinity = torch.empty_like(affinity)
     launch(cspn_weights_bwd, (B, H, W), [affinity, w, grad_w, grad_affinity], dev)
-    return u_cur, grad_affinity  # U_0 = (1 - m) dL/dF_0 is the gradient of flow0
+    return grad_flow0, grad_affinity
 
 
 @_cspn_backward.register_fake
@@ -366,13 +394,17 @@ def cspn_propagate(
     checkpointing. The forward keeps only ceil(S / k) seeded states F_0, F_k, F_2k, ... for the
     backward (4 buffers for S = 16, instead of the 16 of storing every step; the plain-torch
     reference's autograd graph keeps several per step), besides references to ``affinity``,
-    ``seeds`` and ``seed_mask``. The backward walks the segments last to first, recomputes each
-    segment's states from its checkpoint into k - 1 scratch buffers and runs the adjoint steps; its
-    scratch is those, two gradient buffers and two (B, 9, H, W) weight buffers. Cost: the forward
-    does S steps (``STEPS_PER_LAUNCH`` = 2 fuses pairs: 8 launches for S = 16), the backward
-    S - ceil(S / k) recomputed steps and S adjoint steps, plus one normalisation kernel each way and
-    one weight-gradient kernel: about 2S - sqrt(S) step evaluations per training step. The
-    checkpoints are written under ``torch.no_grad()`` too (they are an output of the custom op).
+    ``seeds`` and ``seed_mask``. The backward walks the segments last to first: it recomputes a
+    segment's states from its checkpoint, runs the segment's adjoint steps, then accumulates the
+    weight gradient of the whole segment in one pass (one read-modify-write of the (B, 9, H, W)
+    weight gradient per segment, not per step); its scratch is one segment's states and gradients
+    (2k buffers) and two (B, 9, H, W) weight buffers. Cost: the forward does S steps
+    (``STEPS_PER_LAUNCH`` = 2 fuses pairs: 8 launches for S = 16), the backward S - ceil(S / k)
+    recomputed steps, S adjoint steps and ceil(S / k) weight-gradient passes, plus one
+    normalisation kernel each way and one normalisation-adjoint kernel: about 2S - sqrt(S) step
+    evaluations per training step; for S = 16, 9 forward and 38 backward launches (4 of them
+    checkpoint copies). The checkpoints are written under ``torch.no_grad()`` too (they are an
+    output of the custom op).
 
     Args:
         flow0: (B, C, H, W) initial field.

@@ -40,6 +40,13 @@ def test_matches_reference(shape, steps, dtype):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("steps", [3, 7, 10, 13])
+def test_short_last_segment(steps, dtype):
+    """Step counts whose last checkpoint segment is shorter than k (1 or 2 steps)."""
+    _check_against_reference(make_inputs(2, 2, 9, 10, dtype=dtype), steps, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("hw", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 7), (6, 1), (2, 5)])
 def test_tiny_images(hw, dtype):
     _check_against_reference(make_inputs(2, 2, *hw, dtype=dtype), 5, dtype)
