@@ -81,9 +81,9 @@ def one_thread():
 
 def test_tum_ground_truth_warp_lowers_photometric_error(one_thread):
     offsets = (-1, 1)
-    ds = TUMDataset(shared_data("tum_fr1_xyz"), size=(120, 160), offsets=offsets)
+    ds = TUMDataset(shared_data("tum_fr1_xyz"), size=(240, 320), offsets=offsets)
     sums = {"none": [0.0, 0.0], "gt": [0.0, 0.0], "inverted": [0.0, 0.0]}
-    for i in range(0, len(ds), 3):
+    for i in range(0, len(ds), 4):
         it = ds[i]
         tgt, depth, K = it["image_tgt"][None], it["depth_tgt"][None], it["K"][None]
         for s in range(len(offsets)):
