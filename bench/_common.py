@@ -11,6 +11,7 @@ Usage pattern (see ``bench/bench_cspn.py``)::
 
     args = parse_args("what this times")       # --tiny, --out, --reps, --warmup, --device
     t = time_ms(fn, n_sets, device, args.reps, args.warmup)
+    mem = memory_mib(lambda: fn(0), device)    # CUDA: peak and held MiB of one call
     graphed = cuda_graph(fn, n_sets, device)   # CUDA only: fn(i) captured once per set, replayed
     rows.append({...})
     print_table(rows, columns)
@@ -36,9 +37,14 @@ log = logging.getLogger(__name__)
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
-def parse_args(description: str, argv=None) -> argparse.Namespace:
-    """The common command line: ``--tiny`` (CPU, tiny sizes, seconds), ``--out [PATH]``, ``--reps``..."""
+def parse_args(description: str, argv=None, add_arguments: Callable | None = None) -> argparse.Namespace:
+    """The common command line: ``--tiny`` (CPU, tiny sizes, seconds), ``--out [PATH]``, ``--reps``...
+
+    ``add_arguments(parser)`` adds a benchmark's own options.
+    """
     p = argparse.ArgumentParser(description=description)
+    if add_arguments is not None:
+        add_arguments(p)
     p.add_argument("--tiny", action="store_true", help="tiny sizes on the CPU, runs in seconds (no speed claims)")
     p.add_argument(
         "--out",
@@ -102,6 +108,25 @@ def time_ms(fn: Callable[[int], object], n_sets: int, device: torch.device, reps
             fn(r % n_sets)
             times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times), "reps": reps}
+
+
+def memory_mib(fn: Callable[[], object], device: torch.device) -> dict:
+    """CUDA memory of one call of ``fn``: the peak above the start, and what its result keeps alive.
+
+    For a forward, ``held_mib`` is the output plus what autograd saved for the backward. Empty on
+    the CPU (not measured there).
+    """
+    if device.type != "cuda":
+        return {}
+    synchronize(device)
+    before = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    result = fn()
+    synchronize(device)
+    held = torch.cuda.memory_allocated(device) - before
+    peak = torch.cuda.max_memory_allocated(device) - before
+    del result
+    return {"peak_mib": peak / 2**20, "held_mib": held / 2**20}
 
 
 def cuda_graph(

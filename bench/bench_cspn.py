@@ -14,6 +14,7 @@ both gradients), so a first run on a new device doubles as a smoke test.
 
     PYTHONPATH=. python bench/bench_cspn.py --tiny           # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_cspn.py --out            # GPU, JSON into bench/results/
+    PYTHONPATH=. python bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph,warp-1step+graph
 """
 from __future__ import annotations
 
@@ -21,7 +22,16 @@ import logging
 
 import torch
 
-from bench._common import cuda_graph, n_sets_for, parse_args, print_table, tensor_bytes, time_ms, write_json
+from bench._common import (
+    cuda_graph,
+    memory_mib,
+    n_sets_for,
+    parse_args,
+    print_table,
+    tensor_bytes,
+    time_ms,
+    write_json,
+)
 
 log = logging.getLogger("bench_cspn")
 
@@ -130,6 +140,8 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
                 else:
                     fn = runners(impl, sets, grads, steps, mode)
                 row.update(time_ms(fn, n_sets, device, args.reps, args.warmup))
+                if not graphed and mode != "bwd":  # fwd: held for the backward; fwd+bwd: peak
+                    row.update(memory_mib(lambda: fn(0), device))
             except Exception as e:  # one failing variant (say a capture) must not lose the others
                 log.exception("%s %s %s failed", shape, name, mode)
                 row["error"] = f"{type(e).__name__}: {e}"
@@ -143,16 +155,29 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
     return rows
 
 
+def _add_arguments(p):
+    p.add_argument("--impls", default=None, help="comma-separated subset of the implementations (default all)")
+    p.add_argument("--sizes", default=None, help="comma-separated BxHxW subset, e.g. 8x192x256 (default all)")
+
+
 def main(argv=None):
-    args = parse_args(__doc__.splitlines()[0], argv)
+    args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
     cases = TINY_CASES if args.tiny else CASES
+    if args.sizes:
+        wanted = set(args.sizes.split(","))
+        cases = [c for c in cases if f"{c[0]}x{c[2]}x{c[3]}" in wanted]
     impls = implementations(args.device)
+    if args.impls:
+        # The check against the reference needs both of these.
+        keep = set(args.impls.split(",")) | {"warp", "torch"}
+        impls = {k: v for k, v in impls.items() if k in keep}
     rows = []
     for shape in cases:
         rows += bench_case(shape, STEPS, args, impls)
         if args.device.type == "cuda":
             torch.cuda.empty_cache()
-    cols = ["B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "error"]
+    cols = ["B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "held_mib", "peak_mib"]
+    cols += ["error"]
     print_table(rows, cols)
     if args.tiny:
         log.info("(--tiny: CPU timings of a tiny size, a smoke test, not a speed measurement)")
