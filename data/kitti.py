@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from data.image_io import UnreadableFileError
-from data.sequences import Frame, Sequence, SequenceDataset, require_root
+from data.sequences import Frame, Sequence, SequenceDataset, require_root, select_split
 
 log = logging.getLogger(__name__)
 
@@ -109,16 +109,19 @@ class KITTIRawDataset(SequenceDataset):
         root: raw-data folder (date folders inside) or one date folder.
         size: training (H, W), or None for the native size.
         offsets: source offsets in frames.
+        split: None, "train" or "val" (drive names, e.g. 2011_09_26_drive_0001_sync, from ``ROOT/splits.txt``).
         keep: keys to keep, or None.
         depth: project velodyne depth into ``depth_tgt``.
     """
 
-    def __init__(self, root, size=None, offsets=(-1, 1), keep=None, depth: bool = True):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, depth: bool = True):
         root = require_root(root, "KITTI raw", KITTI_LAYOUT)
         drives = sorted(root.glob("*_drive_*_sync")) + sorted(root.glob("*/*_drive_*_sync"))
         drives = [d for d in drives if (d / "image_02" / "data").is_dir()]
         if not drives:
             raise ValueError(f"KITTI raw root {root} holds no drive with image_02/data; expected {KITTI_LAYOUT}")
+        chosen = set(select_split(root, [d.name for d in drives], split))
+        drives = [d for d in drives if d.name in chosen]
         self.root = root
         sequences = []
         for d in drives:

@@ -33,8 +33,9 @@ from data.sequences import (
     Sequence,
     SequenceDataset,
     SkippingDataset,
-    _check_size,
+    check_size,
     require_root,
+    select_split,
     resize_depth_nearest,
     resize_image,
     scale_intrinsics,
@@ -107,12 +108,14 @@ class NYURawDataset(SequenceDataset):
         root: raw dataset folder or one scene folder.
         size: training (H, W), or None for 480x640.
         offsets: source offsets in RGB frames; the paper uses +-10 on the 30 Hz video.
+        split: None, "train" or "val" (scene folder names from ``ROOT/splits.txt``).
         keep: keys to keep, or None.
         depth: load ``depth_tgt`` (raw, unregistered; see the module docstring).
         byte_order: of the PGM samples, see :func:`read_nyu_raw_depth`.
     """
 
-    def __init__(self, root, size=None, offsets=(-10, 10), keep=None, depth: bool = True, byte_order: str = "auto"):
+    def __init__(self, root, size=None, offsets=(-10, 10), split=None, keep=None, depth: bool = True,
+                 byte_order: str = "auto"):
         root = require_root(root, "NYU Depth V2 raw", NYU_RAW_LAYOUT)
         if byte_order not in ("auto", "big", "little"):
             raise ValueError(f"byte_order must be 'auto', 'big' or 'little', got {byte_order!r}")
@@ -122,6 +125,14 @@ class NYURawDataset(SequenceDataset):
         scenes = [d for d in cands if _is_scene(d)]
         if not scenes:
             raise ValueError(f"NYU raw root {root} holds no scene folder; expected {NYU_RAW_LAYOUT}")
+        names = [d.name for d in scenes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"NYU raw root {root}: scene folder names repeat ({sorted(names)}); keys would clash")
+        if scenes != [root]:
+            chosen = set(select_split(root, names, split))
+            scenes = [d for d in scenes if d.name in chosen]
+        elif split is not None:
+            raise ValueError(f"split={split!r}: {root} is a single NYU scene; pass split=None or its parent folder")
         K = nyu_K()
         sequences = []
         for d in scenes:
@@ -141,8 +152,7 @@ class NYURawDataset(SequenceDataset):
             jd = associate_nearest(np.array([r[0] for r in rgb]), np.array([r[0] for r in dep]), np.inf)
             for (_, stamp, name), j in zip(rgb, jd):
                 frames.append(Frame(stamp, d / name, d / dep[j][2] if depth else None))
-            name = root.name if d == root else d.relative_to(root).as_posix()
-            sequences.append(Sequence(name, frames, K))
+            sequences.append(Sequence(d.name, frames, K))
         super().__init__(sequences, size, offsets, keep, has_poses=False, has_depth=depth, where=root)
 
     def _read_rgb(self, seq, frame, size):
@@ -170,13 +180,15 @@ class NYULabeledDataset(SkippingDataset):
 
     * ``nyu_depth_v2_labeled.mat`` (MATLAB v7.3 = HDF5, read with h5py; ``images`` (N, 3, 640, 480)
       uint8 and ``depths`` (N, 640, 480) metres, both stored transposed), or a folder holding it.
-      ``split`` "test" / "train" takes ``testNdxs`` / ``trainNdxs`` (1-based) from ``splits.mat``
-      beside it (read with scipy.io); ``indices`` (0-based) overrides; ``split=None`` takes all.
+      ``split`` "test" (or "val", an alias: the set has no validation split) / "train" takes
+      ``testNdxs`` / ``trainNdxs`` (1-based) from ``splits.mat`` beside it (read with scipy.io);
+      ``indices`` (0-based) overrides; ``split=None`` takes all.
       Keys are ``nyu_labeled/<0-based index:05d>``.
     * an extracted folder: ``test_annotations.json`` (``{"files": [{"rgb", "depth", "depth_scale",
       "cam_in": [fx, fy, cx, cy]}]}``, paths resolved against the folder, falling back to their last
       two components) or else ``rgb/*`` and ``depth/*.png`` paired by the trailing number of their
       names; depth PNG uint16 / depth_scale (default 1000, millimetres). Keys ``<folder>/<rgb stem>``.
+      The folder is taken whole: ``split`` does not apply.
 
     Intrinsics are the toolbox's (or the annotation's ``cam_in``) at 640x480, scaled to ``size``.
     """
@@ -184,9 +196,11 @@ class NYULabeledDataset(SkippingDataset):
     def __init__(self, root, size=None, split: str | None = "test", indices=None, keep=None):
         super().__init__()
         root = Path(root)
-        self.size = _check_size(size)
+        self.size = check_size(size)
         self._h5 = None
         self._h5_pid = None
+        if split == "val":  # the labeled set has no validation split; the paper evaluates on the test images
+            split = "test"
         mat = root if root.suffix == ".mat" else root / "nyu_depth_v2_labeled.mat"
         if mat.is_file():
             self._init_mat(mat, split, indices)

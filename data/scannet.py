@@ -26,6 +26,7 @@ from data.sequences import (
     check_intrinsics,
     check_pose,
     require_root,
+    select_split,
     resize_image,
     scale_intrinsics,
 )
@@ -70,17 +71,23 @@ class ScanNetDataset(SequenceDataset):
         root: a scene folder or a folder of scene folders.
         size: output (H, W), or None for the depth size.
         offsets: source offsets in stored frames.
+        split: None, "train" or "val" (scene names from ``ROOT/splits.txt``).
         keep: keys to keep, or None.
     """
 
     depth_units_per_metre = 1000.0
 
-    def __init__(self, root, size=None, offsets=(-1, 1), keep=None):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None):
         root = require_root(root, "ScanNet", SCANNET_LAYOUT)
         is_scene = lambda d: (d / "color").is_dir() and (d / "pose").is_dir()  # noqa: E731
         scenes = [root] if is_scene(root) else sorted(d for d in root.iterdir() if d.is_dir() and is_scene(d))
         if not scenes:
             raise ValueError(f"ScanNet root {root} holds no scene with color/ and pose/; expected {SCANNET_LAYOUT}")
+        if scenes != [root]:
+            chosen = set(select_split(root, [d.name for d in scenes], split))
+            scenes = [d for d in scenes if d.name in chosen]
+        elif split is not None:
+            raise ValueError(f"split={split!r}: {root} is a single ScanNet scene; pass split=None or its parent folder")
         self.root = root
         self.invalid_poses = 0
         sequences = []

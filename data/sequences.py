@@ -49,6 +49,7 @@ __all__ = [
     "SequenceDataset",
     "SyntheticSequences",
     "SEGMENT_KINDS",
+    "select_split",
 ]
 
 SEGMENT_KINDS = ("general", "pure_rotation")
@@ -144,6 +145,46 @@ def require_root(root: str | Path, name: str, layout: str) -> Path:
     return root
 
 
+def select_split(root: Path, names: list[str], split: str | None) -> list[str]:
+    """The sequence ``names`` of ``split`` per ``root/splits.txt`` (lines '<sequence> train|val').
+
+    ``split=None`` keeps every name. A requested split without the file, a file naming unknown
+    sequences, or an empty split is a clear error (training on an unintended split would not be).
+    """
+    if split is None:
+        return names
+    if split not in ("train", "val"):
+        raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
+    split_file = root / "splits.txt"
+    if not split_file.is_file():
+        raise FileNotFoundError(
+            f"split={split!r} needs {split_file} with lines '<sequence> train|val' (sequences here: "
+            f"{names[:5]}{' ...' if len(names) > 5 else ''}); it is missing"
+        )
+    splits = read_splits(split_file)
+    unknown = sorted(set(splits) - set(names))
+    if unknown:
+        raise ValueError(f"{split_file} names sequences that are not in {root}: {unknown}")
+    chosen = [n for n in names if splits.get(n) == split]
+    if not chosen:
+        raise ValueError(f"{split_file} lists no {split!r} sequence")
+    return chosen
+
+
+def read_splits(path: Path) -> dict[str, str]:
+    """``splits.txt`` lines '<sequence> train|val' -> {sequence: split}."""
+    out = {}
+    for ln, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2 or parts[1] not in ("train", "val"):
+            raise ValueError(f"{path}:{ln}: expected '<sequence> train|val', got {line!r}")
+        out[parts[0]] = parts[1]
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Base classes
 # ----------------------------------------------------------------------------------------------
@@ -214,7 +255,7 @@ class SkippingDataset(Dataset):
         raise RuntimeError(f"every one of the {n} items of this {type(self).__name__} is unreadable")
 
 
-def _check_size(size) -> tuple[int, int] | None:
+def check_size(size) -> tuple[int, int] | None:
     if size is None:
         return None
     if len(size) != 2 or any(int(s) != s or s <= 0 for s in size):
@@ -250,7 +291,7 @@ class SequenceDataset(SkippingDataset):
         where: str | Path = "",
     ):
         super().__init__()
-        self.size = _check_size(size)
+        self.size = check_size(size)
         if any(not isinstance(o, (int, np.integer)) or isinstance(o, bool) for o in offsets):
             raise ValueError(f"offsets must be ints, got {offsets!r}")
         self.offsets = tuple(int(o) for o in offsets)
@@ -379,20 +420,6 @@ def read_segments(path: Path, n_frames: int) -> list[tuple[int, int, str]]:
     return segs
 
 
-def read_splits(path: Path) -> dict[str, str]:
-    """``splits.txt`` lines '<sequence> train|val' -> {sequence: split}."""
-    out = {}
-    for ln, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) != 2 or parts[1] not in ("train", "val"):
-            raise ValueError(f"{path}:{ln}: expected '<sequence> train|val', got {line!r}")
-        out[parts[0]] = parts[1]
-    return out
-
-
 class SyntheticSequences(SequenceDataset):
     """The project's synthetic videos (layout: :data:`SYNTHETIC_LAYOUT`), with depth and poses.
 
@@ -412,22 +439,10 @@ class SyntheticSequences(SequenceDataset):
 
     def __init__(self, root, size=None, offsets=(-1, 1), split: str | None = None, keep=None):
         root = require_root(root, "synthetic dataset", SYNTHETIC_LAYOUT)
-        if split not in (None, "train", "val"):
-            raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
         names = sorted(d.name for d in root.iterdir() if (d / "poses.txt").is_file())
         if not names:
             raise ValueError(f"synthetic dataset root {root} holds no sequence folder with poses.txt; expected {SYNTHETIC_LAYOUT}")
-        if split is not None:
-            split_file = root / "splits.txt"
-            if not split_file.is_file():
-                raise FileNotFoundError(f"split={split!r} needs {split_file} (lines '<seq> train|val'); it is missing")
-            splits = read_splits(split_file)
-            unknown = sorted(set(splits) - set(names))
-            if unknown:
-                raise ValueError(f"{split_file} names sequences that are not in {root}: {unknown}")
-            names = [n for n in names if splits.get(n) == split]
-            if not names:
-                raise ValueError(f"{split_file} lists no {split!r} sequence")
+        names = select_split(root, names, split)
         self.root = root
         self.segments: dict[str, list[tuple[int, int, str]]] = {}
         self._kinds: dict[str, list[str]] = {}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.sequences import Frame, Sequence, SequenceDataset, require_root
+from data.sequences import Frame, Sequence, SequenceDataset, require_root, select_split
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +109,7 @@ class TUMDataset(SequenceDataset):
         root: a sequence folder, or a folder of sequence folders.
         size: training (H, W), or None for 480x640.
         offsets: source offsets in associated frames.
+        split: None, "train" or "val" (sequence names from ``ROOT/splits.txt``).
         keep: keys to keep, or None.
         intrinsics: (fx, fy, cx, cy) at 640x480; TUM's registered-data values by default.
         max_depth_dt: largest RGB-depth time difference in seconds.
@@ -117,12 +118,17 @@ class TUMDataset(SequenceDataset):
 
     depth_units_per_metre = 5000.0
 
-    def __init__(self, root, size=None, offsets=(-1, 1), keep=None, intrinsics=TUM_INTRINSICS,
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, intrinsics=TUM_INTRINSICS,
                  max_depth_dt: float = 0.02, max_pose_gap: float = 0.05):
         root = require_root(root, "TUM RGB-D", TUM_LAYOUT)
         dirs = [root] if (root / "rgb.txt").is_file() else sorted(d for d in root.iterdir() if (d / "rgb.txt").is_file())
         if not dirs:
             raise ValueError(f"TUM RGB-D root {root} holds no rgb.txt; expected {TUM_LAYOUT}")
+        if dirs != [root]:
+            chosen = set(select_split(root, [d.name for d in dirs], split))
+            dirs = [d for d in dirs if d.name in chosen]
+        elif split is not None:
+            raise ValueError(f"split={split!r}: {root} is a single TUM sequence; pass split=None or its parent folder")
         fx, fy, cx, cy = intrinsics
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
         self.root = root

@@ -320,8 +320,7 @@ def test_nyu_raw_sync_depth_conversion_and_byte_order(tmp_path):
     rgb, raw = write_nyu_scene(tmp_path / "basements" / "basement_0001a", t_rgb, t_dep)
     rgb_le, raw_le = write_nyu_scene(tmp_path / "basements" / "basement_0001b", t_rgb[:3], t_dep[:2], little_endian=True)
     ds = NYURawDataset(tmp_path, size=None, offsets=(-1, 1))
-    assert ds.keys == [f"basements/basement_0001a/{t_rgb[1]:.6f}", f"basements/basement_0001a/{t_rgb[2]:.6f}",
-                       f"basements/basement_0001b/{t_rgb[1]:.6f}"]
+    assert ds.keys == [f"basement_0001a/{t_rgb[1]:.6f}", f"basement_0001a/{t_rgb[2]:.6f}", f"basement_0001b/{t_rgb[1]:.6f}"]
     it = ds[1]  # RGB frame 2: depth 1 is 29.3 ms away, depth 2 23.3 ms
     expect_j = int(np.argmin([abs(t - t_rgb[2]) for t in t_dep]))
     assert expect_j == 2
@@ -343,6 +342,10 @@ def test_nyu_raw_sync_depth_conversion_and_byte_order(tmp_path):
                                   [1::2, 1::2].astype(np.float32))
     with pytest.raises(FileNotFoundError, match="NYU"):
         NYURawDataset(tmp_path / "nothing")
+    with pytest.raises(FileNotFoundError, match="splits.txt"):
+        NYURawDataset(tmp_path, split="train")
+    (tmp_path / "splits.txt").write_text("basement_0001a train\nbasement_0001b val\n")
+    assert NYURawDataset(tmp_path, split="val", offsets=(-1, 1)).keys == [f"basement_0001b/{t_rgb[1]:.6f}"]
     # A truncated PGM is skipped and counted.
     truncate(tmp_path / "basements" / "basement_0001b" / f"d-{t_dep[1]:.6f}-5001.pgm")
     bad = NYURawDataset(tmp_path / "basements" / "basement_0001b", offsets=(-1, 1))
