@@ -109,7 +109,7 @@ def _arch_signature(cfgd: dict) -> dict:
     return {
         "supervision": cfgd.get("supervision"),
         "sfnet": cfgd.get("sfnet"),
-        "depth.num_layers": cfgd.get("depth", {}).get("num_layers"),
+        "depth": {k: cfgd.get("depth", {}).get(k) for k in ("num_layers", "encoder_width", "decoder_channels")},
         "pose": cfgd.get("pose"),
     }
 
@@ -276,6 +276,8 @@ def build_depth_pose(cfg: Config):
         max_depth=cfg.depth.max_depth,
         normalize=cfg.depth.normalize,
         pretrained_path=cfg.depth.pretrained_path or None,
+        encoder_width=cfg.depth.encoder_width,
+        decoder_channels=cfg.depth.decoder_channels,
     )
     pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels)
     return depth, pose

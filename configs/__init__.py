@@ -60,7 +60,9 @@ class DepthConfig:
     num_layers: int = 18
     min_depth: float = 0.1
     max_depth: float = 10.0
-    normalize: str = "mean"  # mean | none (the paper's scale normalisation)
+    normalize: str = "mean"  # mean | mean_disp | none (the paper's scale normalisation)
+    encoder_width: int = 64  # ResNet stem width; < 64 for small CPU models (pretrained weights need 64)
+    decoder_channels: int = 16
     pretrained_path: str = ""  # torchvision-format ResNet weights
 
 
@@ -139,7 +141,7 @@ CHOICES = {
     "supervision": ("photometric", "flow_noprop", "flow_prop"),
     "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum"),
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
-    "depth.normalize": ("mean", "none"),
+    "depth.normalize": ("mean", "mean_disp", "none"),
     "depth.num_layers": (18, 34),
     "pose.input": ("flow", "rgb"),
     "eval.crop": ("none", "nyu", "garg"),

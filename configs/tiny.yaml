@@ -4,7 +4,7 @@ device: cpu
 data: {dataset: synthetic, preset: tiny, height: 48, width: 64, batch_size: 2}
 seeds: {upscale: 2.0}
 sfnet: {base_channels: 8, cspn_steps: 4}
-depth: {num_layers: 18}
+depth: {num_layers: 18, encoder_width: 16, decoder_channels: 8}
 pose: {base_channels: 8}
 stage1: {steps: 6, lr: 1.0e-3, log_every: 2, ckpt_every: 3, vis_every: 6}
 stage3: {steps: 6, lr: 1.0e-3, log_every: 2, ckpt_every: 3, vis_every: 6}
