@@ -54,7 +54,8 @@ def berhu_per_element(
     cc = c[0]
     d = diff[b, ch, y, x]
     out = diff.dtype(0.0)
-    if cc > diff.dtype(0.0):
+    # c == 0: the loss is 0; a NaN c (a NaN residual) falls through and propagates.
+    if cc != diff.dtype(0.0):
         out = wp.where(d <= cc, d, (d * d + cc * cc) / (diff.dtype(2.0) * cc))
     diff[b, ch, y, x] = out
 
@@ -77,7 +78,7 @@ def berhu_bwd(
     e = pred[b, ch, y, x] - target[b, ch, y, x]
     d = wp.abs(e)
     g = zero
-    if cc > zero:
+    if cc != zero:
         # d/dd of the loss: 1 on the L1 branch, d / c on the L2 branch (c is a constant).
         g = signum(e) * wp.where(d <= cc, pred.dtype(1.0), d / cc) * scale[0]
     if has_mask != 0:

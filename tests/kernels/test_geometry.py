@@ -67,10 +67,11 @@ def _grads(out, inputs, grad_out):
 # backproject
 
 
+@pytest.mark.parametrize("size", [(H, W), (1, 5), (4, 1)], ids=lambda s: f"{s[0]}x{s[1]}")
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_backproject_matches_reference(dtype):
-    depth = noncontig(make_depth(B, H, W, dtype)).requires_grad_()
-    K_inv = noncontig(torch.linalg.inv(make_camera(B, H, W, dtype))).requires_grad_()
+def test_backproject_matches_reference(dtype, size):
+    depth = noncontig(make_depth(B, *size, dtype)).requires_grad_()
+    K_inv = noncontig(torch.linalg.inv(make_camera(B, *size, dtype))).requires_grad_()
     out, ref = backproject(depth, K_inv), backproject_ref(depth, K_inv)
     _close(out, ref, name="points")
     g = torch.randn_like(ref)
@@ -96,11 +97,15 @@ def test_backproject_gradcheck():
 # rigid_flow
 
 
-@pytest.mark.parametrize("behind", [False, True], ids=["in_front", "behind"])
+@pytest.mark.parametrize(
+    "behind, size",
+    [(False, (H, W)), (True, (H, W)), (False, (1, 5)), (False, (4, 1))],
+    ids=["in_front", "behind", "1x5", "4x1"],
+)
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_rigid_flow_matches_reference(dtype, behind):
-    depth = noncontig(make_depth(B, H, W, dtype)).requires_grad_()
-    K = noncontig(make_camera(B, H, W, dtype))
+def test_rigid_flow_matches_reference(dtype, behind, size):
+    depth = noncontig(make_depth(B, *size, dtype)).requires_grad_()
+    K = noncontig(make_camera(B, *size, dtype))
     T = noncontig(_pose_behind(B, dtype) if behind else make_pose(B, dtype)).requires_grad_()
     (flow, valid), (flow_r, valid_r) = rigid_flow(depth, K, T), rigid_flow_ref(depth, K, T)
     assert torch.equal(valid, valid_r)
@@ -194,6 +199,19 @@ def test_depth_normals_of_planes():
     rays = backproject(torch.ones(B, 1, H, W, dtype=K.dtype), K_inv)
     depth = -2.0 / torch.einsum("i,bihw->bhw", n0, rays).unsqueeze(1)
     _close(depth_normals(depth, K_inv), n0.reshape(1, 3, 1, 1).expand(B, 3, H, W))
+
+
+def test_depth_normals_degenerate_tangents_match_reference():
+    # Zero depth makes t_x = t_y = 0 around a patch: |n| < 1e-12, where the normalisation is clamped.
+    depth = make_depth(B, H, W)
+    depth[:, :, 3:7, 4:9] = 0
+    depth.requires_grad_()
+    K_inv = torch.linalg.inv(make_camera(B, H, W))
+    out, ref = depth_normals(depth, K_inv), depth_normals_ref(depth, K_inv)
+    assert (out[:, :, 4:6, 5:8] == 0).all()
+    _close(out, ref)
+    g = torch.randn_like(ref)
+    _close(*_grads(out, depth, g), *_grads(ref, depth, g))
 
 
 @pytest.mark.parametrize("size", [(3, 4), (2, 3)], ids=lambda s: f"{s[0]}x{s[1]}")

@@ -115,6 +115,15 @@ def test_berhu_is_exactly_zero_when_nothing_counts(dtype):
         assert not gp.any() and not gt.any(), name
 
 
+def test_berhu_propagates_nan():
+    pred, target = make_regression(1, 2, 4, 5)
+    mask = torch.ones(1, 1, 4, 5, dtype=pred.dtype)
+    pred[0, 1, 2, 3] = float("nan")
+    assert torch.isnan(berhu(pred, target, mask)) and torch.isnan(berhu_ref(pred, target, mask))
+    mask[0, 0, 2, 3] = 0  # masked out, the NaN is ignored
+    _close(berhu(pred, target, mask), berhu_ref(pred, target, mask))
+
+
 def test_berhu_compiles_without_graph_breaks():
     # No host synchronisation (.item(), data-dependent branches) in the op: dynamo traces it whole.
     pred, target = (t.requires_grad_() for t in make_regression(1, 1, 4, 5))
