@@ -279,7 +279,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     val = T.build_dataset(cfg, root, "val")
     depthnet, posenet, sfnet = _load_models(cfg, run, rt.device)
     uses_seeds = sfnet is not None and cfg.supervision != "flow_noprop"
-    val = T.WithSeeds(val, T.compute_seeds(cfg, val, rt) if uses_seeds else None)
+    val = T.WithSeeds(val, T.compute_seeds(cfg, val, root, rt) if uses_seeds else None)
     ecfg = cfg.eval
     n_max = ecfg.max_images or len(val)
     from data.progress import progress

@@ -181,16 +181,13 @@ def dataset_root(cfg: Config, rt: Runtime) -> Path:
 
 
 def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
+    """The configured dataset at training resolution. Only the synthetic set has train/val splits;
+    for the real formats ``split`` is ignored (point ``data.root`` at the part you want)."""
     from data.registry import build_dataset as build
 
-    return build(
-        cfg.data.dataset,
-        root,
-        size=(cfg.data.height, cfg.data.width),
-        offsets=tuple(cfg.data.offsets),
-        split=split,
-        keep=keep,
-    )
+    kwargs = {"split": split} if cfg.data.dataset == "synthetic" else {}
+    return build(cfg.data.dataset, root, size=(cfg.data.height, cfg.data.width), offsets=tuple(cfg.data.offsets),
+                 keep=keep, **kwargs)
 
 
 class WithSeeds(Dataset):
@@ -209,15 +206,42 @@ class WithSeeds(Dataset):
         return item
 
 
-def compute_seeds(cfg: Config, dataset: Dataset, rt: Runtime) -> dict:
-    """Sparse seeds for every (target, source) pair of ``dataset``, through the on-disk cache."""
-    from data.seeds import SeedCache
+def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dict:
+    """Sparse seeds (S, 2, H, W) and masks (S, 1, H, W) for every item of ``dataset``, by key.
 
-    cache = SeedCache(default_cache_dir(cfg) / "seeds", cfg.seeds)
-    if rt.is_main:
-        cache.fill(dataset)  # computes what is missing, with a progress bar
-    rt.barrier()
-    return cache.load_all(dataset)
+    Seeds go through the on-disk cache (keyed by the dataset folder, the pair and every seed
+    setting), so a run computes them once; rank 0 fills the cache and the other ranks then read it.
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from data.progress import progress
+    from data.seeds import SeedCache, SeedSettings
+
+    settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
+    cache = SeedCache(default_cache_dir(cfg) / "seeds", settings)
+    out = {}
+    for turn in ("fill", "read") if rt.distributed else ("fill",):
+        if (turn == "fill") != rt.is_main:
+            rt.barrier() if turn == "read" else None
+            continue
+        t0 = time.time()
+        for i in progress(range(len(dataset)), desc="seeds", disable=not rt.is_main):
+            item = dataset[i]
+            flows, masks = [], []
+            for s, off in enumerate(cfg.data.offsets):
+                f, m, _ = cache.get(f"{Path(root).resolve()}/{item['key']}@{off:+d}", item["image_tgt"],
+                                    item["images_src"][s])
+                flows.append(f)
+                masks.append(m)
+            out[item["key"]] = (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))
+        if rt.is_main:
+            n = len(dataset) * len(cfg.data.offsets)
+            log.info("seeds: %d pairs (%d computed, %d cached) in %.1f s", n, cache.misses, cache.hits, time.time() - t0)
+        if turn == "fill":
+            rt.barrier()
+    return out
 
 
 def infinite_batches(loader: DataLoader, start_step: int, seed: int):
@@ -564,7 +588,7 @@ def main(argv=None) -> int:
 
     root = dataset_root(cfg, rt)
     train_set = build_dataset(cfg, root, "train")
-    seeds = compute_seeds(cfg, train_set, rt) if cfg.needs_sfnet and cfg.supervision != "flow_noprop" else None
+    seeds = compute_seeds(cfg, train_set, root, rt) if cfg.needs_sfnet and cfg.supervision != "flow_noprop" else None
     train_seeded = WithSeeds(train_set, seeds)
 
     sfnet = stage1_sfnet(cfg, rt, run, train_seeded, metrics) if cfg.needs_sfnet else None

@@ -46,7 +46,7 @@ class SeedConfig:
     ratio: float = 0.8  # Lowe's ratio test
     mutual: bool = True
     ransac: bool = True  # fundamental-matrix RANSAC
-    upscale: float = 1.0  # match on images upsampled by this factor (small training sizes)
+    upsample: float = 1.0  # match on images upsampled by this factor (SIFT finds few keypoints at 96x128)
 
 
 @dataclass(frozen=True)

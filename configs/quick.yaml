@@ -1,7 +1,7 @@
 # The CPU main job (README's first command): the `quick` synthetic set, 2 CPU cores, < 20 minutes.
 name: quick
 data: {dataset: synthetic, preset: quick, height: 96, width: 128, batch_size: 4}
-seeds: {upscale: 2.0}
+seeds: {upsample: 2.0}
 sfnet: {base_channels: 8, cspn_steps: 16}
 depth: {encoder_width: 32, decoder_channels: 8}
 pose: {base_channels: 8}

@@ -2,7 +2,7 @@
 name: tiny
 device: cpu
 data: {dataset: synthetic, preset: tiny, height: 48, width: 64, batch_size: 2}
-seeds: {upscale: 2.0}
+seeds: {upsample: 2.0}
 sfnet: {base_channels: 8, cspn_steps: 4}
 depth: {num_layers: 18, encoder_width: 16, decoder_channels: 8}
 pose: {base_channels: 8}

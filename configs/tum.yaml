@@ -1,7 +1,7 @@
 # TUM RGB-D (e.g. the 37-frame fr1/xyz sample in ../shared/data): self-supervised, scored on its depth.
 name: tum
 data: {dataset: tum, root: ../shared/data/tum_fr1_xyz, height: 96, width: 128, offsets: [-2, 2], batch_size: 4}
-seeds: {upscale: 2.0}
+seeds: {upsample: 2.0}
 sfnet: {base_channels: 16}
 stage1: {steps: 300, lr: 5.0e-4, log_every: 20, ckpt_every: 100, vis_every: 100}
 stage3: {steps: 400, lr: 3.0e-4, log_every: 20, ckpt_every: 100, vis_every: 100}

@@ -37,6 +37,20 @@ def to_wp(t: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
 
 
+_STREAMS: dict[tuple[int, int], "wp.Stream"] = {}
+
+
+def _warp_stream(device: torch.device) -> "wp.Stream":
+    """The Warp view of torch's current stream on ``device``, cached per stream handle: making a
+    fresh ``wp.Stream`` per launch would create (and destroy) a CUDA event every time."""
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device.index, ts.cuda_stream)
+    stream = _STREAMS.get(key)
+    if stream is None:
+        stream = _STREAMS[key] = wp.stream_from_torch(ts)
+    return stream
+
+
 def launch(kernel, dim, inputs, device: torch.device | str) -> None:
     """Launch ``kernel`` over ``dim`` on the tensors' device, on torch's current stream.
 
@@ -45,9 +59,8 @@ def launch(kernel, dim, inputs, device: torch.device | str) -> None:
     device = torch.device(device)
     args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
     if device.type == "cuda":
-        wdev = f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
-        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=dim, inputs=args, device=wdev, stream=stream)
+        stream = _warp_stream(device)
+        wp.launch(kernel, dim=dim, inputs=args, device=stream.device, stream=stream)
     else:
         wp.launch(kernel, dim=dim, inputs=args, device="cpu")
 
