@@ -265,7 +265,8 @@ class NYULabeledDataset(SkippingDataset):
                     raise ValueError(f"{ann}: entry {k} lacks 'rgb' or 'depth'")
                 fx, fy, cx, cy = e.get("cam_in", NYU_INTRINSICS)
                 K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-                entries.append(("png", None, resolve(e["rgb"]), (resolve(e["depth"]), float(e.get("depth_scale", 1000.0))), K))
+                depth = (resolve(e["depth"]), float(e.get("depth_scale", 1000.0)))
+                entries.append(("png", None, resolve(e["rgb"]), depth, K))
         else:
             rgb_dir, dep_dir = root / "rgb", root / "depth"
             if not rgb_dir.is_dir() or not dep_dir.is_dir():

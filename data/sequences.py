@@ -362,7 +362,8 @@ class SequenceDataset(SkippingDataset):
             "K": torch.from_numpy(np.asarray(K, dtype=np.float32)),
         }
         if self.has_depth:
-            item["depth_tgt"] = torch.from_numpy(np.ascontiguousarray(self._read_depth(seq, ft, hw, K), np.float32))[None]
+            depth = self._read_depth(seq, ft, hw, K)
+            item["depth_tgt"] = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None]
         if self.has_poses:
             T = np.stack([relative_pose(seq.frames[j].T_wc, ft.T_wc) for j in src]) if src else np.zeros((0, 4, 4))
             item["T_src_tgt"] = torch.from_numpy(T.astype(np.float32))
@@ -441,7 +442,9 @@ class SyntheticSequences(SequenceDataset):
         root = require_root(root, "synthetic dataset", SYNTHETIC_LAYOUT)
         names = sorted(d.name for d in root.iterdir() if (d / "poses.txt").is_file())
         if not names:
-            raise ValueError(f"synthetic dataset root {root} holds no sequence folder with poses.txt; expected {SYNTHETIC_LAYOUT}")
+            raise ValueError(
+                f"synthetic dataset root {root} holds no sequence folder with poses.txt; expected {SYNTHETIC_LAYOUT}"
+            )
         names = select_split(root, names, split)
         self.root = root
         self.segments: dict[str, list[tuple[int, int, str]]] = {}

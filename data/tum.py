@@ -121,7 +121,10 @@ class TUMDataset(SequenceDataset):
     def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, intrinsics=TUM_INTRINSICS,
                  max_depth_dt: float = 0.02, max_pose_gap: float = 0.05):
         root = require_root(root, "TUM RGB-D", TUM_LAYOUT)
-        dirs = [root] if (root / "rgb.txt").is_file() else sorted(d for d in root.iterdir() if (d / "rgb.txt").is_file())
+        if (root / "rgb.txt").is_file():
+            dirs = [root]
+        else:
+            dirs = sorted(d for d in root.iterdir() if (d / "rgb.txt").is_file())
         if not dirs:
             raise ValueError(f"TUM RGB-D root {root} holds no rgb.txt; expected {TUM_LAYOUT}")
         if dirs != [root]:

@@ -6,7 +6,6 @@ explicit pinhole projection, the NYU toolbox formula applied to the written raw 
 from __future__ import annotations
 
 import logging
-import struct
 
 import cv2
 import numpy as np
@@ -318,9 +317,11 @@ def test_nyu_raw_sync_depth_conversion_and_byte_order(tmp_path):
     t_rgb = [1300.0 + i / 30 for i in range(4)]
     t_dep = [1300.004, 1300.0 + 1 / 30 + 0.004, 1300.0 + 3 / 30 - 0.010]  # RGB 2 is nearest to depth 1
     rgb, raw = write_nyu_scene(tmp_path / "basements" / "basement_0001a", t_rgb, t_dep)
-    rgb_le, raw_le = write_nyu_scene(tmp_path / "basements" / "basement_0001b", t_rgb[:3], t_dep[:2], little_endian=True)
+    _, raw_le = write_nyu_scene(tmp_path / "basements" / "basement_0001b", t_rgb[:3], t_dep[:2],
+                                little_endian=True)
     ds = NYURawDataset(tmp_path, size=None, offsets=(-1, 1))
-    assert ds.keys == [f"basement_0001a/{t_rgb[1]:.6f}", f"basement_0001a/{t_rgb[2]:.6f}", f"basement_0001b/{t_rgb[1]:.6f}"]
+    assert ds.keys == [f"basement_0001a/{t_rgb[1]:.6f}", f"basement_0001a/{t_rgb[2]:.6f}",
+                       f"basement_0001b/{t_rgb[1]:.6f}"]
     it = ds[1]  # RGB frame 2: depth 1 is 29.3 ms away, depth 2 23.3 ms
     expect_j = int(np.argmin([abs(t - t_rgb[2]) for t in t_dep]))
     assert expect_j == 2
@@ -335,11 +336,10 @@ def test_nyu_raw_sync_depth_conversion_and_byte_order(tmp_path):
     le = ds[2]
     np.testing.assert_allclose(le["depth_tgt"][0].numpy(), toolbox_depth(raw_le[1]), rtol=1e-6)
     small = NYURawDataset(tmp_path / "basements" / "basement_0001a", size=(240, 320), offsets=(-1, 1))
-    np.testing.assert_allclose(small[0]["K"].numpy(), scale_intrinsics(it["K"].double().numpy(), (480, 640), (240, 320)),
-                               rtol=1e-6)
-    np.testing.assert_array_equal(small[0]["depth_tgt"][0].numpy(),
-                                  toolbox_depth(raw[0 if abs(t_dep[0] - t_rgb[1]) < abs(t_dep[1] - t_rgb[1]) else 1])
-                                  [1::2, 1::2].astype(np.float32))
+    K_small = scale_intrinsics(it["K"].double().numpy(), (480, 640), (240, 320))
+    np.testing.assert_allclose(small[0]["K"].numpy(), K_small, rtol=1e-6)
+    # RGB frame 1 pairs with depth 1 (4 ms away); nearest neighbour halves take odd rows / columns
+    np.testing.assert_allclose(small[0]["depth_tgt"][0].numpy(), toolbox_depth(raw[1])[1::2, 1::2], rtol=1e-6)
     with pytest.raises(FileNotFoundError, match="NYU"):
         NYURawDataset(tmp_path / "nothing")
     with pytest.raises(FileNotFoundError, match="splits.txt"):
@@ -365,8 +365,8 @@ def test_nyu_labeled_folder_and_mat(tmp_path):
     np.testing.assert_allclose(ds[1]["image_tgt"].numpy(), block_mean(rgb[1] / 255.0, 2).transpose(2, 0, 1), atol=1e-5)
     np.testing.assert_allclose(ds[1]["depth_tgt"][0].numpy(), mm[1][1::2, 1::2] / 1000.0, rtol=1e-6)
     fx, fy, cx, cy = NYU_INTRINSICS
-    np.testing.assert_allclose(ds[1]["K"].numpy(), [[fx / 2, 0, (cx + 0.5) / 2 - 0.5], [0, fy / 2, (cy + 0.5) / 2 - 0.5],
-                                                    [0, 0, 1]], rtol=1e-6)
+    expect_K = [[fx / 2, 0, (cx + 0.5) / 2 - 0.5], [0, fy / 2, (cy + 0.5) / 2 - 0.5], [0, 0, 1]]
+    np.testing.assert_allclose(ds[1]["K"].numpy(), expect_K, rtol=1e-6)
     with pytest.raises(FileNotFoundError, match="absent"):
         NYULabeledDataset(tmp_path / "absent")
 
