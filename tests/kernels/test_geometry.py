@@ -277,3 +277,19 @@ def test_K_inv_ops_reject_bad_input(op, case):
 def test_depth_normals_rejects_single_row_or_column(size):
     with pytest.raises(ValueError, match="depth must be at least 2x2"):
         depth_normals(make_depth(1, *size), torch.linalg.inv(make_camera(1, *size)))
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.library registration (schema, fake tensors, autograd, AOT dispatch)
+
+
+@pytest.mark.parametrize("op", ["backproject", "rigid_flow", "depth_normals"])
+def test_opcheck(op):
+    depth = make_depth(2, 4, 5).requires_grad_()
+    K = make_camera(2, 4, 5)
+    args = {
+        "backproject": (depth, torch.linalg.inv(K).requires_grad_()),
+        "rigid_flow": (depth, K, make_pose(2).requires_grad_()),
+        "depth_normals": (depth, torch.linalg.inv(K)),
+    }[op]
+    torch.library.opcheck(getattr(torch.ops.movingindoor, op).default, args)

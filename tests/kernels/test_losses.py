@@ -222,3 +222,19 @@ def test_smoothness_rejects_bad_input(case):
     args, err, match = _smoothness_bad_cases()[case]
     with pytest.raises(err, match=match):
         edge_aware_smoothness(*args)
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.library registration (schema, fake tensors, autograd, AOT dispatch)
+
+
+@pytest.mark.parametrize("mask", [False, True], ids=["no_mask", "mask"])
+def test_berhu_opcheck(mask):
+    pred, target = (t.requires_grad_() for t in make_regression(2, 2, 4, 5))
+    m = torch.rand(2, 1, 4, 5, dtype=pred.dtype) if mask else None
+    torch.library.opcheck(torch.ops.movingindoor.berhu.default, (pred, target, m, 0.2))
+
+
+def test_smoothness_opcheck():
+    field, image = make_smoothness(2, 2, 4, 5)
+    torch.library.opcheck(torch.ops.movingindoor.edge_aware_smoothness.default, (field.requires_grad_(), image))
