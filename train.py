@@ -406,9 +406,9 @@ class Stage:
             if self.step % self.scfg.log_every == 0 or self.step == self.scfg.steps:
                 rate = seen / max(time.time() - t0, 1e-9)
                 record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.sched.get_last_lr()[0]}
-                record.update({f"train/{k}": float(v) for k, v in out.items()})
+                record.update({f"train/{k}": float(v.detach()) for k, v in out.items()})
                 metrics.write(record)
-                bar.set_postfix(loss=f"{float(loss):.4f}", ex_s=f"{rate:.1f}")
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", ex_s=f"{rate:.1f}")
             if vis_fn is not None and self.rt.is_main and self.step % self.scfg.vis_every == 0:
                 vis_fn(batch, self.step)
             if self.step % self.scfg.ckpt_every == 0 and self.step < self.scfg.steps:
@@ -465,11 +465,19 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
                     if not any(x[0] for x in r):
                         kept.append(key)
         total = len(ratios)
+        fallback = not kept
+        if fallback:
+            # Every pair fits one homography: an untrained or collapsed SF-Net (near-zero flow) or
+            # a data set without translation. Training on nothing helps no one: keep all, loudly.
+            log.error("filter: every one of %d samples looks like a pure rotation; keeping all of them "
+                      "(is SF-Net trained? does the data have translation?)", total)
+            kept = list(ratios)
         record = {
             "threshold": cfg.filter.threshold,
             "total": total,
             "kept_count": len(kept),
-            "dropped_fraction": 1 - len(kept) / max(total, 1),
+            "dropped_fraction": 0.0 if fallback else 1 - len(kept) / max(total, 1),
+            "fallback_kept_all": fallback,
             "kept": kept,
             "outlier_ratios": ratios,
         }
