@@ -37,8 +37,9 @@ def berhu_abs_diff(
     b, c, y, x = wp.tid()
     d = wp.abs(pred[b, c, y, x] - target[b, c, y, x])
     if has_mask != 0:
-        # A one-channel mask broadcasts over the channels.
-        if mask[b, wp.min(c, mask.shape[1] - 1), y, x] <= pred.dtype(0.5):
+        # A one-channel mask broadcasts over the channels; written as not (m > 0.5) so that a
+        # NaN mask value excludes, as in the reference.
+        if not (mask[b, wp.min(c, mask.shape[1] - 1), y, x] > pred.dtype(0.5)):
             d = pred.dtype(0.0)
     diff[b, c, y, x] = d
 
@@ -82,7 +83,7 @@ def berhu_bwd(
         # d/dd of the loss: 1 on the L1 branch, d / c on the L2 branch (c is a constant).
         g = signum(e) * wp.where(d <= cc, pred.dtype(1.0), d / cc) * scale[0]
     if has_mask != 0:
-        if mask[b, wp.min(ch, mask.shape[1] - 1), y, x] <= pred.dtype(0.5):
+        if not (mask[b, wp.min(ch, mask.shape[1] - 1), y, x] > pred.dtype(0.5)):
             g = zero
     grad_pred[b, ch, y, x] = g
     grad_target[b, ch, y, x] = -g

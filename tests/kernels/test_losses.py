@@ -122,6 +122,8 @@ def test_berhu_propagates_nan():
     assert torch.isnan(berhu(pred, target, mask)) and torch.isnan(berhu_ref(pred, target, mask))
     mask[0, 0, 2, 3] = 0  # masked out, the NaN is ignored
     _close(berhu(pred, target, mask), berhu_ref(pred, target, mask))
+    mask[0, 0, 2, 3] = float("nan")  # a NaN mask value excludes too
+    _close(berhu(pred, target, mask), berhu_ref(pred, target, mask))
 
 
 def test_berhu_compiles_without_graph_breaks():
