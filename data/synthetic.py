@@ -1,11 +1,11 @@
 """The embedded synthetic indoor video set: procedural rooms ray-cast with NVIDIA Warp.
 
-Each sequence is one procedural room (3.5-6.5 m wide, 2.5-3 m high): plainly painted walls, floor
+Each sequence is one procedural room (4-6.5 m wide, 2.5-3 m high): plainly painted walls, floor
 and ceiling, furniture-like boxes (cabinets, shelves, sofas, tables) and wall / floor panels
 (posters, doors, rugs) with procedural textures (wood, fabric noise, poster blocks, checker). It is
 lit by 1-3 point lights fixed in the world with a Lambertian model plus ambient light, so a
 surface point has the same colour in every frame (brightness constancy); mild Gaussian sensor
-noise and 8-bit quantisation follow. A handheld camera moves along a smooth random path, turning
+noise and 8-bit quantisation follow (no shadows). A handheld camera moves along a smooth random path, turning
 all the time, and stops now and then to pan in place (pure-rotation segments, camera centre fixed).
 Adjacent frames move by about 3-6 cm and 1-4 degrees, like NYU's +-10-frame pairs, so training on
 this set uses source offsets +-1.
@@ -118,6 +118,7 @@ PLAIN, CHECKER, WOOD, FABRIC, POSTER = (wp.constant(i) for i in range(5))
 
 @wp.func
 def _albedo(kind: int, c0: wp.vec3, c1: wp.vec3, prm: wp.vec4, seed: int, u: float, v: float):
+    """The colour of material ``kind`` at texture coordinates (u, v), metres along the face's axes."""
     if kind == CHECKER:  # squares of side prm[0]
         parity = wp.abs(int(wp.floor(u / prm[0])) + int(wp.floor(v / prm[0]))) % 2
         if parity == 0:
@@ -177,6 +178,11 @@ def _shade(
     ambient: wp.vec3,
     falloff: float,
 ):
+    """Lambertian colour seen along a ray: albedo * (ambient + sum_k I_k max(n.l_k, 0) / (1 + (d_k / falloff)^2)).
+
+    The face normal n is turned towards the ray's origin, l_k is the unit vector to light k at
+    distance d_k; black where the ray hits nothing.
+    """
     hit = wp.mesh_query_ray(mesh, origin, direction, 1.0e3)
     if not hit.result:
         return wp.vec3(0.0, 0.0, 0.0)
@@ -272,13 +278,16 @@ class Room:
     free_hi: np.ndarray  # (2,)
 
 
-class _RoomBuilder:
+class RoomBuilder:
+    """Collects quads and boxes with their materials into a :class:`Room` (see :func:`make_room`)."""
+
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
         self.points, self.tris, self.face_mat, self.frames = [], [], [], []
         self.materials = []  # (kind, c0, c1, prm, seed)
 
     def material(self, kind: int, c0, c1=(0.0, 0.0, 0.0), prm=(0.0, 0.0, 0.0, 0.0)) -> int:
+        """A new material (kind PLAIN / CHECKER / WOOD / FABRIC / POSTER, see ``_albedo``); its index."""
         self.materials.append((kind, c0, c1, prm, int(self.rng.integers(0, 2**30))))
         return len(self.materials) - 1
 
@@ -327,19 +336,19 @@ def _colour(rng: np.random.Generator, sat: tuple[float, float], val: tuple[float
     return colorsys.hsv_to_rgb(h, rng.uniform(*sat), rng.uniform(*val))
 
 
-def _wood(b: _RoomBuilder, rng: np.random.Generator, contrast: float = 1.0) -> int:
+def _wood(b: RoomBuilder, rng: np.random.Generator, contrast: float = 1.0) -> int:
     hue = rng.uniform(0.05, 0.11)
     light = np.array(_colour(rng, (0.35, 0.6), (0.55, 0.8), hue))
     dark = light * (1 - 0.35 * contrast)
     return b.material(WOOD, tuple(light), tuple(dark), (rng.uniform(0.1, 0.2), rng.uniform(8, 20), 0, 0))
 
 
-def _fabric(b: _RoomBuilder, rng: np.random.Generator) -> int:
+def _fabric(b: RoomBuilder, rng: np.random.Generator) -> int:
     c0 = np.array(_colour(rng, (0.2, 0.6), (0.35, 0.75)))
     return b.material(FABRIC, tuple(c0), tuple(c0 * rng.uniform(0.6, 0.85)), (rng.uniform(20, 40), 0, 0, 0))
 
 
-def _textured(b: _RoomBuilder, rng: np.random.Generator) -> int:
+def _textured(b: RoomBuilder, rng: np.random.Generator) -> int:
     r = rng.uniform()
     if r < 0.5:
         return _wood(b, rng)
@@ -362,7 +371,7 @@ def _place(rng: np.random.Generator, taken: list, length: float, width: float, t
 
 def make_room(rng: np.random.Generator) -> Room:
     """A random furnished room (see the module docstring); all randomness comes from ``rng``."""
-    b = _RoomBuilder(rng)
+    b = RoomBuilder(rng)
     X, Y, Z = rng.uniform(4.0, 6.5), rng.uniform(4.0, 6.5), rng.uniform(2.5, 3.0)
     e = 0.02  # walls overlap at the corners so no ray escapes through a crack
     hue = rng.uniform()
@@ -469,7 +478,7 @@ class Renderer:
 
     def __init__(self, room: Room, K: np.ndarray, height: int, width: int, supersample: int = 2,
                  device: str = "cpu"):
-        self.device, self.K, self.shape, self.ss = device, K, (height, width), supersample
+        self.device, self.shape, self.ss = device, (height, width), supersample
         arr = lambda a, dt: wp.array(a, dtype=dt, device=device)  # noqa: E731
         self.mesh = wp.Mesh(points=arr(room.points, wp.vec3), indices=arr(room.indices, wp.int32))
         self.args = [

@@ -83,7 +83,10 @@ def depth_to_rgb(depth, vmin: float | None = None, vmax: float | None = None, in
         RGB uint8 (H, W, 3).
     """
     d = np.asarray(depth.detach().cpu().numpy() if hasattr(depth, "detach") else depth, dtype=np.float64)
-    d = np.squeeze(d)
+    if d.ndim == 3 and d.shape[0] == 1:
+        d = d[0]
+    elif d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), (1, H, W) or (H, W, 1), got shape {np.shape(depth)}")
     ok = np.isfinite(d) & (d > 0)
