@@ -144,3 +144,19 @@ def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor) -> torch
 def check_min_size(name: str, t: torch.Tensor, min_h: int, min_w: int, why: str) -> None:
     if t.shape[-2] < min_h or t.shape[-1] < min_w:
         raise ValueError(f"{name} must be at least {min_h}x{min_w} pixels ({why}), got {_describe(t)}")
+
+
+def declare_float_overloads(*kernels) -> None:
+    """Declare the float32 and float64 instances of generic (``wp.Float``) kernels up front, so
+    their module compiles once with both instead of being rebuilt on the first launch of each."""
+    for kernel in kernels:
+        for T in (wp.float32, wp.float64):
+            types = {}
+            for a in kernel.adj.args:
+                t = a.type
+                if wp.types.is_array(t) and t.dtype is wp.Float:
+                    types[a.label] = wp.array(dtype=T, ndim=t.ndim)
+                elif t is wp.Float:
+                    types[a.label] = T
+            if types:
+                wp.overload(kernel, types)

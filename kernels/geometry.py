@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ._warp import check_matrices, check_min_size, check_tensor, launch, scalar, wp
+from ._warp import check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import MIN_DEPTH_Z, NORMAL_EPS
 
 # ----------------------------------------------------------------------------------------------
@@ -451,3 +451,7 @@ def depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     check_min_size("depth", depth, 2, 2, "normals take forward differences along x and y")
     K_inv = check_matrices("K_inv", K_inv, 3, depth.shape[0], depth)
     return _depth_normals(depth, K_inv)
+
+
+# One module build for both float dtypes (instead of one rebuild per first launch of each).
+declare_float_overloads(backproject_fwd, backproject_bwd, rigid_flow_fwd, rigid_flow_bwd, depth_normals_fwd, depth_normals_bwd)

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from ._warp import _describe, check_like, check_tensor, launch, scalar, wp
+from ._warp import _describe, check_like, check_tensor, launch, scalar, wp, declare_float_overloads
 
 
 @wp.func
@@ -349,3 +349,7 @@ def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Ten
     image = check_tensor("image", image)
     check_like("image", image, "field", field)
     return _edge_aware_smoothness(field, image)
+
+
+# One module build for both float dtypes (instead of one rebuild per first launch of each).
+declare_float_overloads(berhu_abs_diff, berhu_per_element, berhu_bwd, smoothness_fwd, smoothness_bwd)

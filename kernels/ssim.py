@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from ._warp import check_like, check_min_size, check_tensor, launch, scalar, wp
+from ._warp import check_like, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import SSIM_C1, SSIM_C2
 
 
@@ -362,3 +362,7 @@ def photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float =
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha):
         raise TypeError(f"alpha must be a finite float, got {alpha!r} ({type(alpha).__name__})")
     return _photometric_error(target, warped, float(alpha))
+
+
+# One module build for both float dtypes (instead of one rebuild per first launch of each).
+declare_float_overloads(ssim_fwd, photometric_fwd, ssim_bwd_stats, ssim_bwd_gather)

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from ._warp import check_like, check_tensor, launch, wp
+from ._warp import check_like, check_tensor, launch, wp, declare_float_overloads
 
 PADDINGS = ("zeros", "border")
 
@@ -250,3 +250,7 @@ def bilinear_warp(
     if not isinstance(padding, str) or padding not in PADDINGS:
         raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
     return _bilinear_warp(image, flow, padding == "border")
+
+
+# One module build for both float dtypes (instead of one rebuild per first launch of each).
+declare_float_overloads(warp_bilinear_fwd, warp_bilinear_bwd)

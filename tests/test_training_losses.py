@@ -1,0 +1,85 @@
+"""models/losses.py: the training objectives against hand-computed values and across op backends."""
+import pytest
+import torch
+
+import kernels
+from configs import LossConfig
+from models.losses import depth_pose_loss, depth_variation, photometric_min, sfnet_loss
+
+OPS = {name: kernels.ops(name) for name in ("torch", "warp")}
+
+
+def camera(B, H, W, f=100.0):
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    return K.expand(B, 3, 3).clone()
+
+
+def translation(B, t):
+    T = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    T[:, :3, 3] = torch.tensor(t, dtype=torch.float64)
+    return T
+
+
+def test_photometric_min_is_the_per_pixel_minimum():
+    ops = OPS["torch"]
+    tgt, a, b = (torch.rand(2, 3, 9, 11, dtype=torch.float64) for _ in range(3))
+    got = photometric_min(ops, tgt, [a, b], 0.85)
+    want = torch.minimum(ops.photometric_error(tgt, a, 0.85), ops.photometric_error(tgt, b, 0.85))
+    assert torch.equal(got, want)
+
+
+def test_berhu_rigid_flow_term_hand_computed():
+    """Constant depth 2 m, translation 0.1 m along x, f = 100: rigid flow is 5 px in x, 0 in y.
+    Teacher 4 px: d = 1 (x) and 0 (y); c = 0.2; berHu (1 + 0.04) / 0.4 = 2.6 on x, 0 on y -> 1.3."""
+    B, H, W = 1, 7, 9
+    w = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0)
+    depth = torch.full((B, 1, H, W), 2.0, dtype=torch.float64)
+    teacher = torch.zeros(B, 2, H, W, dtype=torch.float64)
+    teacher[:, 0] = 4.0
+    img = torch.rand(B, 3, H, W, dtype=torch.float64)
+    for ops in OPS.values():
+        out = depth_pose_loss(ops, img, [img], [depth], [translation(B, [0.1, 0, 0])], camera(B, H, W), [teacher], w)
+        assert float(out["loss"]) == pytest.approx(1.3, rel=1e-9)
+        assert float(out["flow"]) == pytest.approx(1.3, rel=1e-9)
+
+
+def test_identity_pose_and_zero_teacher_give_zero_flow_loss():
+    B, H, W = 2, 6, 8
+    w = LossConfig(flow=1.0, photo=1.0, depth_smooth=0.0, normal_smooth=0.0)
+    depth = torch.rand(B, 1, H, W, dtype=torch.float64) + 1
+    img = torch.rand(B, 3, H, W, dtype=torch.float64)
+    out = depth_pose_loss(OPS["torch"], img, [img], [depth], [translation(B, [0, 0, 0])], camera(B, H, W),
+                          [torch.zeros(B, 2, H, W, dtype=torch.float64)], w)
+    assert float(out["flow"]) == pytest.approx(0.0, abs=1e-12) and float(out["photo"]) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_backends_agree_forward_and_backward(dtype):
+    """The same objective through the Warp kernels and through the torch references."""
+    B, H, W = 2, 11, 13
+    torch.manual_seed(0)
+    img, src = torch.rand(B, 3, H, W, dtype=dtype), torch.rand(B, 3, H, W, dtype=dtype)
+    depth0 = (torch.rand(B, 1, H, W, dtype=dtype) + 1)
+    flow0 = torch.randn(B, 2, H, W, dtype=dtype)
+    teacher = torch.randn(B, 2, H, W, dtype=dtype)
+    T = translation(B, [0.05, -0.02, 0.03]).to(dtype)
+    K = camera(B, H, W, 20.0).to(dtype)
+    results = {}
+    for name, ops in OPS.items():
+        depth = depth0.clone().requires_grad_()
+        flow = flow0.clone().requires_grad_()
+        l1 = sfnet_loss(ops, img, [src], [flow], 0.85, 0.1)["loss"]
+        l3 = depth_pose_loss(ops, img, [src], [depth], [T], K, [teacher], LossConfig())["loss"]
+        (l1 + l3).backward()
+        results[name] = (l1.detach(), l3.detach(), flow.grad, depth.grad)
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    for a, b in zip(results["warp"], results["torch"]):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+
+
+def test_depth_variation():
+    d = torch.tensor([[1.0, 3.0], [1.0, 3.0]]).view(1, 1, 2, 2)  # mean 2, std (unbiased) 2/sqrt(3)
+    assert float(depth_variation(d)) == pytest.approx((4 / 3) ** 0.5 / 2)
+    assert float(depth_variation(torch.ones(3, 1, 4, 4))) == 0.0
+    valid = torch.tensor([[1.0, 1.0], [0.0, 0.0]]).view(1, 1, 2, 2)
+    assert float(depth_variation(d, valid)) == pytest.approx(0.5)  # values 1, 3: std 1 (biased), mean 2
