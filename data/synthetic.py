@@ -177,11 +177,14 @@ def _shade(
     light_rgb: wp.array(dtype=wp.vec3),
     ambient: wp.vec3,
     falloff: float,
+    sun_dir: wp.vec3,
+    sun_rgb: wp.vec3,
 ):
-    """Lambertian colour seen along a ray: albedo * (ambient + sum_k I_k max(n.l_k, 0) / (1 + (d_k / falloff)^2)).
+    """Lambertian colour seen along a ray; black where it hits nothing.
 
-    The face normal n is turned towards the ray's origin, l_k is the unit vector to light k at
-    distance d_k; black where the ray hits nothing.
+    albedo * (ambient + S max(n.s, 0) + sum_k I_k max(n.l_k, 0) / (1 + (d_k / falloff)^2)), with
+    the face normal n turned towards the ray's origin, s the unit direction to a distant light of
+    colour S, and l_k the unit vector to point light k at distance d_k.
     """
     hit = wp.mesh_query_ray(mesh, origin, direction, 1.0e3)
     if not hit.result:
@@ -195,7 +198,7 @@ def _shade(
     m = face_mat[f]
     a = _albedo(mat_kind[m], mat_c0[m], mat_c1[m], mat_prm[m], mat_seed[m],
                 wp.dot(p - o, face_frame[f, 1]), wp.dot(p - o, face_frame[f, 2]))
-    light = ambient
+    light = ambient + sun_rgb * wp.max(wp.dot(n, sun_dir), 0.0)
     for k in range(light_pos.shape[0]):
         to_light = light_pos[k] - p
         d = wp.length(to_light)
@@ -218,6 +221,8 @@ def _render(
     light_rgb: wp.array(dtype=wp.vec3),
     ambient: wp.vec3,
     falloff: float,
+    sun_dir: wp.vec3,
+    sun_rgb: wp.vec3,
     K_inv: wp.mat33,
     R_wc: wp.mat33,
     centre: wp.vec3,
@@ -241,7 +246,7 @@ def _render(
             py = float(y) + (float(sy) + 0.5) / float(ss) - 0.5
             d = R_wc * (K_inv * wp.vec3(px, py, 1.0))
             col = col + _shade(mesh, centre, d, face_mat, face_frame, mat_kind, mat_c0, mat_c1, mat_prm,
-                               mat_seed, light_pos, light_rgb, ambient, falloff)
+                               mat_seed, light_pos, light_rgb, ambient, falloff, sun_dir, sun_rgb)
     col = col / float(ss * ss)
     for c in range(3):
         rgb[y, x, c] = col[c]
@@ -274,6 +279,8 @@ class Room:
     light_rgb: np.ndarray  # (L, 3)
     ambient: np.ndarray  # (3,)
     falloff: float
+    sun_dir: np.ndarray  # (3,) unit vector towards a distant light (shades each plane uniformly)
+    sun_rgb: np.ndarray  # (3,)
     free_lo: np.ndarray  # (2,) x, y lower corner of the camera's region
     free_hi: np.ndarray  # (2,)
 
@@ -453,17 +460,23 @@ def make_room(rng: np.random.Generator) -> Room:
                 lx, ly = c[0] + sx * (w / 2 - 0.06), c[1] + sy * (d / 2 - 0.06)
                 b.box((lx - 0.025, ly - 0.025, 0), (lx + 0.025, ly + 0.025, h - 0.04), mat)
 
+    # Mostly ambient and distant light, which shade every plane uniformly; the point lights add
+    # gentle gradients (strong ones would make the walls textured at low resolution).
     n_lights = int(rng.integers(1, 4))
-    light_pos = np.stack([rng.uniform([0.25 * X, 0.25 * Y, Z - 0.6], [0.75 * X, 0.75 * Y, Z - 0.35])
+    light_pos = np.stack([rng.uniform([0.3 * X, 0.3 * Y, Z - 0.6], [0.7 * X, 0.7 * Y, Z - 0.35])
                           for _ in range(n_lights)])
     warm = np.array([1.0, rng.uniform(0.92, 1.0), rng.uniform(0.8, 0.95)])
-    light_rgb = np.stack([warm * rng.uniform(1.1, 1.5) / n_lights for _ in range(n_lights)])
+    light_rgb = np.stack([warm * rng.uniform(0.4, 0.7) / n_lights for _ in range(n_lights)])
+    azimuth, elevation = rng.uniform(0, 2 * np.pi), rng.uniform(np.radians(25), np.radians(60))
+    sun_dir = np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
     return b.build(
         size=np.array([X, Y, Z]),
         light_pos=light_pos.astype(np.float32),
         light_rgb=light_rgb.astype(np.float32),
-        ambient=(warm * rng.uniform(0.3, 0.45)).astype(np.float32),
-        falloff=float(rng.uniform(2.5, 3.5)),
+        ambient=(warm * rng.uniform(0.35, 0.45)).astype(np.float32),
+        falloff=float(rng.uniform(3.0, 5.0)),
+        sun_dir=sun_dir.astype(np.float32),
+        sun_rgb=(np.array([0.95, 0.97, 1.0]) * rng.uniform(0.35, 0.5)).astype(np.float32),
         free_lo=lo,
         free_hi=hi,
     )
@@ -494,6 +507,8 @@ class Renderer:
             arr(room.light_rgb, wp.vec3),
             wp.vec3(*room.ambient.tolist()),
             float(room.falloff),
+            wp.vec3(*room.sun_dir.tolist()),
+            wp.vec3(*room.sun_rgb.tolist()),
             wp.mat33(*np.linalg.inv(K).reshape(-1).tolist()),
         ]
         self.rgb = wp.zeros((height, width, 3), dtype=float, device=device)

@@ -188,6 +188,8 @@ def plane_room(kind: int, c0, c1=(0.0, 0.0, 0.0), prm=(0.0, 0.0, 0.0, 0.0)) -> S
         light_rgb=np.array([[1.0, 0.9, 0.8]], np.float32),
         ambient=np.array([0.2, 0.25, 0.3], np.float32),
         falloff=2.0,
+        sun_dir=np.array([0.3, 0.2, -0.9], np.float32) / np.float32(np.sqrt(0.94)),
+        sun_rgb=np.array([0.3, 0.35, 0.4], np.float32),
         free_lo=np.zeros(2),
         free_hi=np.ones(2),
     )
@@ -205,11 +207,12 @@ def hits_on_plane(K, R, c, H, W, offsets=((0.0, 0.0),)):
 
 
 def lambert(points, albedo, room):
-    """albedo * (ambient + I max(cos, 0) / (1 + (d / falloff)^2)), normal -z (facing the camera)."""
+    """albedo * (ambient + S max(-s_z, 0) + I max(cos, 0) / (1 + (d / falloff)^2)), normal -z (facing the camera)."""
     L = room.light_pos[0][:, None].astype(np.float64) - points
     d = np.linalg.norm(L, axis=0)
     cos = np.maximum(-L[2] / d, 0)
-    light = room.ambient[:, None] + room.light_rgb[0][:, None] * cos / (1 + (d / room.falloff) ** 2)
+    light = (room.ambient[:, None] + room.sun_rgb[:, None] * max(-float(room.sun_dir[2]), 0.0)
+             + room.light_rgb[0][:, None] * cos / (1 + (d / room.falloff) ** 2))
     return albedo * light
 
 
