@@ -3,9 +3,9 @@
 Each sequence is one procedural room (4-6.5 m wide, 2.5-3 m high): plainly painted walls, floor
 and ceiling, furniture-like boxes (cabinets, shelves, sofas, tables) and wall / floor panels
 (posters, doors, rugs) with procedural textures (wood, fabric noise, poster blocks, checker). It is
-lit by 1-3 point lights fixed in the world with a Lambertian model plus ambient light, so a
-surface point has the same colour in every frame (brightness constancy); mild Gaussian sensor
-noise and 8-bit quantisation follow (no shadows). A handheld camera moves along a smooth random path, turning
+lit by ambient light, one distant light and 1-3 point lights under the ceiling, all fixed in the
+world, with a Lambertian model (no shadows), so a surface point has the same colour in every frame
+(brightness constancy); mild Gaussian sensor noise and 8-bit quantisation follow. A handheld camera moves along a smooth random path, turning
 all the time, and stops now and then to pan in place (pure-rotation segments, camera centre fixed).
 Adjacent frames move by about 3-6 cm and 1-4 degrees, like NYU's +-10-frame pairs, so training on
 this set uses source offsets +-1.
