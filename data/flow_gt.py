@@ -229,3 +229,45 @@ def dataset_flow_pairs(dataset, out_size: tuple[int, int] | None = None, source:
             depth = resize_depth_nearest(depth, out_size)
         flow, valid = rigid_flow_np(depth, K, item["T_src_tgt"][source].numpy().astype(np.float64))
         yield item["image_tgt"].numpy(), item["images_src"][source].numpy(), flow, valid
+
+
+def synthetic_flow_pairs(root, offset: int = 1, split: str | None = None):
+    """Consecutive pairs of a synthetic set (:mod:`data.synthetic`) with their ground truth.
+
+    Args:
+        root: the set's folder (``data.synthetic.generate``'s ``out``).
+        offset: source frame = target frame + offset.
+        split: None (all sequences), "train" or "val".
+
+    Yields:
+        dicts with ``key`` ("<seq>/<i>-<j>"), ``image_tgt``, ``image_src`` (H, W, 3) uint8,
+        ``depth_tgt`` (H, W) metres, ``K`` (3, 3), ``T_src_tgt`` (4, 4), ``flow`` (2, H, W) and
+        ``valid`` (1, H, W) from ``data.synthetic.gt_flow`` (occlusion-tested), and ``kind``
+        ("general" or "pure_rotation", ``data.synthetic.pair_kind``).
+    """
+    from pathlib import Path
+
+    from data import synthetic
+
+    root = Path(root)
+    names = sorted(d.name for d in root.iterdir() if (d / "poses.txt").is_file())
+    if split is not None:
+        names = [n for n in names if n in synthetic.read_splits(root).get(split, [])]
+    for name in names:
+        seq = synthetic.load_sequence(root / name)
+        T = seq["poses"]
+        for i in range(len(T) - offset) if offset > 0 else range(-offset, len(T)):
+            j = i + offset
+            d_i = seq["load_depth"](i)
+            flow, valid = synthetic.gt_flow(d_i, seq["load_depth"](j), seq["K"], T[i], T[j])
+            yield {
+                "key": f"{name}/{i:06d}-{j:06d}",
+                "image_tgt": seq["load_rgb"](i),
+                "image_src": seq["load_rgb"](j),
+                "depth_tgt": d_i,
+                "K": seq["K"],
+                "T_src_tgt": np.linalg.inv(T[j]) @ T[i],
+                "flow": flow,
+                "valid": valid.astype(np.float32),
+                "kind": synthetic.pair_kind(seq["segments"], i, j),
+            }

@@ -61,16 +61,26 @@ class SeedSettings:
         ratio: Lowe's ratio test, keep a match when d1 < ratio * d2.
         mutual: keep only mutual nearest neighbours (target->source best == source->target best).
         ransac: drop matches that are outliers of a fundamental-matrix RANSAC.
-        ransac_px: RANSAC threshold (distance to the epipolar line) in pixels of the *output* map;
+        ransac_px: RANSAC threshold (distance to the epipolar line) in pixels of the input images;
             scaled to the matching resolution internally.
         ransac_confidence: RANSAC confidence.
+        consistency: drop matches whose flow disagrees with the median flow of their neighbours
+            (F-RANSAC cannot see a mismatch that slides along its epipolar line, e.g. one period
+            of a repeated texture): with m the median flow of the ``consistency_k`` nearest matches
+            within ``consistency_radius * max(H, W)``, a match is dropped when
+            ||flow - m|| > consistency_px + consistency_rel * ||m||. Matches with fewer than two
+            such neighbours are kept (nothing to compare with).
+        consistency_k, consistency_radius, consistency_px, consistency_rel: see ``consistency``
+            (``consistency_px`` in pixels of the input images).
         min_matches: fewer surviving matches than this give an empty seed map ("too few matches").
             The fundamental-matrix RANSAC needs at least 8.
         upsample: matching resolution relative to the input images (2.0 matches at twice the size;
             SIFT finds few keypoints at 96x128). Coordinates are mapped back exactly.
         max_features: cap on keypoints per image (0 = the detector's default: all for SIFT/AKAZE,
             5000 for ORB).
-        sift_contrast: SIFT contrastThreshold (OpenCV default 0.04; lower finds more, weaker corners).
+        sift_contrast: SIFT contrastThreshold. OpenCV's default 0.04 finds almost nothing on the
+            weak textures of indoor walls and floors; 0.01 gives about twice the seeds on the
+            synthetic set, and more of them right (the filters remove the weak ones that are wrong).
     """
 
     detector: str = "sift"
@@ -79,10 +89,15 @@ class SeedSettings:
     ransac: bool = True
     ransac_px: float = 1.0
     ransac_confidence: float = 0.999
+    consistency: bool = True
+    consistency_k: int = 8
+    consistency_radius: float = 0.3
+    consistency_px: float = 1.5
+    consistency_rel: float = 0.25
     min_matches: int = 8
     upsample: float = 1.0
     max_features: int = 0
-    sift_contrast: float = 0.04
+    sift_contrast: float = 0.01
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
@@ -121,6 +136,8 @@ class SeedInfo:
         ratio: matches passing the ratio test.
         mutual: of those, mutual nearest neighbours (equals ``ratio`` when the check is off).
         ransac: of those, fundamental-matrix RANSAC inliers (equals ``mutual`` when off).
+        consistent: of those, matches passing the neighbour-consistency check (equals ``ransac``
+            when off).
         seeds: pixels set in the seed map (matches sharing a pixel count once).
         reason: "ok", "too few keypoints" or "too few matches".
         detector: the detector used.
@@ -133,6 +150,7 @@ class SeedInfo:
     ratio: int = 0
     mutual: int = 0
     ransac: int = 0
+    consistent: int = 0
     seeds: int = 0
     reason: str = REASON_OK
     detector: str = ""
@@ -142,7 +160,8 @@ class SeedInfo:
 
     def counts(self) -> dict[str, Any]:
         """The stage counts and the reason, JSON-friendly."""
-        return {k: getattr(self, k) for k in ("keypoints_tgt", "keypoints_src", "ratio", "mutual", "ransac", "seeds", "reason", "detector")}
+        return {k: getattr(self, k) for k in ("keypoints_tgt", "keypoints_src", "ratio", "mutual", "ransac", "consistent", "seeds", "reason",
+                                             "detector")}
 
 
 def has_surf() -> bool:
@@ -279,6 +298,11 @@ def match_points(image_tgt, image_src, settings: SeedSettings | None = None) -> 
         inl = _fundamental_inliers(p_t, p_s, s.ransac_px * msize[1] / size[1], s.ransac_confidence)
         p_t, p_s, score = p_t[inl], p_s[inl], score[inl]
     info.ransac = len(p_t)
+    if s.consistency and len(p_t) >= 3:
+        keep = _neighbour_consistent(p_t, p_s - p_t, s.consistency_k, s.consistency_radius * max(msize),
+                                     s.consistency_px * msize[1] / size[1], s.consistency_rel)
+        p_t, p_s, score = p_t[keep], p_s[keep], score[keep]
+    info.consistent = len(p_t)
     if len(p_t) < s.min_matches:
         info.reason = REASON_FEW_MATCHES
         return info
@@ -311,6 +335,27 @@ def _fundamental_inliers(p_t: np.ndarray, p_s: np.ndarray, px: float, confidence
     if Hm is None or inl is None:
         return np.zeros(len(p_t), dtype=bool)
     return inl.ravel().astype(bool)
+
+
+def _neighbour_consistent(p: np.ndarray, d: np.ndarray, k: int, radius: float, px: float, rel: float) -> np.ndarray:
+    """Boolean mask: ||d_i - m_i|| <= px + rel ||m_i||, m_i the median d of i's k nearest
+    neighbours within ``radius`` (True where fewer than two neighbours)."""
+    P = torch.from_numpy(p)
+    D = torch.from_numpy(d)
+    k = min(k, len(p) - 1)
+    keep = np.ones(len(p), dtype=bool)
+    for a in range(0, len(p), 2048):  # chunked, so N x N distances never sit in memory at once
+        dist = torch.cdist(P[a : a + 2048], P)
+        dist[torch.arange(dist.shape[0]), torch.arange(a, a + dist.shape[0])] = float("inf")
+        nd, ni = dist.topk(k, dim=1, largest=False)
+        nb = D[ni].clone()  # (n, k, 2)
+        nb[nd > radius] = float("nan")
+        m = nb.nanmedian(dim=1).values
+        enough = (nd <= radius).sum(1) >= 2
+        dev = (D[a : a + 2048] - m).norm(dim=1)
+        ok = ~enough | (dev <= px + rel * m.norm(dim=1))
+        keep[a : a + 2048] = ok.numpy()
+    return keep
 
 
 def seeds_from_matches(

@@ -1,0 +1,259 @@
+"""The pure-rotation filter (paper, Sec. 3.4): drop training pairs whose flow a homography explains.
+
+Under a pure rotation R every correspondence obeys ``p_src ~ H p_tgt`` with ``H = K R K^-1``, so the
+pair carries no depth information. For a pair and its dense flow (SF-Net's during training, ground
+truth in tests) we fit a homography with RANSAC to pixel correspondences ``p -> p + flow(p)``
+sampled on a regular grid, and call the pair a pure rotation when the fraction of outliers,
+
+    outlier_ratio = mean_p [ ||H p - (p + flow(p))|| > tau ],
+
+is below ``threshold`` (paper: 0.2, i.e. more than 80% of the pixels fit one homography).
+
+The inlier threshold tau (pixels) is::
+
+    tau = inlier_px + rel_tol * median_p ||flow(p)||,   inlier_px default max(H, W) / 256
+
+* ``inlier_px`` is 1 px at the paper's 192x256 and scales with the resolution, because flow errors
+  (and the parallax that separates a translation from a rotation) are measured in pixels of the
+  flow's own resolution. It should be above the error of the flow being tested: with ground-truth
+  flow any small value works; with SF-Net's flow (errors of the order of 1 px at 192x256) 1 px is a
+  lower bound, and raising it drops more pairs with small parallax.
+* ``rel_tol`` widens tau for fast motion, where flow errors grow with the displacement. The
+  parallax of a translation against its best-fitting plane Z0 is a sizeable fraction |Z0/Z - 1| of
+  its flow (0.3 or more over an indoor scene's depth range), so a few percent does not absorb it.
+* Pairs with almost no motion (median flow below tau) are fitted by the identity homography and
+  come out as "pure rotation": they carry no depth information either (driving pipelines drop
+  static frames for the same reason), so they are dropped too; :func:`rotation_stats` reports
+  ``static`` so the two cases can be told apart.
+* Fewer than ``min_samples`` valid pixels give no decision: the ratio is nan and the pair is kept.
+
+A plane seen under a translation also maps by one homography, ``H = K (R + t n^T / d) K^-1``, so a
+view filled by one wall or floor passes the paper's test although it does carry depth (on the
+synthetic set a fifth of the translating pairs do). When the intrinsics ``K`` are given, a pair
+must also have a rotation-like homography to be dropped::
+
+    rotation_dev = s_max / s_min - 1 < rotation_tol,   s the singular values of K^-1 H K,
+
+which is 0 for a rotation and about |t| / d for the plane-induced homography (default tolerance
+0.005: translations under half a percent of the scene distance count as none). Without ``K`` the
+test is the paper's alone.
+
+Measured on the synthetic ``quick`` set (96x128, 312 adjacent pairs, a third pure rotations) with
+ground-truth flow: the paper's test alone has precision 0.73 at tau = 0.03 px and 0.33 at 0.5 px
+(recall 1); with K, precision 0.99 and recall 1.0 for tau 0.1-1 px; with smooth noise of about
+0.25 px added to the flow and tau = 1 px, precision 0.99 and recall 0.96.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+import torch
+
+log = logging.getLogger(__name__)
+
+__all__ = ["rotation_stats", "is_pure_rotation", "filter_pure_rotation", "evaluate_rotation"]
+
+REFERENCE_SIZE = 256  # inlier_px defaults to 1 px per REFERENCE_SIZE pixels of the longer side
+
+
+def _np(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    if not isinstance(x, np.ndarray):
+        raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(x).__name__}")
+    return x
+
+
+def rotation_stats(
+    flow,
+    valid=None,
+    *,
+    inlier_px: float | None = None,
+    rel_tol: float = 0.02,
+    samples: int = 4096,
+    max_iters: int = 2000,
+    confidence: float = 0.999,
+    min_samples: int = 16,
+    K=None,
+) -> dict:
+    """Homography fit of a dense flow.
+
+    Args:
+        flow: (2, H, W) flow_tgt_src (channel 0 = x), numpy or torch.
+        valid: optional (1, H, W) or (H, W) mask of pixels whose flow is defined (> 0.5).
+        inlier_px: the constant part of tau in pixels (default max(H, W) / 256).
+        rel_tol: the part of tau proportional to the median flow magnitude.
+        samples: about this many pixels, on a regular grid, enter the fit.
+        max_iters, confidence: RANSAC settings.
+        min_samples: fewer valid samples give ratio nan (no decision).
+        K: optional (3, 3) intrinsics of the flow's resolution; with it ``rotation_dev`` is
+            computed.
+
+    Returns:
+        {"outlier_ratio", "tau", "median_flow", "static" (median flow below tau), "samples",
+        "H" (3, 3) or None, "rotation_dev"}: ``rotation_dev`` = s_max / s_min - 1 of the singular
+        values of K^-1 H K (0 for a rotation; |t| / d for a plane at distance d seen under a
+        translation t), nan without K or H.
+    """
+    f = _np(flow, "flow")
+    if f.ndim != 3 or f.shape[0] != 2:
+        raise ValueError(f"flow must be (2, H, W), got shape {tuple(f.shape)}, dtype {f.dtype}")
+    _, H, W = f.shape
+    ok = np.isfinite(f).all(0)
+    if valid is not None:
+        v = _np(valid, "valid")
+        if v.size != H * W:
+            raise ValueError(f"valid must be (1, H, W) or (H, W) with H, W = {H}, {W}; got shape {tuple(v.shape)}")
+        ok &= v.reshape(H, W) > 0.5
+    stride = max(1, int(math.sqrt(max(ok.sum(), 1) / samples)))
+    grid = np.zeros_like(ok)
+    grid[stride // 2 :: stride, stride // 2 :: stride] = True
+    ys, xs = np.nonzero(ok & grid)
+    p = np.stack([xs, ys], 1).astype(np.float64)
+    q = p + f[:, ys, xs].T.astype(np.float64)
+    base = max(H, W) / REFERENCE_SIZE if inlier_px is None else float(inlier_px)
+    out = {"outlier_ratio": float("nan"), "tau": base, "median_flow": float("nan"), "static": False,
+           "samples": len(p), "H": None, "rotation_dev": float("nan")}
+    if len(p) < max(min_samples, 4):
+        return out
+    med = float(np.median(np.linalg.norm(q - p, axis=1)))
+    tau = base + rel_tol * med
+    out.update(tau=tau, median_flow=med, static=med < tau)
+    try:
+        Hm, _ = cv2.findHomography(p, q, cv2.RANSAC, tau, maxIters=max_iters, confidence=confidence)
+    except cv2.error as e:
+        log.debug("findHomography failed: %s", e)
+        Hm = None
+    if Hm is None:  # no model: nothing is explained by a homography
+        out["outlier_ratio"] = 1.0
+        return out
+    ph = np.concatenate([p, np.ones((len(p), 1))], 1) @ Hm.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(ph[:, :2] / ph[:, 2:] - q, axis=1)
+    out.update(outlier_ratio=float(np.mean(~(err <= tau))), H=Hm)
+    if K is not None:
+        k = np.asarray(_np(K, "K"), dtype=np.float64)
+        if k.shape != (3, 3):
+            raise ValueError(f"K must be (3, 3), got shape {k.shape}")
+        sv = np.linalg.svd(np.linalg.inv(k) @ Hm @ k, compute_uv=False)
+        out["rotation_dev"] = float(sv[0] / sv[2] - 1) if sv[2] > 0 else float("inf")
+    return out
+
+
+def is_pure_rotation(
+    flow, threshold: float = 0.2, valid=None, K=None, rotation_tol: float = 0.005, **kwargs
+) -> tuple[bool, float]:
+    """Whether a pair is a pure rotation (or static), by the module docstring's test.
+
+    outlier_ratio < threshold, and, when K is given, rotation_dev < rotation_tol.
+
+    Args:
+        flow: (2, H, W) flow_tgt_src, numpy or torch.
+        threshold: largest outlier ratio of a pure rotation (paper: 0.2).
+        valid: optional (1, H, W) mask of defined flow.
+        K: optional (3, 3) intrinsics at the flow's resolution (enables the rotation check).
+        rotation_tol: largest ``rotation_dev`` of a pure rotation.
+        **kwargs: see :func:`rotation_stats` (``inlier_px``, ``rel_tol``, ``samples``, ...).
+
+    Returns:
+        (decision, outlier_ratio); (False, nan) when there are too few valid pixels to decide.
+    """
+    st = rotation_stats(flow, valid, K=K, **kwargs)
+    r = st["outlier_ratio"]
+    rot = r < threshold and (K is None or st["rotation_dev"] < rotation_tol)
+    return bool(rot), r
+
+
+def filter_pure_rotation(
+    pairs: Iterable,
+    flow_fn: Callable,
+    threshold: float = 0.2,
+    out_path: str | os.PathLike | None = None,
+    **kwargs,
+) -> tuple[list, float, dict]:
+    """Run the filter over a dataset and keep the pairs that are not pure rotations.
+
+    Args:
+        pairs: ``(key, inputs)`` items; ``key`` a pair key, or a list of B keys for a batch.
+        flow_fn: ``flow_fn(inputs)`` -> flow (2, H, W), or (B, 2, H, W) for a batch, optionally as a
+            ``(flow, valid)`` or ``(flow, valid, K)`` tuple (valid may be None; K (3, 3) or
+            (B, 3, 3)); numpy or torch (e.g. SF-Net's flow under ``torch.no_grad``).
+        threshold: see :func:`is_pure_rotation`.
+        out_path: where to write the result as JSON (written to a temporary file and renamed):
+            {"threshold", "options", "pairs", "dropped_fraction", "kept", "dropped", "ratios"}.
+        **kwargs: see :func:`is_pure_rotation` and :func:`rotation_stats` (a ``K`` here serves
+            every pair whose ``flow_fn`` gives none).
+
+    Returns:
+        (kept keys in input order, fraction dropped, {key: outlier ratio}).
+    """
+    from data.seeds import _progress
+
+    kept, dropped, ratios = [], [], {}
+    for key, inputs in _progress(pairs, desc="pure-rotation filter"):
+        out = flow_fn(inputs)
+        flow, valid, K = (tuple(out) + (None, None))[:3] if isinstance(out, tuple) else (out, None, None)
+        K = kwargs.get("K") if K is None else K
+        keys = key if isinstance(key, list) else [key]
+        if not isinstance(key, list):
+            flow = flow[None]
+            valid = None if valid is None else valid[None]
+        if len(flow) != len(keys):
+            raise ValueError(f"flow_fn returned {len(flow)} flows for {len(keys)} keys")
+        opts = {k: v for k, v in kwargs.items() if k != "K"}
+        for b, k in enumerate(keys):
+            Kb = None if K is None else (K[b] if np.ndim(K) == 3 else K)
+            rot, r = is_pure_rotation(flow[b], threshold, None if valid is None else valid[b], K=Kb, **opts)
+            ratios[k] = r
+            (dropped if rot else kept).append(k)
+    n = len(kept) + len(dropped)
+    frac = len(dropped) / n if n else 0.0
+    log.info("pure-rotation filter: dropped %d of %d pairs (%.1f%%), threshold %.2f", len(dropped), n, 100 * frac, threshold)
+    if out_path is not None:
+        path = Path(out_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        options = {k: v for k, v in kwargs.items() if k != "K"}
+        options["K_given"] = "K" in kwargs or K is not None
+        doc = {"threshold": threshold, "options": options, "pairs": n, "dropped_fraction": frac,
+               "kept": [str(k) for k in kept], "dropped": [str(k) for k in dropped],
+               "ratios": {str(k): (None if math.isnan(v) else v) for k, v in ratios.items()}}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(doc, fh, indent=1)
+        os.replace(tmp, path)
+    return kept, frac, ratios
+
+
+def evaluate_rotation(items: Iterable, threshold: float = 0.2, use_K: bool = True, **kwargs) -> dict:
+    """Precision and recall of the pure-rotation decision against labels.
+
+    Args:
+        items: dicts with ``flow`` (2, H, W), ``kind`` ("pure_rotation" or other) and optionally
+            ``valid`` and ``K`` (e.g. :func:`data.flow_gt.synthetic_flow_pairs`).
+        threshold, **kwargs: see :func:`is_pure_rotation`.
+        use_K: pass the items' K (the rotation check); False for the paper's test alone.
+
+    Returns:
+        {"pairs", "pure_rotation" (labelled), "dropped", "dropped_fraction", "precision", "recall",
+        "tp", "fp", "fn"} (precision / recall are nan when undefined).
+    """
+    tp = fp = fn = n = 0
+    for it in items:
+        rot, _ = is_pure_rotation(it["flow"], threshold, it.get("valid"), K=it.get("K") if use_K else None, **kwargs)
+        label = it["kind"] == "pure_rotation"
+        tp += rot and label
+        fp += rot and not label
+        fn += label and not rot
+        n += 1
+    dropped = tp + fp
+    return {"pairs": n, "pure_rotation": tp + fn, "dropped": dropped, "dropped_fraction": dropped / n if n else float("nan"),
+            "precision": tp / dropped if dropped else float("nan"), "recall": tp / (tp + fn) if tp + fn else float("nan"),
+            "tp": tp, "fp": fp, "fn": fn}
