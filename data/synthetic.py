@@ -438,7 +438,7 @@ def make_room(rng: np.random.Generator) -> Room:
             else:
                 mat = b.material(POSTER, _colour(rng, (0, 0.1), (0.85, 0.95)), _colour(rng, (0.5, 1), (0.3, 0.9)),
                                  (w, h, 0.05 * w, int(rng.integers(2, 5))))
-            base = rng.uniform(1.0, 1.9 - 0.5 * h)
+            base = rng.uniform(1.0, max(1.0, min(1.9 - 0.5 * h, Z - 0.1 - h)))  # below the ceiling
             b.quad(o + t * s + n * (0.01 + 0.004 * i) + np.array([0, 0, base]), t * w, np.array([0, 0, h]), mat)
 
     lo = np.array([WALL_MARGIN_M, WALL_MARGIN_M])
