@@ -69,6 +69,17 @@ def _dissimilarity(mx: Any, my: Any, exx: Any, eyy: Any, exy: Any, c1: Any, c2: 
 
 
 @wp.func
+def _clamp01(v: Any):
+    """clamp(v, 0, 1) that keeps a NaN (as torch.clamp does); wp.clamp(NaN, 0, 1) is finite, which
+    would turn a NaN or Inf pixel into a plausible dissimilarity."""
+    if v < type(v)(0.0):
+        return type(v)(0.0)
+    if v > type(v)(1.0):
+        return type(v)(1.0)
+    return v
+
+
+@wp.func
 def _sign(v: Any):
     # torch's |.| has derivative sign(v) with sign(0) = 0; wp.sign(0) is 1.
     zero = type(v)(0.0)
@@ -91,7 +102,7 @@ def ssim_fwd(
     b, c, py, px = wp.tid()
     mx, my, exx, eyy, exy = _window_stats(x, y, b, c, py, px)
     v = _dissimilarity(mx, my, exx, eyy, exy, c1, c2)
-    out[b, c, py, px] = wp.clamp(v, x.dtype(0.0), x.dtype(1.0))
+    out[b, c, py, px] = _clamp01(v)
 
 
 @wp.kernel(enable_backward=False)
@@ -112,7 +123,7 @@ def photometric_fwd(
     for c in range(C):
         mx, my, exx, eyy, exy = _window_stats(target, warped, b, c, py, px)
         v = _dissimilarity(mx, my, exx, eyy, exy, c1, c2)
-        s += wp.clamp(v, target.dtype(0.0), target.dtype(1.0))
+        s += _clamp01(v)
         l1 += wp.abs(target[b, c, py, px] - warped[b, c, py, px])
     n = target.dtype(C)
     out[b, 0, py, px] = alpha * (s / n) + one_minus_alpha * (l1 / n)
@@ -149,8 +160,9 @@ def ssim_bwd_stats(
     g_my = zero
     g_e = zero
     g_xy = zero
-    # clamp passes the gradient on [0, 1] inclusive, as torch.clamp does.
-    if v >= zero and v <= one:
+    # clamp passes the gradient on [0, 1] inclusive, as torch.clamp does; a NaN window (NaN or Inf
+    # in its pixels) passes it too, so the NaN reaches the gradient as it does in torch's chain.
+    if not (v < zero or v > one):
         gS = -scale * grad[b, c % grad.shape[1], py, px] / two
         gA = gS * Bn / (P * Q)
         gB = gS * A / (P * Q)

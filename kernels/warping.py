@@ -65,6 +65,11 @@ def warp_bilinear_fwd(
     sx = image.dtype(x) + flow[b, 0, y, x]
     sy = image.dtype(y) + flow[b, 1, y, x]
     valid[b, 0, y, x] = wp.where(_inside(sx, W) and _inside(sy, H), one, zero)
+    if wp.isnan(sx) or wp.isnan(sy):
+        # A NaN flow samples nowhere: propagate it (as grid_sample does) rather than read zeros.
+        for c in range(image.shape[1]):
+            warped[b, c, y, x] = sx + sy
+        return
 
     cx, _dx = _sample_coord(sx, W, border)
     cy, _dy = _sample_coord(sy, H, border)
@@ -113,6 +118,10 @@ def warp_bilinear_bwd(
     one = image.dtype(1.0)
     sx = image.dtype(x) + flow[b, 0, y, x]
     sy = image.dtype(y) + flow[b, 1, y, x]
+    if wp.isnan(sx) or wp.isnan(sy):
+        grad_flow[b, 0, y, x] = sx + sy
+        grad_flow[b, 1, y, x] = sx + sy
+        return
     cx, dcx = _sample_coord(sx, W, border)
     cy, dcy = _sample_coord(sy, H, border)
     x0 = wp.floor(cx)
@@ -230,6 +239,12 @@ def bilinear_warp(
     border itself, as in grid_sample).
 
     valid(b, 0, y, x) = 1 where 0 <= x + u <= W - 1 and 0 <= y + v <= H - 1, else 0 (no gradient).
+
+    Non-finite values are not scanned for (that would cost a sync) but propagate: a NaN flow gives
+    a NaN ``warped`` (and flow gradient) at its pixel with ``valid`` 0; a NaN or Inf image pixel
+    reaches exactly the outputs whose in-image corners include it (zeros padding never reads the
+    clamped out-of-image corners); an infinite flow samples outside (0 with zeros padding, the
+    edge with border padding).
 
     Args:
         image: (B, C, H, W) float32 or float64, the source image.
