@@ -1,0 +1,157 @@
+"""Turn bench_all results (JSON) into the markdown of BENCHMARKS.md's "Latest results".
+
+One line per op, size and mode: the best time of each kind of implementation, the speed-up of the
+fastest Warp variant over each kind of PyTorch variant, and the memory floor's share of the
+fastest Warp time. Kinds: ``warp`` (eager), ``warp+graph`` (the best captured Warp variant),
+``torch`` (the fastest eager PyTorch version: for bilinear_warp the faster of grid_sample and the
+explicit-gather reference), ``torch+graph`` and ``torch.compile``. Then the training step, then
+what failed or was skipped.
+
+    PYTHONPATH=. python bench/summarize.py bench/results/<card>_<date>.json [more.json ...]
+
+Several files (say, a run split by --sizes) are merged; their cards must match.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+KINDS = ("warp", "warp+graph", "torch", "torch+graph", "torch.compile")
+SPEEDUP_OVER = {"x_torch": "torch", "x_graph": "torch+graph", "x_compile": "torch.compile"}
+SUMMARY_COLUMNS = ["op", "size", "mode", *KINDS, *SPEEDUP_OVER, "floor_ms", "floor_share"]
+TRAIN_COLUMNS = [
+    "impl", "size", "median_ms", "host_ms", "examples_per_s", "seg_teacher_ms", "seg_nets_ms", "seg_loss_ms",
+    "seg_backward_ms", "seg_optimizer_ms", "ops_ms", "ops_share", "speedup_vs_torch", "peak_mib",
+]  # fmt: skip
+
+
+def impl_kind(impl: str) -> str:
+    """The kind of an implementation name of the per-op benchmarks (see the module docstring)."""
+    side = "warp" if impl.startswith("warp") else "torch"
+    if "graph" in impl:
+        return f"{side}+graph"
+    if "compile" in impl:
+        return "torch.compile"
+    return side
+
+
+def _size(r: dict) -> str:
+    return f"{r['B']}x{r['H']}x{r['W']}"
+
+
+def summary_rows(rows: list[dict]) -> list[dict]:
+    """One dict per (op, size, mode) of the per-op rows, with the columns of ``SUMMARY_COLUMNS``."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r.get("op") in (None, "train_step") or "B" not in r:
+            continue
+        groups.setdefault((r["op"], _size(r), r["mode"]), []).append(r)
+    out = []
+    for (op, size, mode), members in groups.items():
+        s = {"op": op, "size": size, "mode": mode}
+        for r in members:
+            t = r.get("median_ms")
+            k = impl_kind(r["impl"])
+            if t and (s.get(k) is None or t < s[k]):
+                s[k] = t
+        warp = [s[k] for k in ("warp", "warp+graph") if s.get(k)]
+        best_warp = min(warp) if warp else None
+        for col, kind in SPEEDUP_OVER.items():
+            if best_warp and s.get(kind):
+                s[col] = s[kind] / best_warp
+        floor = next((r["floor_ms"] for r in members if r.get("floor_ms") is not None), None)
+        if floor is not None:
+            s["floor_ms"] = floor
+            if best_warp:
+                s["floor_share"] = floor / best_warp
+        out.append(s)
+    return out
+
+
+def train_rows(rows: list[dict]) -> list[dict]:
+    return [dict(r, size=_size(r)) if "B" in r else dict(r) for r in rows if r.get("op") == "train_step"]
+
+
+def failures(rows: list[dict]) -> list[str]:
+    return [
+        f"{r.get('op')} {_size(r) if 'B' in r else ''} {r.get('impl')} {r.get('mode')}: {r['error']}"
+        for r in rows
+        if r.get("error")
+    ]
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        return f"{v:.3f}" if abs(v) < 100 else f"{v:.1f}"
+    return str(v)
+
+
+def markdown_table(rows: list[dict], columns: list[str], headers: dict | None = None) -> str:
+    headers = headers or {}
+    lines = ["| " + " | ".join(headers.get(c, c) for c in columns) + " |", "|" + " --- |" * len(columns)]
+    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+SUMMARY_HEADERS = {
+    "warp": "warp ms", "warp+graph": "warp+graph ms", "torch": "torch ms", "torch+graph": "torch+graph ms",
+    "torch.compile": "torch.compile ms", "x_torch": "× torch", "x_graph": "× torch+graph",
+    "x_compile": "× compile", "floor_ms": "floor ms", "floor_share": "floor share",
+}  # fmt: skip
+
+
+def load(paths: list[str | Path]) -> dict:
+    """The records of ``paths`` merged: the first one's environment, everyone's rows."""
+    records = [json.loads(Path(p).read_text()) for p in paths]
+    cards = {r["environment"].get("card") for r in records}
+    if len(cards) > 1:
+        raise ValueError(f"the files come from different cards {sorted(cards)}; summarize each card on its own")
+    merged = dict(records[0])
+    merged["results"] = [row for r in records for row in r["results"]]
+    done = {(row.get("part"), f"{row['B']}x{row['H']}x{row['W']}") for row in merged["results"] if "B" in row}
+    done |= {(row.get("part"), "config") for row in merged["results"] if row.get("op") == "train_step"}
+    merged["skipped"] = [s for r in records for s in r.get("skipped", []) if (s["part"], s["size"]) not in done]
+    merged["copy_bandwidth"] = [r.get("copy_bandwidth") for r in records]
+    return merged
+
+
+def markdown(record: dict) -> str:
+    env = record["environment"]
+    bws = [b["gb_per_s"] for b in record.get("copy_bandwidth", []) if b]
+    parts = [
+        f"Card: **{env.get('card')}** ({env.get('card_memory_gib', '?')} GiB), driver {env.get('driver')}, "
+        f"CUDA runtime {env.get('cuda_runtime')}, torch {env.get('torch')}, warp {env.get('warp')}, "
+        f"{env.get('date')}. Copy bandwidth (read + write): "
+        + (", ".join(f"{b:.0f} GB/s" for b in bws) or "not measured")
+        + ". Times are medians in ms (CUDA events); × columns are speed-ups of the fastest Warp variant; "
+        "floor share = floor / fastest Warp time.",
+        markdown_table(summary_rows(record["results"]), SUMMARY_COLUMNS, SUMMARY_HEADERS),
+    ]
+    train = train_rows(record["results"])
+    if train:
+        parts += ["Training step (stage 3, `configs/full.yaml`), ops: warp vs torch:", markdown_table(train, TRAIN_COLUMNS)]
+    fails = failures(record["results"])
+    if fails:
+        parts.append("Failed variants:\n\n" + "\n".join(f"- {f}" for f in fails))
+    if record.get("skipped"):
+        parts.append("Skipped (time budget): " + ", ".join(f"{s['part']} {s['size']}" for s in record["skipped"]))
+    return "\n\n".join(parts)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("paths", nargs="+", help="bench_all JSON files")
+    args = p.parse_args(argv)
+    text = markdown(load(args.paths))
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()
