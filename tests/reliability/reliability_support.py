@@ -1,0 +1,119 @@
+"""Helpers shared by the reliability tests: comparisons that respect NaN, subprocess runs of the
+scripts, the clear-error criterion, and the tiny synthetic set generated once per session."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
+
+# A short run: stage 3 only (photometric supervision, R-PoseNet, no filter), 32x32 pixels, no
+# pictures. About 1 s a step on a loaded 2-core machine; the losses still go through every Warp op
+# of stage 3 (rigid_flow, bilinear_warp, photometric_error, edge_aware_smoothness, depth_normals).
+SHORT_RUN = [
+    "supervision=photometric",
+    "pose.input=rgb",
+    "filter.enabled=false",
+    "data.height=32",
+    "data.width=32",
+    "stage3.vis_every=100000",
+    "stage1.vis_every=100000",
+]
+
+
+def assert_same(actual: torch.Tensor, expected: torch.Tensor, dtype: torch.dtype, name: str = "",
+                expected64: torch.Tensor | None = None) -> None:
+    """``actual`` equals the reference ``expected`` (computed in ``dtype``).
+
+    NaN, +Inf and -Inf must sit at exactly the same elements. The finite elements must agree within
+    ``tol = TOL[dtype] * max(max |finite expected|, 1)``, or, given ``expected64`` (the reference
+    evaluated in float64 on the same inputs), ``actual`` must be at least as close to it as the
+    reference itself is, plus ``tol``: an ill-conditioned case (a cancellation amplified by a
+    clamp, zero-variance SSIM windows) then does not fail on rounding that the reference shares.
+    """
+    assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} vs {tuple(expected.shape)}"
+    a, e = actual.detach().to(torch.float64), expected.detach().to(torch.float64)
+    for what, fn in (("NaN", torch.isnan), ("+Inf", lambda t: t == float("inf")), ("-Inf", lambda t: t == -float("inf"))):
+        ma, me = fn(a), fn(e)
+        if not torch.equal(ma, me):
+            where = (ma != me).nonzero()[:5].tolist()
+            raise AssertionError(f"{name}: {what} at {int(ma.sum())} elements vs {int(me.sum())} in the reference; "
+                                 f"first differing indices {where}")
+    fin = torch.isfinite(e)
+    if not fin.any():
+        return
+    tol = TOL[dtype] * max(float(e[fin].abs().max()), 1.0)
+    err = float((a[fin] - e[fin]).abs().max())
+    if err <= tol:
+        return
+    if expected64 is not None:
+        e64 = expected64.detach().to(torch.float64)
+        both = fin & torch.isfinite(e64)
+        if bool(both.eq(fin).all()):
+            ref_err = float((e[both] - e64[both]).abs().max())
+            err64 = float((a[both] - e64[both]).abs().max())
+            assert err64 <= tol + ref_err, (
+                f"{name}: max abs error {err:.3e} against the reference, {err64:.3e} against its float64 "
+                f"twin, which the reference itself misses by {ref_err:.3e}; tolerance {tol:.3e}")
+            return
+    raise AssertionError(f"{name}: max abs error {err:.3e} > {TOL[dtype]:.0e} * {tol / TOL[dtype]:.3e}")
+
+
+def script_env() -> dict:
+    """Environment of a project subprocess: the repo on PYTHONPATH, the caller's Warp cache."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def run_script(args: list[str], timeout: float = 120, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """``python <args>`` in the repo root; a hang fails the test through ``timeout``."""
+    return subprocess.run([sys.executable, *map(str, args)], cwd=cwd or ROOT, env=script_env(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def last_line(text: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+_FRAME = re.compile(r'^\s*File "([^"]+)", line \d+', re.M)
+
+
+def assert_clear_failure(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    """The criterion for a hostile input to a script: a non-zero exit, a last stderr line that
+    names the problem (contains every needle, case-insensitive), and, if a traceback was printed,
+    its innermost frame in the project's own code rather than deep inside a library.
+
+    Returns ``"message"`` when stderr holds no traceback, ``"traceback"`` otherwise (for the table).
+    """
+    err = proc.stderr
+    line = last_line(err)
+    assert proc.returncode != 0, f"exit code 0 for a hostile input; stderr tail:\n{err[-2000:]}"
+    for n in needles:
+        assert n.lower() in line.lower(), f"last stderr line {line!r} does not name {n!r}; stderr tail:\n{err[-3000:]}"
+    frames = _FRAME.findall(err)
+    if not frames:
+        return "message"
+    inner = Path(frames[-1]).resolve()
+    assert ROOT in inner.parents and ".venv" not in inner.parts, (
+        f"the error is raised deep inside a library ({inner}), not by the project; last line {line!r}"
+    )
+    return "traceback"
+
+
+def tiny_dataset(base: Path) -> Path:
+    """The ``tiny`` synthetic set (seed 0) under ``base``; generated on first use, then reused."""
+    from data import synthetic
+
+    out = Path(base) / "tiny_seed0"
+    if not (out / "meta.json").exists():
+        synthetic.generate("tiny", 0, out, device="cpu", progress=False)
+    return out
