@@ -1,0 +1,107 @@
+"""CI smoke test of the benchmark suite (``bench/bench_all.py --tiny`` on the CPU) and its arithmetic."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import kernels
+from bench import floor, summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "bench/bench_all.py", "--tiny", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    return proc, out
+
+
+def test_bench_all_tiny_runs_and_prints_the_table(tiny_run):
+    proc, _ = tiny_run
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    tail = proc.stdout[proc.stdout.index("== bench_all: combined results") :]
+    header = next(line for line in tail.splitlines() if line.startswith("op "))
+    assert header.split() == summarize.SUMMARY_COLUMNS
+    for op in kernels.__all__:
+        assert f"\n{op} " in tail, f"{op} missing from the combined table"
+    assert "== training step" in tail
+
+
+def test_bench_all_tiny_writes_valid_json(tiny_run):
+    proc, out = tiny_run
+    assert proc.returncode == 0
+    (path,) = out.glob("*.json")
+    assert path.name.startswith("cpu_") and path.name.endswith("_tiny.json")
+    record = json.loads(path.read_text())
+    assert record["complete"] and not record["skipped"]
+    assert {"card", "torch", "warp"} <= set(record["environment"])
+    assert record["copy_bandwidth"]["gb_per_s"] > 0
+    rows = record["results"]
+    assert not [r for r in rows if r.get("error")]
+    for op in kernels.__all__:
+        mine = [r for r in rows if r["op"] == op]
+        assert {r["mode"] for r in mine} >= {"fwd", "bwd", "fwd+bwd"}, op
+        assert {"warp", "torch"} <= {summarize.impl_kind(r["impl"]) for r in mine}, op
+        for r in mine:
+            assert r["median_ms"] > 0 and r["floor_ms"] > 0
+            assert r["floor_bytes"] == floor.floor_bytes(op, r["mode"], r["B"], r["H"], r["W"], r.get("C"))
+    train = {r["impl"]: r for r in rows if r["op"] == "train_step"}
+    assert set(train) == {"warp", "torch"}
+    for r in train.values():
+        assert r["median_ms"] > 0 and 0 < r["ops_share"]
+        # The stages partition the step.
+        stages = sum(r[f"seg_{s}_ms"] for s in ("teacher", "nets", "loss", "backward", "optimizer"))
+        assert stages == pytest.approx(r["median_ms"], rel=0.5)
+    text = summarize.markdown(summarize.load([path]))
+    assert "| op | size | mode |" in text and "cspn_propagate" in text
+
+
+def test_floor_bytes_by_hand():
+    B, C, H, W = 2, 3, 4, 5
+    px = B * H * W * 4  # bytes of one float32 channel
+    # Warp forward: read image (3) and flow (2), write warped (3) and valid (1).
+    assert floor.floor_bytes("bilinear_warp", "fwd", B, H, W, C) == 9 * px
+    # Backward of the flow only: read grad (3), image (3), flow (2); write grad_flow (2).
+    assert floor.floor_bytes("bilinear_warp", "fwd+bwd(flow)", B, H, W, C) == (9 + 10) * px
+    # CSPN with a 2-channel flow: forward 2+8+2+1 read, 2 written; backward 2+2+8+2+1 read, 2+8 written.
+    assert floor.floor_bytes("cspn_propagate", "fwd+bwd", B, H, W, 2) == (15 + 25) * px
+    assert floor.floor_bytes("berhu", "bwd", B, H, W) == 7 * px
+    with pytest.raises(ValueError, match="channel count C"):
+        floor.floor_bytes("ssim", "fwd", B, H, W)
+    with pytest.raises(KeyError, match="bwd\\(flow\\)"):
+        floor.floor_bytes("ssim", "fwd+bwd(flow)", B, H, W, C)
+    assert set(floor.FLOORS) == set(kernels.__all__)
+
+
+def test_copy_bandwidth_counts_read_and_write():
+    bw = floor.measure_copy_bandwidth(torch.device("cpu"), nbytes=4 * 2**20, reps=3, warmup=1)
+    assert bw["bytes_per_copy"] == 8 * 2**20
+    assert bw["gb_per_s"] == pytest.approx(bw["bytes_per_copy"] / (bw["median_ms"] * 1e-3) / 1e9)
+
+
+def test_summary_takes_the_best_of_each_kind():
+    base = {"op": "ssim", "B": 1, "H": 2, "W": 3, "mode": "fwd"}
+    rows = [
+        dict(base, impl="warp", median_ms=2.0),
+        dict(base, impl="warp+graph", median_ms=1.0, floor_ms=0.25),
+        dict(base, impl="torch", median_ms=8.0),
+        dict(base, impl="grid_sample", median_ms=6.0),
+        dict(base, impl="torch+graph", median_ms=3.0),
+        dict(base, impl="torch.compile", error="RuntimeError: no"),
+    ]
+    (s,) = summarize.summary_rows(rows)
+    assert (s["warp"], s["warp+graph"], s["torch"], s["torch+graph"]) == (2.0, 1.0, 6.0, 3.0)
+    assert s.get("torch.compile") is None and s.get("x_compile") is None
+    assert (s["x_torch"], s["x_graph"], s["floor_share"]) == (6.0, 3.0, 0.25)
+    assert summarize.failures(rows) == ["ssim 1x2x3 torch.compile fwd: RuntimeError: no"]
