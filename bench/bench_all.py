@@ -3,7 +3,7 @@
 Runs the ``main`` of bench_warping, bench_ssim, bench_geometry, bench_losses and bench_cspn (each
 times its Warp op against its PyTorch reference eager, CUDA-graph replayed and torch.compile'd,
 forward, backward and both) one size at a time, the paper's training size first, and
-bench_train_step after the first size. It measures the copy bandwidth once, adds each op's memory
+bench_train_step once, during the first size. It measures the copy bandwidth once, adds each op's memory
 floor to every row (bench/floor.py), prints one combined table last (bench/summarize.py's: per op,
 size and mode the best time of each kind, the speed-ups of the fastest Warp variant and the floor's
 share of it) and writes one JSON, ``<out>/<card-slug>_<date>.json``, rewritten after every part so
@@ -63,13 +63,18 @@ class Part:
         return mod.main(argv)
 
 
+# Order: geometry and losses last, and the training step before them: their torch+graph variants
+# capture references that synchronise with the host (torch.linalg.inv in rigid_flow_ref, .item()
+# in berhu_ref); those captures are expected to fail, and should one leave the CUDA context
+# unusable, the other figures are in by then.
 PARTS = [
     Part("warping", "bench.bench_warping", ("bilinear_warp",), "bench.bench_warping"),
     Part("ssim", "bench.bench_ssim", ("ssim", "photometric_error"), "bench.bench_ssim"),
+    Part("cspn", "bench.bench_cspn", ("cspn_propagate",), "bench.bench_cspn"),
     Part("geometry", "bench.bench_geometry", ("backproject", "rigid_flow", "depth_normals"), "bench.bench_geometry"),
     Part("losses", "bench.bench_losses", ("berhu", "edge_aware_smoothness"), "bench.bench_geometry"),
-    Part("cspn", "bench.bench_cspn", ("cspn_propagate",), "bench.bench_cspn"),
 ]
+TRAIN_BEFORE = ("geometry", "losses")
 # Rows of scripts that time a single op do not name it.
 SINGLE_OP = {p.name: p.ops[0] for p in PARTS if len(p.ops) == 1}
 
@@ -228,22 +233,22 @@ def main(argv=None) -> dict:
         reps = args.reps if "--reps" in given or device.type != "cuda" else REPS.get(size, DEFAULT_REPS)
         sub_argv = ["--device", str(device), "--reps", str(reps), "--warmup", str(args.warmup)]
         sub_argv += ["--tiny"] if args.tiny else []
-        for part, ops in parts:
-            run_part(part.name, size_name(size), lambda: _with_size(part, size, lambda: part.run(sub_argv, ops)))
-        if k == 0 and run_train:
-            from bench import bench_train_step
+        for part, ops in parts + [(None, None)]:
+            if k == 0 and run_train and (part is None or part.name in TRAIN_BEFORE):
+                from bench import bench_train_step
 
-            train_argv = ["--device", str(device)] + (["--tiny"] if args.tiny else [])
-            run_part(TRAIN_STEP, "config", lambda: bench_train_step.main(train_argv))
-    if run_train and not sizes:
-        log.warning("no size selected: the training step did not run")
+                train_argv = ["--device", str(device)] + (["--tiny"] if args.tiny else [])
+                run_part(TRAIN_STEP, "config", lambda: bench_train_step.main(train_argv))
+                run_train = False
+            if part is not None:
+                run_part(part.name, size_name(size), lambda: _with_size(part, size, lambda: part.run(sub_argv, ops)))
 
     record["complete"] = True
     record["seconds"] = elapsed()
     save()
-    log.info("\n== bench_all: combined results (%s, copy %.0f GB/s; ms, x = speed-up of the fastest Warp variant) ==",
-             env["card"], bandwidth["gb_per_s"])  # fmt: skip
-    print_table(summarize.summary_rows(record["results"]), summarize.SUMMARY_COLUMNS)
+    log.info("\n== bench_all: combined results on %s (median ms; x_*: speed-up of the fastest Warp variant over "
+             "each PyTorch kind; floor%%: floor at %.0f GB/s / fastest Warp time) ==", env["card"], bandwidth["gb_per_s"])  # fmt: skip
+    log.info(summarize.text_table(summarize.summary_rows(record["results"])))
     train = summarize.train_rows(record["results"])
     if train:
         log.info("\n== training step (stage 3), ops warp vs torch ==")
@@ -252,9 +257,10 @@ def main(argv=None) -> dict:
         log.warning("failed: %s", line)
     if record["skipped"]:
         todo = sorted({s["part"] for s in record["skipped"]})
-        todo_sizes = sorted({s["size"] for s in record["skipped"]})
-        log.warning("skipped for time: %s; run them with:\n  PYTHONPATH=. python bench/bench_all.py --out %s "
-                    "--only %s --sizes %s", record["skipped"], args.out, ",".join(todo), ",".join(todo_sizes))  # fmt: skip
+        todo_sizes = sorted({s["size"] for s in record["skipped"] if s["part"] != TRAIN_STEP})
+        command = f"PYTHONPATH=. python bench/bench_all.py --out {args.out} --only {','.join(todo)}"
+        command += f" --sizes {','.join(todo_sizes)}" if todo_sizes else ""
+        log.warning("skipped for time: %s; run them with (then summarize both files):\n  %s", record["skipped"], command)
     if args.tiny:
         log.info("(--tiny: CPU timings of tiny sizes, a smoke test, not a speed measurement)")
     log.info("%.0f s in all%s", record["seconds"], f"; wrote {path}" if path else "")

@@ -82,20 +82,23 @@ def failures(rows: list[dict]) -> list[str]:
     ]
 
 
-def _cell(v) -> str:
+def _cell(v, column: str = "") -> str:
+    """Three significant digits; shares as percentages."""
     if v is None:
         return "–"
     if isinstance(v, float):
         if not math.isfinite(v):
             return str(v)
-        return f"{v:.3f}" if abs(v) < 100 else f"{v:.1f}"
+        if column.endswith("share"):
+            return f"{100 * v:.2g} %"
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
     return str(v)
 
 
 def markdown_table(rows: list[dict], columns: list[str], headers: dict | None = None) -> str:
     headers = headers or {}
     lines = ["| " + " | ".join(headers.get(c, c) for c in columns) + " |", "|" + " --- |" * len(columns)]
-    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    lines += ["| " + " | ".join(_cell(r.get(c), c) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
 
 
@@ -106,6 +109,37 @@ SUMMARY_HEADERS = {
 }  # fmt: skip
 
 
+TEXT_COLUMNS = ["op", "mode", *KINDS, *SPEEDUP_OVER, "floor_share"]
+TEXT_HEADERS = {"torch.compile": "compile", "floor_share": "floor%"}
+
+
+def text_table(summary: list[dict]) -> str:
+    """``summary_rows`` as compact plain text, one section per size (a console's last lines are few)."""
+
+    def fmt(v, col):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{100 * v:.2g}" if col == "floor_share" else f"{v:.3g}"
+        return str(v)
+
+    header = [TEXT_HEADERS.get(c, c) for c in TEXT_COLUMNS]
+    cells = {}
+    for r in summary:
+        cells.setdefault(r["size"], []).append([fmt(r.get(c), c) for c in TEXT_COLUMNS])
+    every = [header] + [row for rows in cells.values() for row in rows]
+    widths = [max(len(row[i]) for row in every) for i in range(len(header))]
+
+    def line(row):
+        return " ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip()
+
+    out = [line(header)]
+    for size, rows in cells.items():
+        out.append(f"-- {size}")
+        out += [line(row) for row in rows]
+    return "\n".join(out)
+
+
 def load(paths: list[str | Path]) -> dict:
     """The records of ``paths`` merged: the first one's environment, everyone's rows."""
     records = [json.loads(Path(p).read_text()) for p in paths]
@@ -113,7 +147,11 @@ def load(paths: list[str | Path]) -> dict:
     if len(cards) > 1:
         raise ValueError(f"the files come from different cards {sorted(cards)}; summarize each card on its own")
     merged = dict(records[0])
-    merged["results"] = [row for r in records for row in r["results"]]
+    # A variant measured in several files (a re-run) counts once: the last file's figure.
+    latest = {}
+    for row in (row for r in records for row in r["results"]):
+        latest[tuple(row.get(k) for k in ("op", "part", "B", "H", "W", "impl", "mode"))] = row
+    merged["results"] = list(latest.values())
     done = {(row.get("part"), f"{row['B']}x{row['H']}x{row['W']}") for row in merged["results"] if "B" in row}
     done |= {(row.get("part"), "config") for row in merged["results"] if row.get("op") == "train_step"}
     merged["skipped"] = [s for r in records for s in r.get("skipped", []) if (s["part"], s["size"]) not in done]

@@ -32,7 +32,8 @@ def test_bench_all_tiny_runs_and_prints_the_table(tiny_run):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     tail = proc.stdout[proc.stdout.index("== bench_all: combined results") :]
     header = next(line for line in tail.splitlines() if line.startswith("op "))
-    assert header.split() == summarize.SUMMARY_COLUMNS
+    assert header.split() == [summarize.TEXT_HEADERS.get(c, c) for c in summarize.TEXT_COLUMNS]
+    assert "\n-- 2x12x16\n" in tail
     for op in kernels.__all__:
         assert f"\n{op} " in tail, f"{op} missing from the combined table"
     assert "== training step" in tail
