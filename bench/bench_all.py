@@ -246,6 +246,15 @@ def main(argv=None) -> dict:
     record["complete"] = True
     record["seconds"] = elapsed()
     save()
+    # What failed or was skipped first, the tables last (a console keeps the last lines).
+    for line in summarize.failures(record["results"]):
+        log.warning("failed: %s", line[:200])
+    if record["skipped"]:
+        todo = sorted({s["part"] for s in record["skipped"]})
+        todo_sizes = sorted({s["size"] for s in record["skipped"] if s["part"] != TRAIN_STEP})
+        command = f"PYTHONPATH=. python bench/bench_all.py --out {args.out} --only {','.join(todo)}"
+        command += f" --sizes {','.join(todo_sizes)}" if todo_sizes else ""
+        log.warning("skipped for time: %s; run them with (then summarize both files):\n  %s", record["skipped"], command)
     log.info("\n== bench_all: combined results on %s (median ms; x_*: speed-up of the fastest Warp variant over "
              "each PyTorch kind; floor%%: floor at %.0f GB/s / fastest Warp time) ==", env["card"], bandwidth["gb_per_s"])  # fmt: skip
     log.info(summarize.text_table(summarize.summary_rows(record["results"])))
@@ -253,14 +262,6 @@ def main(argv=None) -> dict:
     if train:
         log.info("\n== training step (stage 3), ops warp vs torch ==")
         print_table(train, summarize.TRAIN_COLUMNS)
-    for line in summarize.failures(record["results"]):
-        log.warning("failed: %s", line)
-    if record["skipped"]:
-        todo = sorted({s["part"] for s in record["skipped"]})
-        todo_sizes = sorted({s["size"] for s in record["skipped"] if s["part"] != TRAIN_STEP})
-        command = f"PYTHONPATH=. python bench/bench_all.py --out {args.out} --only {','.join(todo)}"
-        command += f" --sizes {','.join(todo_sizes)}" if todo_sizes else ""
-        log.warning("skipped for time: %s; run them with (then summarize both files):\n  %s", record["skipped"], command)
     if args.tiny:
         log.info("(--tiny: CPU timings of tiny sizes, a smoke test, not a speed measurement)")
     log.info("%.0f s in all%s", record["seconds"], f"; wrote {path}" if path else "")

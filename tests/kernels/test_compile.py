@@ -179,7 +179,8 @@ def test_op_under_cuda_graph_capture(op):
     def step():
         return _forward_backward(fn, static, wrt, grad_out)
 
-    # Warm-up on a side stream (loads the Warp modules, primes the caching allocator), then capture.
+    # Warm-up on a side stream (loads the Warp modules, primes the caching allocator and the Warp
+    # view of that stream), then capture on it.
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
@@ -187,7 +188,7 @@ def test_op_under_cuda_graph_capture(op):
             step()
     torch.cuda.current_stream().wait_stream(side)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    with torch.cuda.graph(graph, stream=side):
         outs, grads = step()
 
     new_inputs = [t.detach() for t in _case(op, "cuda", seed=1)[1]]  # new values, same factory
