@@ -254,9 +254,11 @@ def main(argv=None) -> dict:
         todo_sizes = sorted({s["size"] for s in record["skipped"] if s["part"] != TRAIN_STEP})
         command = f"PYTHONPATH=. python bench/bench_all.py --out {args.out} --only {','.join(todo)}"
         command += f" --sizes {','.join(todo_sizes)}" if todo_sizes else ""
-        log.warning("skipped for time: %s; run them with (then summarize both files):\n  %s", record["skipped"], command)
+        log.warning("skipped for time: %s; run them with (then summarize both files):\n  %s",
+                    record["skipped"], command)
     log.info("\n== bench_all: combined results on %s (median ms; x_*: speed-up of the fastest Warp variant over "
-             "each PyTorch kind; floor%%: floor at %.0f GB/s / fastest Warp time) ==", env["card"], bandwidth["gb_per_s"])  # fmt: skip
+             "each PyTorch kind; floor%%: floor at %.0f GB/s / fastest Warp time) ==",
+             env["card"], bandwidth["gb_per_s"])  # fmt: skip
     log.info(summarize.text_table(summarize.summary_rows(record["results"])))
     train = summarize.train_rows(record["results"])
     if train:

@@ -255,7 +255,8 @@ def run(args, overrides=()) -> list[dict]:
 
 def _add_arguments(p):
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override on top of configs/full.yaml, e.g. data.batch_size=32 (repeatable)")  # fmt: skip
+                   help="config override on top of configs/full.yaml, e.g. data.batch_size=32 "
+                        "(repeatable)")  # fmt: skip
 
 
 def main(argv=None):

@@ -27,11 +27,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import logging
 
 import torch
-
-log = logging.getLogger("bench.floor")
 
 C = "C"  # the benchmark's channel count
 
@@ -182,7 +179,8 @@ def main(argv=None):
     print(markdown_table())
     if args.measure:
         bw = measure_copy_bandwidth(torch.device(args.device))
-        print(f"\ncopy bandwidth on {args.device}: {bw['gb_per_s']:.1f} GB/s (read + write, {bw['bytes_per_copy'] / 2**30:.2f} GiB per copy)")
+        gib = bw["bytes_per_copy"] / 2**30
+        print(f"\ncopy bandwidth on {args.device}: {bw['gb_per_s']:.1f} GB/s (read + write, {gib:.2f} GiB per copy)")
 
 
 if __name__ == "__main__":

@@ -173,7 +173,8 @@ def markdown(record: dict) -> str:
     ]
     train = train_rows(record["results"])
     if train:
-        parts += ["Training step (stage 3, `configs/full.yaml`), ops: warp vs torch:", markdown_table(train, TRAIN_COLUMNS)]
+        parts += ["Training step (stage 3, `configs/full.yaml`), ops: warp vs torch:",
+                  markdown_table(train, TRAIN_COLUMNS)]
     fails = failures(record["results"])
     if fails:
         parts.append("Failed variants:\n\n" + "\n".join(f"- {f}" for f in fails))

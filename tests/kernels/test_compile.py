@@ -32,7 +32,8 @@ def _case(op: str, device="cpu", seed=0):
     dev = torch.device(device)
     torch.manual_seed(seed)  # the factories that draw from the global generator
     if op == "bilinear_warp":
-        return lambda im, fl: WARP_OPS.bilinear_warp(im, fl, "zeros"), make_warp(B, 3, H, W, F32, dev, 1.5, seed=seed), (0, 1)
+        fn = lambda im, fl: WARP_OPS.bilinear_warp(im, fl, "zeros")  # noqa: E731
+        return fn, make_warp(B, 3, H, W, F32, dev, 1.5, seed=seed), (0, 1)
     if op in ("ssim", "photometric_error"):
         return getattr(WARP_OPS, op), make_pair(B, 3, H, W, F32, dev, seed=seed), (0, 1)
     if op == "berhu":
@@ -49,7 +50,8 @@ def _case(op: str, device="cpu", seed=0):
         return WARP_OPS.rigid_flow, inputs, (0, 2)
     if op == "cspn_propagate":
         # 3 steps: one fused two-step launch and one single step.
-        return lambda f, a, s, m: WARP_OPS.cspn_propagate(f, a, s, m, 3), make_cspn(B, 2, H, W, F32, dev, seed=seed), (0, 1)
+        fn = lambda f, a, s, m: WARP_OPS.cspn_propagate(f, a, s, m, 3)  # noqa: E731
+        return fn, make_cspn(B, 2, H, W, F32, dev, seed=seed), (0, 1)
     raise KeyError(op)
 
 
