@@ -1,4 +1,4 @@
-"""Benchmark of kernels.ssim (ssim, photometric_error) against the plain-torch references.
+"""Benchmark of kernels.photometric (ssim, photometric_error) against the plain-torch references.
 
 Times the forward, the backward (of a forward done beforehand) and both, gradients to both images,
 at 8x192x256, 32x192x256 and 4x480x640, C = 3, float32, for each op and
@@ -68,7 +68,7 @@ def runners(impl, sets, grads, mode):
 def implementations(op: str, device: torch.device) -> dict:
     """name -> (function (a, b) -> output, captured in a CUDA graph?) for ``op``."""
     import kernels.reference as reference
-    import kernels.ssim as ssim
+    import kernels.photometric as ssim
 
     impl, ref = getattr(ssim, op), getattr(reference, f"{op}_ref")
     impls = {"warp": (impl, False), "torch": (ref, False)}

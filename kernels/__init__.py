@@ -20,8 +20,8 @@ Ops (module, determinism):
 op                         module                 backward
 =========================  =====================  ==========================================
 ``bilinear_warp``          ``kernels.warping``    see its docstring
-``ssim``                   ``kernels.ssim``       gather form, bit-reproducible
-``photometric_error``      ``kernels.ssim``       gather form, bit-reproducible
+``ssim``                   ``kernels.photometric`` gather form, bit-reproducible
+``photometric_error``      ``kernels.photometric`` gather form, bit-reproducible
 ``berhu``                  ``kernels.losses``     see its docstring
 ``edge_aware_smoothness``  ``kernels.losses``     see its docstring
 ``backproject``            ``kernels.geometry``   per pixel + a matmul reduction, reproducible
@@ -38,8 +38,8 @@ import importlib
 
 _HOME = {
     "bilinear_warp": "warping",
-    "ssim": "ssim",
-    "photometric_error": "ssim",
+    "ssim": "photometric",
+    "photometric_error": "photometric",
     "berhu": "losses",
     "edge_aware_smoothness": "losses",
     "backproject": "geometry",

@@ -1,7 +1,19 @@
 """CSPN propagation: a 3x3 affinity diffusion of a field with seeds re-imposed at every step.
 
-Kernels (all ``enable_backward=False``, generic over ``wp.Float``, one thread per (b, y, x) looping
-over the channels, so the nine weights of a pixel are read once for all channels):
+Two implementations of one op, chosen per call by :func:`use_tiled` (module setting ``VARIANT``);
+they share the checkpoint schedule and the per-pixel arithmetic, and agree to rounding (the
+forwards bitwise on the CPU backend).
+
+``tiled`` (CUDA; the CPU only with ``wp.config.enable_cpu_blocks``, see below): one launch per
+checkpoint segment, each fusing up to ``FUSE`` = 4 steps in shared memory.
+
+* ``cspn_fwd_tiled``  up to 4 steps of one tile (forward; the first launch also seeds ``flow0``).
+* ``cspn_bwd_tiled``  one segment of the backward: recomputes the segment's states from its
+  checkpoint, runs its adjoint steps, accumulates the weight gradient, and in the last launch
+  chains it through the normalisation into the affinity gradient.
+
+``step`` (the CPU default, and CUDA devices with too little shared memory): one thread per (b, y, x)
+looping over the channels, so the nine weights of a pixel are read once for all channels.
 
 * ``cspn_prepare``      normalised 3x3 weights ``w`` (B, 9, H, W) from the raw affinity, and the
   seeded initial state ``(1 - m) x + m s`` (or the masked ``(1 - m) x`` upstream gradient).
@@ -11,8 +23,57 @@ over the channels, so the nine weights of a pixel are read once for all channels
 * ``cspn_grad_weights`` the per-pixel gradient of the 3x3 weights, accumulated over one segment.
 * ``cspn_weights_bwd``  the per-pixel adjoint of the normalisation (through ``|a|`` and the max).
 
-The weights are stored as a 3x3 stencil, channel ``k`` at offset ``(k // 3 - 1, k % 3 - 1)``, so
-the centre weight is channel 4 and the affinity channel ``n`` is stencil channel ``n + n // 4``.
+The weights are a 3x3 stencil, channel ``k`` at offset ``(k // 3 - 1, k % 3 - 1)``, so the centre
+weight is channel 4 and the affinity channel ``n`` is stencil channel ``n + n // 4``.
+
+Tiled kernels. A block of ``TILE_BLOCK`` = 320 threads owns a ``TILE_H`` x ``TILE_COLS`` = 32 x 40
+tile: its ``INNER_H`` x ``INNER_W`` = 24 x 32 output pixels and a halo of ``FUSE`` = 4 pixels. Thread
+``lane`` owns the ``TILE_ROWS`` = 4 pixels of column ``lane % 40``, rows ``4 (lane // 40) + 0..3``,
+and keeps their weights, mask and seeds in registers; only the field, which the neighbours read,
+goes through shared memory (a ping-pong pair of slots, each written with one ``tile_assign`` of the
+threads' values, whose barrier orders the steps). Replicate padding: a tap reads the tile position
+of the clamped *image* coordinate, exactly as the global kernels; taps that would leave the tile
+(only on its outer ring, at interior tile edges) are clamped into it, which spoils one more ring per
+step, so after n <= 4 steps the 24 x 32 interior is exact. Pixels of a tile that lie outside the
+image are computed but never read by a pixel inside it, and never written. The backward is the same
+stencil run backwards: its gather weights ``A_j(p) = sum_k [clamp(p + r_j + off_k) = p] w_k(p + r_j)``
+(the weights of the neighbours ``p + r_j`` whose clamped taps land on ``p``, replicate padding
+folded in) are built once per launch from the weights staged in shared memory, after which every
+adjoint step is ``U_t(p) = (1 - m(p)) sum_j A_j(p) U_{t+1}(p + r_j)``. The segment's states
+F_s .. F_{s+L-1} are recomputed in shared memory (one slot each), and each thread accumulates the
+nine weight gradients of its pixels in registers over the channels and steps of the segment: no
+atomics anywhere. Shared memory per block: forward 2 slots = 10 KiB (float32), backward 9 slots =
+45 KiB (float32; float64 twice that, which H100 / A100 / RTX 40 allow per block).
+
+On the CPU, tiles run one thread per block unless ``wp.config.enable_cpu_blocks`` lets Warp run
+the 320 lanes of a block as cooperative fibers; the tiled kernels need the real block (each lane
+owns its pixels), so without it the CPU uses the ``step`` kernels. The tests turn it on to run the
+tiled kernels, barriers included, on the CPU.
+
+Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 steps, one H100):
+
+* Sizes: one state 3.1 MB, affinity 12.6 MB, the 9-channel weights 14.2 MB, seeds 3.1 MB, mask
+  1.6 MB. A step is 9 FMAs per pixel and channel: 14 MFLOP, nothing for a GPU; the op is bound by
+  memory traffic, launches and instruction issue.
+* ``step``: every step re-reads the 9-channel weights and the state and writes a state (~25 MB
+  of L2/HBM traffic), and fwd + bwd takes ~47 launches (9 + 38) of 7-15 us host time each.
+* Per-thread cone recompute (``cspn_step2`` for k = 2): fusing k steps that way costs
+  sum_{i<k} (2i + 1)^2 pixel-steps per output pixel (84 for k = 4), each with the 9 weights of
+  its pixel, against (32 * 40) / (24 * 32) * 4 = 6.7 pixel-steps for the shared-memory tile.
+  Rejected beyond k = 2.
+* ``tiled``: a launch reads affinity, mask, seeds and the state of its tile once (13 floats per
+  pixel, 1.67x for the halo: ~34 MB, ~21 MB of it distinct, L2-resident between the launches of
+  one call) and writes one state (3.1 MB); the 4 steps run in shared memory, ~5 shared accesses
+  per pixel-step (the 3x3 window over a thread's 4 rows is 18 loads) instead of 9 global taps
+  plus 9 weights. Fwd + bwd = 8 launches for S = 16 (4 forward, 4 backward), instead of ~47;
+  weights are normalised on the fly from the raw 8 affinities (no 9-channel weight buffer), the
+  seeding of ``flow0`` is done by the first forward launch, the masking of the upstream gradient
+  by the first backward launch and the normalisation adjoint by the last one.
+* Expected H100 time, from instruction counts (each thread issues ~1.1k instructions per forward
+  launch and ~2.4k per backward launch, 512 blocks at this size, 2 resp. 1 resident per SM):
+  ~8-10 us per forward launch, ~20-25 us per backward launch, so fwd + bwd ~0.12-0.15 ms of GPU
+  time. Eagerly the host side (launches, tensor conversions, torch dispatch) is of the same order;
+  CUDA-graph replay removes it. Unmeasured here (no GPU): see ``bench/bench_cspn.py``.
 """
 from __future__ import annotations
 
@@ -21,15 +82,74 @@ import numbers
 
 import torch
 
-from ._warp import check_like, check_tensor, launch, wp
+from ._warp import _warp_stream, check_like, check_tensor, declare_float_overloads, launch, to_wp, wp, wp_device
 
 CSPN_EPS = 1e-8  # the floor of the normaliser sum_m |a_m|, as in kernels.reference
-# Forward steps per launch between stored states: 2 (cspn_step2) or 1 (cspn_step). A module
-# setting, read at call time, so benchmarks can compare the two; results agree to rounding.
+
+# Which kernels run the op: "auto" (``tiled`` where it can run, else ``step``), "tiled" (raise where
+# it cannot) or "step". A module setting read at call time, so tests and benchmarks can compare.
+VARIANT = "auto"
+# Forward steps per launch of the ``step`` variant: 2 (cspn_step2) or 1 (cspn_step).
 STEPS_PER_LAUNCH = 2
 
+# Tile geometry of the tiled kernels (compile-time constants of their Warp modules).
+FUSE = 4  # the most steps per tiled launch = the tile halo = the cap of the checkpoint interval
+TILE_ROWS = 4  # pixels per thread, stacked in one column
+TILE_STRIPS = 8  # threads per tile column
+TILE_COLS = 40  # tile width = threads per strip
+TILE_BLOCK = TILE_STRIPS * TILE_COLS
+TILE_H = TILE_STRIPS * TILE_ROWS
+INNER_H = TILE_H - 2 * FUSE  # output rows per tile
+INNER_W = TILE_COLS - 2 * FUSE  # output columns per tile
+FWD_SLOTS = 2  # shared-memory slots (one field tile each) of the forward: a ping-pong pair
+BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (ping-pong)
+_TILED_OPTIONS = {"block_dim": TILE_BLOCK}
+
 # ----------------------------------------------------------------------------------------------
-# kernels
+# per-pixel pieces shared by both variants
+
+
+@wp.func
+def _affinity_total(affinity: wp.array4d(dtype=wp.Float), b: int, y: int, x: int):
+    """sum_n |a_n| of pixel (y, x)."""
+    total = affinity.dtype(0.0)
+    for n in range(8):
+        total += wp.abs(affinity[b, n, y, x])
+    return total
+
+
+@wp.func
+def _stencil_weights(affinity: wp.array4d(dtype=wp.Float), b: int, y: int, x: int):
+    """The nine normalised weights of pixel (y, x) in stencil order (centre 4), as a vector."""
+    w = wp.vector(length=9, dtype=affinity.dtype)
+    norm = wp.max(_affinity_total(affinity, b, y, x), affinity.dtype(CSPN_EPS))
+    wsum = affinity.dtype(0.0)
+    for n in range(8):
+        wn = affinity[b, n, y, x] / norm
+        wsum += wn
+        w[n + n // 4] = wn
+    w[4] = affinity.dtype(1.0) - wsum
+    return w
+
+
+@wp.func
+def _affinity_grad(a: wp.Float, h: wp.Float, hw: wp.Float, total: wp.Float, eps: wp.Float, zero: wp.Float):
+    """dL/da_n of w_n = a_n / max(total, eps), w_c = 1 - sum_n w_n, from h_n = g_n - g_c and
+    hw = sum_m h_m w_m, g being dL/dw (the centre's share folded into h).
+
+    d total / d a_n = sign(a_n) while the floor is inactive (torch: sign(0) = 0, clamp passes at ==).
+    """
+    g = h
+    if total >= eps:
+        if a > zero:
+            g = g - hw
+        elif a < zero:
+            g = g + hw
+    return g / wp.max(total, eps)
+
+
+# ----------------------------------------------------------------------------------------------
+# step kernels
 
 
 @wp.kernel(enable_backward=False)
@@ -44,21 +164,12 @@ def cspn_prepare(
     x_seeded: wp.array4d(dtype=wp.Float),
 ):
     b, y, px = wp.tid()
-    zero = x.dtype(0.0)
-    one = x.dtype(1.0)
-    total = zero
-    for n in range(8):
-        total += wp.abs(affinity[b, n, y, px])
-    norm = wp.max(total, x.dtype(CSPN_EPS))
-    wsum = zero
-    for n in range(8):
-        wn = affinity[b, n, y, px] / norm
-        wsum += wn
-        w[b, n + n // 4, y, px] = wn
-    w[b, 4, y, px] = one - wsum
+    wv = _stencil_weights(affinity, b, y, px)
+    for k in range(9):
+        w[b, k, y, px] = wv[k]
     m = seed_mask[b, 0, y, px]
     for c in range(x.shape[1]):
-        v = (one - m) * x[b, c, y, px]
+        v = (x.dtype(1.0) - m) * x[b, c, y, px]
         if use_seeds != 0:
             v = v + m * seeds[b, c, y, px]
         x_seeded[b, c, y, px] = v
@@ -209,65 +320,337 @@ def cspn_weights_bwd(
 ):
     b, y, x = wp.tid()
     zero = w.dtype(0.0)
-    total = zero
-    for n in range(8):
-        total += wp.abs(affinity[b, n, y, x])
-    eps = w.dtype(CSPN_EPS)
-    norm = wp.max(total, eps)
+    total = _affinity_total(affinity, b, y, x)
     # w_c = 1 - sum_n w_n, so the total gradient of w_n is h_n = g_n - g_c.
     gc = grad_w[b, 4, y, x]
     hw = zero
     for n in range(8):
         hw += (grad_w[b, n + n // 4, y, x] - gc) * w[b, n + n // 4, y, x]
     for n in range(8):
-        a = affinity[b, n, y, x]
-        g = grad_w[b, n + n // 4, y, x] - gc
-        # d norm / d a_n = sign(a_n) while the floor is inactive (torch: sign(0) = 0, clamp passes at ==).
-        if total >= eps:
-            if a > zero:
-                g = g - hw
-            elif a < zero:
-                g = g + hw
-        grad_affinity[b, n, y, x] = g / norm
+        h = grad_w[b, n + n // 4, y, x] - gc
+        grad_affinity[b, n, y, x] = _affinity_grad(affinity[b, n, y, x], h, hw, total, w.dtype(CSPN_EPS), zero)
 
 
-# Declare the float32 and float64 overloads up front, so the module compiles once with both instead
-# of being rebuilt the first time each dtype is launched.
-_KERNELS = (cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_grad_weights, cspn_weights_bwd)
-for _kernel in _KERNELS:
-    for _dtype in (wp.float32, wp.float64):
-        _arrays = [a.label for a in _kernel.adj.args if wp.types.is_array(a.type)]
-        wp.overload(_kernel, {name: wp.array4d(dtype=_dtype) for name in _arrays})
+declare_float_overloads(cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn_grad_weights, cspn_weights_bwd)
 
 # ----------------------------------------------------------------------------------------------
-# checkpoint schedule
+# tiled kernels
+
+
+@wp.func
+def _tile_coord(g: int, origin: int, n: int, size: int) -> int:
+    """Tile index of the image index clamp(g, 0, n - 1) in a tile starting at ``origin``, clamped
+    into [0, size) too (only taps from the tile's outer ring, whose values never reach the
+    interior, need that)."""
+    return wp.clamp(wp.clamp(g, 0, n - 1) - origin, 0, size - 1)
+
+
+@wp.func
+def _slot_col(t: int, u: int) -> int:
+    """Shared-memory column of tile pixel (t, u): the lane owning it (a slot row is t % TILE_ROWS)."""
+    return (t // TILE_ROWS) * TILE_COLS + u
+
+
+@wp.func
+def _inner(t: int, origin: int, n: int, halo_end: int) -> bool:
+    """Whether tile index t (of a tile of ``halo_end + FUSE`` pixels) is an output pixel in the image."""
+    return t >= FUSE and t < halo_end and origin + t < n
+
+
+@wp.func
+def _lands(r: int, d: int, p: int, n: int) -> bool:
+    """clamp(q + d, 0, n - 1) == p for the pixel q = p + r, given 0 <= q < n: the tap d of q lands
+    on p. Written per case so that it folds to a constant wherever r and d are (unrolled) constants
+    and only border pixels are tested."""
+    if r != 0:
+        return d == -r
+    return d == 0 or (d == -1 and p == 0) or (d == 1 and p == n - 1)
+
+
+@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
+def cspn_fwd_tiled(
+    f_in: wp.array4d(dtype=wp.Float),
+    affinity: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    n_steps: int,
+    seed_input: int,
+    # outputs
+    f_seeded: wp.array4d(dtype=wp.Float),
+    f_out: wp.array4d(dtype=wp.Float),
+):
+    """``n_steps`` (<= FUSE) steps of one tile, from a seeded state (or, with ``seed_input``, from
+    flow0, seeding it first and writing the seeded F_0 to ``f_seeded``). Grid (B, tiles_y, tiles_x)."""
+    b, by, bx, lane = wp.tid()
+    H = f_in.shape[2]
+    W = f_in.shape[3]
+    one = f_in.dtype(1.0)
+    oy = by * INNER_H - FUSE  # image coordinates of tile pixel (0, 0)
+    ox = bx * INNER_W - FUSE
+    tx = lane % TILE_COLS
+    ty0 = (lane // TILE_COLS) * TILE_ROWS
+    gx = ox + tx
+    lx = wp.clamp(gx, 0, W - 1)  # loads of pixels outside the image read a valid one, never used
+    out_x = _inner(tx, ox, W, TILE_COLS - FUSE)
+    w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_in.dtype)
+    m = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+    for r in range(TILE_ROWS):
+        ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+        wr = _stencil_weights(affinity, b, ly, lx)
+        for k in range(9):
+            w[k, r] = wr[k]
+        m[r] = seed_mask[b, 0, ly, lx]
+    buf = wp.tile_zeros(shape=(wp.static(FWD_SLOTS * TILE_ROWS), TILE_BLOCK), dtype=f_in.dtype, storage="shared")
+    for c in range(f_in.shape[1]):
+        s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+        v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+        for r in range(TILE_ROWS):
+            ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+            s[r] = seeds[b, c, ly, lx]
+            v[r] = f_in[b, c, ly, lx]
+            if seed_input != 0:
+                v[r] = (one - m[r]) * v[r]
+                v[r] = v[r] + m[r] * s[r]
+                if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
+                    f_seeded[b, c, oy + ty0 + r, gx] = v[r]
+        wp.tile_assign(buf, wp.tile(v), offset=(0, 0))
+        for i in range(n_steps):
+            src = (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
+            for r in range(TILE_ROWS):
+                gy = oy + ty0 + r
+                acc = f_in.dtype(0.0)
+                for k in range(9):
+                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
+                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
+                    acc += w[k, r] * buf[src + t % TILE_ROWS, _slot_col(t, u)]
+                v[r] = (one - m[r]) * acc + m[r] * s[r]
+            wp.tile_assign(buf, wp.tile(v), offset=(TILE_ROWS - src, 0))
+        for r in range(TILE_ROWS):
+            if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
+                f_out[b, c, oy + ty0 + r, gx] = v[r]
+
+
+@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
+def cspn_bwd_tiled(
+    f_start: wp.array4d(dtype=wp.Float),
+    u_top: wp.array4d(dtype=wp.Float),
+    affinity: wp.array4d(dtype=wp.Float),
+    seeds: wp.array4d(dtype=wp.Float),
+    seed_mask: wp.array4d(dtype=wp.Float),
+    n_steps: int,
+    top_is_grad: int,
+    accumulate: int,
+    finish: int,
+    # outputs
+    u_out: wp.array4d(dtype=wp.Float),
+    grad_w: wp.array4d(dtype=wp.Float),
+    grad_affinity: wp.array4d(dtype=wp.Float),
+):
+    """The backward of one segment F_s -> F_{s+L} (L = ``n_steps`` <= FUSE) of one tile.
+
+    In: the checkpoint F_s (``f_start``) and U_{s+L} (``u_top``; with ``top_is_grad`` the upstream
+    gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out: U_s (``u_out``) and the weight
+    gradient of the segment, added to ``grad_w`` (read with ``accumulate``: the later segments' sum,
+    each pixel read and written by its own thread), or with ``finish`` chained through the
+    normalisation into ``grad_affinity`` instead.
+    """
+    b, by, bx, lane = wp.tid()
+    H = f_start.shape[2]
+    W = f_start.shape[3]
+    zero = f_start.dtype(0.0)
+    one = f_start.dtype(1.0)
+    oy = by * INNER_H - FUSE
+    ox = bx * INNER_W - FUSE
+    tx = lane % TILE_COLS
+    ty0 = (lane // TILE_COLS) * TILE_ROWS
+    gx = ox + tx
+    lx = wp.clamp(gx, 0, W - 1)
+    out_x = _inner(tx, ox, W, TILE_COLS - FUSE)
+    # Slots 0..8 hold the weights (read-only after this; in registers they would spill), then
+    # FUSE state slots and the adjoints' ping-pong pair.
+    buf = wp.tile_zeros(shape=(wp.static(BWD_SLOTS * TILE_ROWS), TILE_BLOCK), dtype=f_start.dtype, storage="shared")
+    w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
+    m = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+    for r in range(TILE_ROWS):
+        ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+        wr = _stencil_weights(affinity, b, ly, lx)
+        for k in range(9):
+            w[k, r] = wr[k]
+        m[r] = seed_mask[b, 0, ly, lx]
+    for k in range(9):
+        wp.tile_assign(buf, wp.tile(w[k]), offset=(k * TILE_ROWS, 0))
+    # The gather weights A_j(p), j over the neighbours q = p + r_j, from the staged weights of q.
+    wt = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
+    for r in range(TILE_ROWS):
+        ty = ty0 + r
+        gy = oy + ty
+        for j in range(9):
+            ry = j // 3 - 1
+            rx = j % 3 - 1
+            acc = zero
+            if gy + ry >= 0 and gy + ry < H and gx + rx >= 0 and gx + rx < W:
+                t = wp.clamp(ty + ry, 0, TILE_H - 1)
+                u = wp.clamp(tx + rx, 0, TILE_COLS - 1)
+                for k in range(9):
+                    if _lands(ry, k // 3 - 1, gy, H) and _lands(rx, k % 3 - 1, gx, W):
+                        acc += buf[k * TILE_ROWS + t % TILE_ROWS, _slot_col(t, u)]
+            wt[j, r] = acc
+    g = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
+    f0 = 9 * TILE_ROWS  # the first state slot
+    u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
+    for c in range(f_start.shape[1]):
+        s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+        v = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+        uv = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+        for r in range(TILE_ROWS):
+            ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+            s[r] = seeds[b, c, ly, lx]
+            v[r] = f_start[b, c, ly, lx]
+            uv[r] = u_top[b, c, ly, lx]
+            if top_is_grad != 0:
+                uv[r] = (one - m[r]) * uv[r]
+        # State slot j holds F_{s+j}, j < n_steps.
+        wp.tile_assign(buf, wp.tile(v), offset=(f0, 0))
+        for j in range(1, n_steps):
+            src = f0 + (j - 1) * TILE_ROWS
+            for r in range(TILE_ROWS):
+                gy = oy + ty0 + r
+                acc = zero
+                for k in range(9):
+                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
+                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
+                    acc += buf[k * TILE_ROWS + r, lane] * buf[src + t % TILE_ROWS, _slot_col(t, u)]
+                v[r] = (one - m[r]) * acc + m[r] * s[r]
+            wp.tile_assign(buf, wp.tile(v), offset=(f0 + j * TILE_ROWS, 0))
+        wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
+        for i in range(n_steps):
+            # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
+            fs = f0 + (n_steps - 1 - i) * TILE_ROWS
+            us = u0 + (i % 2) * TILE_ROWS
+            for r in range(TILE_ROWS):
+                gy = oy + ty0 + r
+                for k in range(9):
+                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
+                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
+                    g[k, r] = g[k, r] + uv[r] * buf[fs + t % TILE_ROWS, _slot_col(t, u)]
+            for r in range(TILE_ROWS):
+                ty = ty0 + r
+                acc = zero
+                for j in range(9):
+                    t = wp.clamp(ty + j // 3 - 1, 0, TILE_H - 1)
+                    u = wp.clamp(tx + j % 3 - 1, 0, TILE_COLS - 1)
+                    acc += wt[j, r] * buf[us + t % TILE_ROWS, _slot_col(t, u)]
+                uv[r] = (one - m[r]) * acc
+            wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + TILE_ROWS - us, 0))
+        for r in range(TILE_ROWS):
+            if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
+                u_out[b, c, oy + ty0 + r, gx] = uv[r]
+    for r in range(TILE_ROWS):
+        gy = oy + ty0 + r
+        if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
+            gk = wp.vector(length=9, dtype=f_start.dtype)
+            for k in range(9):
+                gk[k] = g[k, r]
+                if accumulate != 0:
+                    gk[k] = grad_w[b, k, gy, gx] + gk[k]
+                if finish == 0:
+                    grad_w[b, k, gy, gx] = gk[k]
+            if finish != 0:
+                total = _affinity_total(affinity, b, gy, gx)
+                hw = zero
+                for n in range(8):
+                    hw += (gk[n + n // 4] - gk[4]) * buf[(n + n // 4) * TILE_ROWS + r, lane]
+                for n in range(8):
+                    h = gk[n + n // 4] - gk[4]
+                    grad_affinity[b, n, gy, gx] = _affinity_grad(
+                        affinity[b, n, gy, gx], h, hw, total, f_start.dtype(CSPN_EPS), zero
+                    )
+
+
+declare_float_overloads(cspn_fwd_tiled, cspn_bwd_tiled)
+
+
+def tiled_smem_bytes(dtype: torch.dtype) -> int:
+    """Shared memory of the tiled backward block (the larger of the two kernels) for ``dtype``."""
+    return BWD_SLOTS * TILE_ROWS * TILE_BLOCK * torch.tensor([], dtype=dtype).element_size()
+
+
+def use_tiled(t: torch.Tensor) -> bool:
+    """Whether the op on ``t``'s device and dtype runs the tiled kernels (see ``VARIANT``).
+
+    Raises:
+        ValueError: ``VARIANT`` is not "auto", "tiled" or "step".
+        RuntimeError: ``VARIANT`` is "tiled" where the tiled kernels cannot run.
+    """
+    if VARIANT not in ("auto", "tiled", "step"):
+        raise ValueError(f"kernels.cspn.VARIANT must be 'auto', 'tiled' or 'step', got {VARIANT!r}")
+    if VARIANT == "step":
+        return False
+    if t.device.type == "cuda":
+        have = wp.get_device(wp_device(t)).max_shared_memory_per_block
+        need = tiled_smem_bytes(t.dtype)
+        ok, why = have >= need, f"its blocks need {need} bytes of shared memory, {t.device} has {have}"
+    else:
+        ok, why = bool(wp.config.enable_cpu_blocks), "on the CPU they need wp.config.enable_cpu_blocks"
+    if VARIANT == "tiled" and not ok:
+        raise RuntimeError(f"kernels.cspn.VARIANT = 'tiled' cannot run on {t.device} ({t.dtype}): {why}")
+    return ok
+
+
+def _launch_tiled(kernel, shape, inputs, device: torch.device) -> None:
+    """Launch a tiled kernel over the tiles of a (B, C, H, W) ``shape`` on torch's current stream
+    (``kernels._warp.launch`` with TILE_BLOCK threads per block)."""
+    B, _, H, W = shape
+    dim = (B, -(-H // INNER_H), -(-W // INNER_W))
+    args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    if device.type == "cuda":
+        stream = _warp_stream(device)
+        wp.launch_tiled(kernel, dim=dim, inputs=args, block_dim=TILE_BLOCK, device=stream.device, stream=stream)
+    else:
+        wp.launch_tiled(kernel, dim=dim, inputs=args, block_dim=TILE_BLOCK, device="cpu")
+
+
+# ----------------------------------------------------------------------------------------------
+# checkpoint schedule (shared by both variants)
 
 
 def checkpoint_interval(steps: int) -> int:
-    """Checkpoint spacing k = ceil(sqrt(steps)), which minimises ceil(steps / k) + k - 1 buffers."""
-    return max(1, math.ceil(math.sqrt(steps)))
+    """Checkpoint spacing k = min(ceil(sqrt(steps)), FUSE): ceil(sqrt) minimises the buffers
+    ceil(steps / k) + k - 1 of the step variant; FUSE lets a tiled launch do a whole segment."""
+    return max(1, min(math.ceil(math.sqrt(steps)), FUSE))
 
 
 def _n_checkpoints(steps: int) -> int:
     return -(-steps // checkpoint_interval(steps))
 
 
+def _segments(steps: int) -> list[tuple[int, int]]:
+    """(first step, length) of each checkpoint segment."""
+    k = checkpoint_interval(steps)
+    return [(s, min(k, steps - s)) for s in range(0, steps, k)]
+
+
 # ----------------------------------------------------------------------------------------------
 # torch ops
 
 
-@torch.library.custom_op("movingindoor::cspn_propagate", mutates_args=())
-def _cspn(
-    flow0: torch.Tensor, affinity: torch.Tensor, seeds: torch.Tensor, seed_mask: torch.Tensor, steps: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Returns the output F_S and the checkpoints (ceil(S / k), B, C, H, W) = F_0, F_k, F_2k, ..."""
+def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
+    # Convert the arguments every launch shares once (each conversion costs host time).
+    shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
+    f0 = to_wp(ckpt[0])
+    segments = _segments(steps)
+    for j, (_, n) in enumerate(segments):
+        src = flow0 if j == 0 else ckpt[j]
+        dst = out if j == len(segments) - 1 else ckpt[j + 1]
+        _launch_tiled(cspn_fwd_tiled, flow0.shape, [src, *shared, n, int(j == 0), f0, dst], flow0.device)
+
+
+def _forward_steps(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
     B, C, H, W = flow0.shape
     dev = flow0.device
     k = checkpoint_interval(steps)
-    ckpt = flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
     w = flow0.new_empty((B, 9, H, W))
     launch(cspn_prepare, (B, H, W), [affinity, flow0, seeds, seed_mask, 1, w, ckpt[0]], dev)
-    out = torch.empty_like(flow0)
     # The states the backward needs are F_k, F_2k, ... (checkpoints) and the output F_S; between
     # two of them the steps go through scratch buffers, two at a time when fused.
     stops = [(j * k, ckpt[j]) for j in range(1, ckpt.shape[0])] + [(steps, out)]
@@ -286,6 +669,18 @@ def _cspn(
             launch(cspn_step2 if n == 2 else cspn_step, (B, H, W), [src, w, seeds, seed_mask, dst], dev)
             src = dst
             t += n
+
+
+@torch.library.custom_op("movingindoor::cspn_propagate", mutates_args=())
+def _cspn(
+    flow0: torch.Tensor, affinity: torch.Tensor, seeds: torch.Tensor, seed_mask: torch.Tensor, steps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Returns the output F_S and the checkpoints (ceil(S / k), B, C, H, W) = F_0, F_k, F_2k, ..."""
+    B, C, H, W = flow0.shape
+    ckpt = flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
+    out = torch.empty_like(flow0)
+    forward = _forward_tiled if use_tiled(flow0) else _forward_steps
+    forward(flow0, affinity, seeds, seed_mask, steps, out, ckpt)
     return out, ckpt
 
 
@@ -295,15 +690,26 @@ def _(flow0, affinity, seeds, seed_mask, steps):
     return flow0.new_empty(flow0.shape), flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
 
 
-@torch.library.custom_op("movingindoor::cspn_propagate_bwd", mutates_args=())
-def _cspn_backward(
-    grad_out: torch.Tensor,
-    affinity: torch.Tensor,
-    seeds: torch.Tensor,
-    seed_mask: torch.Tensor,
-    ckpt: torch.Tensor,
-    steps: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity) -> None:
+    B, C, H, W = grad_out.shape
+    segments = _segments(steps)
+    n_seg = len(segments)
+    # grad_w carries the weight gradient of the later segments to the earlier ones; with one
+    # segment the (only) launch finishes straight into grad_affinity and never touches it.
+    grad_w = grad_out.new_empty((B, 9, H, W) if n_seg > 1 else (1, 9, 1, 1))
+    u_bufs = [to_wp(torch.empty_like(grad_out)) for _ in range(min(2, n_seg - 1))]
+    shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
+    outputs = [to_wp(grad_w), to_wp(grad_affinity)]
+    u_top = to_wp(grad_out)
+    for i, j in enumerate(reversed(range(n_seg))):
+        u_out = to_wp(grad_flow0) if j == 0 else u_bufs[i % 2]
+        flags = [int(i == 0), int(i > 0), int(j == 0)]  # top_is_grad, accumulate, finish
+        inputs = [ckpt[j], u_top, *shared, segments[j][1], *flags, u_out, *outputs]
+        _launch_tiled(cspn_bwd_tiled, grad_out.shape, inputs, grad_out.device)
+        u_top = u_out
+
+
+def _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity) -> None:
     B, C, H, W = grad_out.shape
     dev = grad_out.device
     k = checkpoint_interval(steps)
@@ -313,7 +719,6 @@ def _cspn_backward(
     u_seg = grad_out.new_empty((k, B, C, H, W))
     w = grad_out.new_empty((B, 9, H, W))
     grad_w = grad_out.new_empty((B, 9, H, W))
-    grad_flow0 = torch.empty_like(grad_out)
     # U_S = (1 - m) grad_out, the gradient of the last step's propagated value, tops the last segment.
     last = steps - (n_seg - 1) * k
     launch(cspn_prepare, (B, H, W), [affinity, grad_out, seeds, seed_mask, 0, w, u_seg[last - 1]], dev)
@@ -331,8 +736,22 @@ def _cspn_backward(
         # U_0 = (1 - m) dL/dF_0 is the gradient of flow0. (k = 1 only for S = 1, where j = 0.)
         dst = grad_flow0 if j == 0 else u_seg[k - 1]
         launch(cspn_step_bwd, (B, H, W), [u_seg[0], w, seed_mask, dst], dev)
-    grad_affinity = torch.empty_like(affinity)
     launch(cspn_weights_bwd, (B, H, W), [affinity, w, grad_w, grad_affinity], dev)
+
+
+@torch.library.custom_op("movingindoor::cspn_propagate_bwd", mutates_args=())
+def _cspn_backward(
+    grad_out: torch.Tensor,
+    affinity: torch.Tensor,
+    seeds: torch.Tensor,
+    seed_mask: torch.Tensor,
+    ckpt: torch.Tensor,
+    steps: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    grad_flow0 = torch.empty_like(grad_out)
+    grad_affinity = torch.empty_like(affinity)
+    backward = _backward_tiled if use_tiled(grad_out) else _backward_steps
+    backward(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
     return grad_flow0, grad_affinity
 
 
@@ -387,24 +806,23 @@ def cspn_propagate(
     with the centre, which folds the replicate padding in (a border pixel also receives the taps
     that clamp onto it); dL/dflow0 = U_0 and dL/dw_k(q) = sum_t sum_c U_{t+1}(q) F_t(clamp(q + off_k)),
     then chained through the normalisation per pixel. Every output element is written by one thread
-    in a fixed order: no atomics, and the same inputs give bitwise-identical outputs and gradients.
+    in a fixed order: no atomics, and the same inputs give bitwise-identical outputs and gradients
+    (on one device and variant; the two variants sum in different orders and agree to rounding).
     First-order only (the backward op is not itself differentiable).
 
-    Memory and compute (S = steps, k = ceil(sqrt(S)), one buffer = B*C*H*W elements): exact
+    Memory and compute (S = steps, k = min(ceil(sqrt(S)), 4), one buffer = B*C*H*W elements): exact
     checkpointing. The forward keeps only ceil(S / k) seeded states F_0, F_k, F_2k, ... for the
     backward (4 buffers for S = 16, instead of the 16 of storing every step; the plain-torch
     reference's autograd graph keeps several per step), besides references to ``affinity``,
-    ``seeds`` and ``seed_mask``. The backward walks the segments last to first: it recomputes a
-    segment's states from its checkpoint, runs the segment's adjoint steps, then accumulates the
-    weight gradient of the whole segment in one pass (one read-modify-write of the (B, 9, H, W)
-    weight gradient per segment, not per step); its scratch is one segment's states and gradients
-    (2k buffers) and two (B, 9, H, W) weight buffers. Cost: the forward does S steps
-    (``STEPS_PER_LAUNCH`` = 2 fuses pairs: 8 launches for S = 16), the backward S - ceil(S / k)
-    recomputed steps, S adjoint steps and ceil(S / k) weight-gradient passes, plus one
-    normalisation kernel each way and one normalisation-adjoint kernel: about 2S - sqrt(S) step
-    evaluations per training step; for S = 16, 9 forward and 38 backward launches (4 of them
-    checkpoint copies). The checkpoints are written under ``torch.no_grad()`` too (they are an
-    output of the custom op).
+    ``seeds`` and ``seed_mask``. The backward walks the segments last to first, recomputing each
+    segment's states from its checkpoint before running its adjoint steps and accumulating its
+    weight gradient. On CUDA (the ``tiled`` kernels, see the module docstring) one launch does a
+    whole segment in shared memory: S / k launches forward and S / k backward (4 + 4 for S = 16),
+    with a backward scratch of 2 buffers and one (B, 9, H, W) weight gradient. The ``step`` kernels
+    (the CPU) do one or two steps per launch, ~2S - S / k step evaluations per training step (9
+    forward and 38 backward launches for S = 16) with a scratch of 2k buffers and two (B, 9, H, W)
+    weight buffers. The checkpoints are written under ``torch.no_grad()`` too (they are an output
+    of the custom op).
 
     Args:
         flow0: (B, C, H, W) initial field.

@@ -185,7 +185,9 @@ def berhu(
     check_like("target", target, "pred", pred, dims=())
     if target.shape != pred.shape:
         raise ValueError(f"target must have pred's shape {tuple(pred.shape)}, got {_describe(target)}")
-    if not isinstance(threshold, (int, float)) or not math.isfinite(threshold) or threshold <= 0:
+    if not torch.compiler.is_compiling() and (
+        not isinstance(threshold, (int, float)) or not math.isfinite(threshold) or threshold <= 0
+    ):
         raise ValueError(f"threshold must be a finite number > 0, got {threshold!r}")
     if mask is not None:
         mask = check_tensor("mask", mask, channels=(1, pred.shape[1]), float_only=False)

@@ -60,7 +60,7 @@ def depth_pose_loss(
         teacher_flows: per source, SF-Net's flow (B, 2, H, W), or None for photometric-only training.
         weights: a LossConfig (flow, photo, depth_smooth, normal_smooth, ssim_alpha, berhu_threshold).
     """
-    K_inv = torch.linalg.inv(K)
+    K_inv = torch.linalg.inv_ex(K).inverse  # inv_ex: no host sync, so the step can be graph-captured
     terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
     for depth in depths:
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]

@@ -22,8 +22,7 @@ from tests.kernels.test_losses import make_regression, make_smoothness
 
 F32 = torch.float32
 B, H, W = 2, 6, 7
-# The public functions by name. (Not ``getattr(kernels, name)``: once the submodule kernels.ssim
-# is imported, the package attribute ``kernels.ssim`` is that module, not the function.)
+# The public functions by name.
 WARP_OPS = kernels.ops("warp")
 
 
@@ -128,12 +127,6 @@ def test_ops_with_dynamic_shapes():
     assert len(backend.graphs) == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="with dynamic=True a float default argument reaches math.isfinite as a SymFloat, which dynamo "
-    "cannot trace (kernels.ssim.photometric_error alpha, kernels.losses.berhu threshold); remove this "
-    "mark once the argument checks skip or avoid math.isfinite under tracing",
-)
 @pytest.mark.parametrize("op", ["photometric_error", "berhu"])
 def test_float_default_arguments_with_dynamic_shapes(op):
     torch._dynamo.reset()

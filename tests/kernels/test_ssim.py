@@ -1,4 +1,4 @@
-"""kernels.ssim (ssim, photometric_error) against the plain-torch references, on the CPU backend."""
+"""kernels.photometric (ssim, photometric_error) against the plain-torch references, on the CPU backend."""
 from __future__ import annotations
 
 import functools
@@ -10,7 +10,7 @@ from conftest import assert_close, noncontig
 
 from bench.bench_ssim import make_inputs
 from kernels.reference import SSIM_C1, SSIM_C2, photometric_error_ref, ssim_ref
-from kernels.ssim import (
+from kernels.photometric import (
     _photometric_error,
     _photometric_error_backward,
     _ssim,

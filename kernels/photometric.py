@@ -371,7 +371,10 @@ def photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float =
         term's derivative at target == warped is 0 (torch's convention for |.|).
     """
     target, warped = _check_pair("target", target, "warped", warped)
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha):
+    # (Under torch.compile a float argument may arrive as a symbolic float: the check is for eager.)
+    if not torch.compiler.is_compiling() and (
+        isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha)
+    ):
         raise TypeError(f"alpha must be a finite float, got {alpha!r} ({type(alpha).__name__})")
     return _photometric_error(target, warped, float(alpha))
 
