@@ -1,0 +1,72 @@
+"""End to end on the `tiny` synthetic set: all three stages and the evaluation; kill and resume."""
+import json
+
+import pytest
+import torch
+
+import train
+from data import synthetic
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    return synthetic.generate("tiny", 0, tmp_path_factory.mktemp("tiny") / "set", progress=False)
+
+
+def args(tiny_set, tmp_path, out, *extra):
+    return ["--config", "configs/tiny.yaml", "--out", str(out), "--set", f"data.root={tiny_set}",
+            "--set", f"data.cache_dir={tmp_path / 'cache'}", *extra]
+
+
+def test_all_stages_and_eval(tiny_set, tmp_path):
+    out = tmp_path / "run"
+    assert train.main(args(tiny_set, tmp_path, out)) == 0
+    for name in ("config.yaml", "meta.json", "stage1.pt", "stage3.pt", "filter.json", "metrics.json", "metrics.md"):
+        assert (out / name).exists(), name
+    for stage in ("stage1", "stage3"):
+        ck = torch.load(out / f"{stage}.pt", weights_only=True)
+        assert ck["done"] and ck["step"] == 6
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"stage1", "stage3"}
+    assert all(torch.isfinite(torch.tensor(r["train/loss"])) for r in records)
+    m = json.loads((out / "metrics.json").read_text())
+    assert 0 < m["depth"]["abs_rel"] < 1 and 0 <= m["depth"]["d1"] <= 1
+    assert set(m["flow"]) == {"sfnet", "dis"} and m["flow"]["dis"]["all"] > 0
+    assert "rot_deg" in m["pose"] and isinstance(m["collapsed"], bool)
+    assert "median scaling on" in m["protocol"] and "crop none" in m["protocol"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert {"git_commit", "torch", "warp"} <= set(meta)
+    with pytest.raises(SystemExit, match="already holds a run"):
+        train.main(args(tiny_set, tmp_path, out))
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch):
+    """Kill stage 1 after its step-3 checkpoint (at step 4), resume, finish: the step count and
+    Adam's per-parameter step continue from the checkpoint instead of restarting."""
+    out = tmp_path / "run"
+    real = train.infinite_batches
+
+    def dying(loader, start_step, seed):
+        for i, batch in enumerate(real(loader, start_step, seed)):
+            if start_step + i == 4:
+                raise Killed
+            yield batch
+
+    monkeypatch.setattr(train, "infinite_batches", dying)
+    with pytest.raises(Killed):
+        train.main(args(tiny_set, tmp_path, out, "--no-eval"))
+    ck = torch.load(out / "stage1.pt", weights_only=True)
+    assert ck["step"] == 3 and not ck["done"]
+    assert all(int(s["step"]) == 3 for s in ck["optimizer"]["state"].values())
+    monkeypatch.setattr(train, "infinite_batches", real)
+    with pytest.raises(SystemExit, match="--resume"):
+        train.main(args(tiny_set, tmp_path, out, "--no-eval"))
+    assert train.main(args(tiny_set, tmp_path, out, "--no-eval", "--resume")) == 0
+    ck = torch.load(out / "stage1.pt", weights_only=True)
+    assert ck["step"] == 6 and ck["done"]
+    assert all(int(s["step"]) == 6 for s in ck["optimizer"]["state"].values())
+    assert torch.load(out / "stage3.pt", weights_only=True)["done"]
