@@ -460,7 +460,9 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
                 batch = to_device(batch, rt.device)
                 flows = sfnet_flows(sfnet, batch)
                 for b, key in enumerate(batch["key"]):
-                    r = [is_pure_rotation(f[b].float().cpu().numpy(), cfg.filter.threshold) for f in flows]
+                    K = batch["K"][b].double().cpu().numpy() if cfg.filter.use_intrinsics else None
+                    r = [is_pure_rotation(f[b].float().cpu().numpy(), cfg.filter.threshold, K=K,
+                                          rotation_tol=cfg.filter.rotation_tol) for f in flows]
                     ratios[key] = [float(x[1]) for x in r]
                     if not any(x[0] for x in r):
                         kept.append(key)

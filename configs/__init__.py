@@ -98,6 +98,8 @@ class LossConfig:
 class FilterConfig:
     enabled: bool = True
     threshold: float = 0.2  # outlier ratio under which a pair is a pure rotation (paper: 20%)
+    use_intrinsics: bool = True  # also require a rotation-like homography (K^-1 H K); false = paper's test alone
+    rotation_tol: float = 0.005  # largest s_max / s_min - 1 of K^-1 H K for a rotation
 
 
 @dataclass(frozen=True)
