@@ -33,9 +33,11 @@ def assert_same(actual: torch.Tensor, expected: torch.Tensor, dtype: torch.dtype
 
     NaN, +Inf and -Inf must sit at exactly the same elements. The finite elements must agree within
     ``tol = TOL[dtype] * max(max |finite expected|, 1)``, or, given ``expected64`` (the reference
-    evaluated in float64 on the same inputs), ``actual`` must be at least as close to it as the
-    reference itself is, plus ``tol``: an ill-conditioned case (a cancellation amplified by a
-    clamp, zero-variance SSIM windows) then does not fail on rounding that the reference shares.
+    evaluated in float64 on the same inputs), ``actual`` must be within ``tol`` plus four times the
+    reference's own error of it: in an ill-conditioned case (z_s = 5.009 - 5 squared in a rigid-flow
+    gradient, zero-variance SSIM windows) float32 rounding is amplified, and a different but
+    equally valid order of operations may land a few times farther off than the reference did.
+    Float64 cases are always compared strictly (their rounding stays far below ``tol``).
     """
     assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} vs {tuple(expected.shape)}"
     a, e = actual.detach().to(torch.float64), expected.detach().to(torch.float64)
@@ -58,9 +60,9 @@ def assert_same(actual: torch.Tensor, expected: torch.Tensor, dtype: torch.dtype
         if bool(both.eq(fin).all()):
             ref_err = float((e[both] - e64[both]).abs().max())
             err64 = float((a[both] - e64[both]).abs().max())
-            assert err64 <= tol + ref_err, (
+            assert err64 <= tol + 4 * ref_err, (
                 f"{name}: max abs error {err:.3e} against the reference, {err64:.3e} against its float64 "
-                f"twin, which the reference itself misses by {ref_err:.3e}; tolerance {tol:.3e}")
+                f"twin, which the reference itself misses by {ref_err:.3e}; tolerance {tol:.3e} + 4x that")
             return
     raise AssertionError(f"{name}: max abs error {err:.3e} > {TOL[dtype]:.0e} * {tol / TOL[dtype]:.3e}")
 
@@ -116,4 +118,54 @@ def tiny_dataset(base: Path) -> Path:
     out = Path(base) / "tiny_seed0"
     if not (out / "meta.json").exists():
         synthetic.generate("tiny", 0, out, device="cpu", progress=False)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# training runs
+
+# The whole pipeline (seeds, stage 1 SF-Net, the rotation filter, stage 3), 3 + 3 steps at 32x32,
+# a checkpoint after every step, no pictures, deterministic ops.
+FULL_SHORT = [
+    "data.height=32",
+    "data.width=32",
+    "stage1.steps=3",
+    "stage3.steps=3",
+    "stage1.ckpt_every=1",
+    "stage3.ckpt_every=1",
+    "stage1.vis_every=100000",
+    "stage3.vis_every=100000",
+    "deterministic=true",
+]
+
+
+def train_cmd(out: Path, root: Path, cache: Path, sets=(), resume: bool = False) -> list[str]:
+    args = ["train.py", "--config", "configs/tiny.yaml", "--out", str(out), "--no-eval",
+            "--set", f"data.root={root}", "--set", f"data.cache_dir={cache}"]
+    for s in sets:
+        args += ["--set", s]
+    return args + (["--resume"] if resume else [])
+
+
+def run_finished(run: Path) -> bool:
+    """Both stage checkpoints exist and say done."""
+    try:
+        return all(torch.load(run / f"{s}.pt", map_location="cpu", weights_only=True)["done"]
+                   for s in ("stage1", "stage3"))
+    except (OSError, RuntimeError, KeyError):
+        return False
+
+
+def finished_run(base: Path, name: str = "reference", sets=tuple(FULL_SHORT)) -> Path:
+    """A finished FULL_SHORT run of the tiny set under ``base`` (trained once, then reused; callers
+    that modify it must copy it first)."""
+    import shutil
+
+    out = Path(base) / name
+    if run_finished(out):
+        return out
+    if out.exists():
+        shutil.rmtree(out)
+    proc = run_script(train_cmd(out, tiny_dataset(base), Path(base) / "cache", sets), timeout=900)
+    assert proc.returncode == 0, f"the reference run failed:\n{proc.stderr[-4000:]}"
     return out

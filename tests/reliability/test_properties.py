@@ -30,8 +30,6 @@ from reliability_support import assert_same
 import kernels
 from kernels import reference as R
 
-# The public ops by name through kernels.ops: the package attribute kernels.ssim becomes the
-# submodule once it is imported (see test_hostile.test_kernels_ssim_attribute_is_the_op).
 OPS = kernels.ops("warp")
 
 N_EXAMPLES = int(os.environ.get("RELIABILITY_EXAMPLES", "120"))
