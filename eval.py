@@ -274,7 +274,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
 
     run = Path(run)
     cfg = load_config(run / "config.yaml")
-    rt = T.Runtime(cfg.device)
+    rt = T.Runtime(cfg.device, single=True)
     root = T.dataset_root(cfg, rt)
     val = T.build_dataset(cfg, root, "val")
     depthnet, posenet, sfnet = _load_models(cfg, run, rt.device)
@@ -301,10 +301,11 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             rows.append(depth_metrics(pred[0, 0], gt[0, 0], ecfg.min_depth, ecfg.max_depth, ecfg.crop,
                                       ecfg.median_scaling))
         flows = T.sfnet_flows(sfnet, batch) if sfnet is not None else None
+        poses = T.source_poses(posenet, batch, flows) if "T_src_tgt" in batch else None
         for s in range(batch["images_src"].shape[1]):
             src = batch["images_src"][:, s]
-            if "T_src_tgt" in batch:
-                T_pred.append(posenet(tgt, src, flows[s] if flows is not None else None)["T_src_tgt"].cpu())
+            if poses is not None:
+                T_pred.append(poses[s].cpu())
                 T_true.append(batch["T_src_tgt"][:, s].cpu())
             if "T_src_tgt" in batch and "depth_tgt" in batch:
                 d_src = batch["depths_src"][:, s] if "depths_src" in batch else None

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import subprocess
 import sys
@@ -33,6 +32,7 @@ from models.losses import depth_pose_loss, depth_variation, sfnet_loss
 
 log = logging.getLogger("train")
 ROOT = Path(__file__).resolve().parent
+SYNC_LOG = os.environ.get("MOVINGINDOOR_SYNC_LOG") == "1"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -42,15 +42,16 @@ ROOT = Path(__file__).resolve().parent
 class Runtime:
     """Device and process-group facts of this process (single process or one rank of torchrun)."""
 
-    def __init__(self, device: str):
-        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
-        self.rank = int(os.environ.get("RANK", "0"))
+    def __init__(self, device: str, single: bool = False):
+        env = {} if single else os.environ
+        self.world_size = int(env.get("WORLD_SIZE", "1"))
+        self.rank = int(env.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         self.distributed = self.world_size > 1
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device == "cuda":
-            device = f"cuda:{self.local_rank}" if self.distributed else "cuda"
+            device = f"cuda:{self.local_rank}" if "LOCAL_RANK" in os.environ else "cuda"
         self.device = torch.device(device)
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
@@ -64,6 +65,23 @@ class Runtime:
     def barrier(self) -> None:
         if self.distributed:
             dist.barrier()
+
+    def all_true(self, flag: bool) -> bool:
+        """``flag`` on every rank (a collective: every rank must call it at the same point)."""
+        if not self.distributed:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MIN)
+        return bool(t.item() > 0)
+
+    def mean(self, values: dict) -> dict:
+        """Average scalar tensors over the ranks (a collective)."""
+        if not self.distributed:
+            return values
+        keys = sorted(values)
+        t = torch.stack([values[k].detach().float().reshape(()) for k in keys]).to(self.device)
+        dist.all_reduce(t)
+        return {k: v / self.world_size for k, v in zip(keys, t)}
 
     def wrap(self, model: torch.nn.Module) -> torch.nn.Module:
         if not self.distributed:
@@ -221,12 +239,9 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
 
     settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
     cache = SeedCache(default_cache_dir(cfg) / "seeds", settings)
-    out = {}
-    for turn in ("fill", "read") if rt.distributed else ("fill",):
-        if (turn == "fill") != rt.is_main:
-            rt.barrier() if turn == "read" else None
-            continue
-        t0 = time.time()
+
+    def collect() -> dict:
+        out, t0 = {}, time.time()
         for i in progress(range(len(dataset)), desc="seeds", disable=not rt.is_main):
             item = dataset[i]
             flows, masks = [], []
@@ -236,24 +251,24 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
                 flows.append(f)
                 masks.append(m)
             out[item["key"]] = (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))
-        if rt.is_main:
-            n = len(dataset) * len(cfg.data.offsets)
-            log.info("seeds: %d pairs (%d computed, %d cached) in %.1f s", n, cache.misses, cache.hits, time.time() - t0)
-        if turn == "fill":
-            rt.barrier()
-    return out
+        n = len(dataset) * len(cfg.data.offsets)
+        log.info("seeds: %d pairs (%d computed, %d cached) in %.1f s", n, cache.misses, cache.hits, time.time() - t0)
+        return out
+
+    out = collect() if rt.is_main else None
+    rt.barrier()
+    return out if out is not None else collect()  # other ranks: every pair is now a cache hit
 
 
 def infinite_batches(loader: DataLoader, start_step: int, seed: int):
-    """Batches in a deterministic order that depends only on (seed, step), so a resumed run
-    sees exactly the batches an uninterrupted one would have."""
+    """Batches in an order that depends only on (seed, step), so a resumed run sees exactly the
+    batches an uninterrupted one would have."""
     n = len(loader)
+    if n == 0:
+        raise ValueError(f"the training set has fewer items ({len(loader.dataset)}) than one batch")
     epoch, offset = divmod(start_step, n)
     while True:
-        if isinstance(loader.sampler, DistributedSampler):
-            loader.sampler.set_epoch(epoch)
-        else:
-            loader.generator.manual_seed(seed + epoch)
+        loader.sampler.set_epoch(epoch)
         for i, batch in enumerate(loader):
             if epoch == start_step // n and i < offset:
                 continue
@@ -262,13 +277,13 @@ def infinite_batches(loader: DataLoader, start_step: int, seed: int):
 
 
 def make_loader(cfg: Config, dataset: Dataset, rt: Runtime, shuffle=True) -> DataLoader:
-    per_rank = max(1, cfg.data.batch_size // rt.world_size)
-    if rt.distributed:
-        sampler = DistributedSampler(dataset, rt.world_size, rt.rank, shuffle=shuffle, seed=cfg.seed, drop_last=True)
-        return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    drop = len(dataset) >= per_rank
-    return DataLoader(dataset, per_rank, shuffle=shuffle, generator=gen, num_workers=cfg.data.num_workers, drop_last=drop)
+    """A DistributedSampler for every world size (1 included): global batch k holds the same items
+    whether one process or N processes (each taking batch_size / N of it) train."""
+    if cfg.data.batch_size % rt.world_size:
+        raise ConfigError(f"data.batch_size {cfg.data.batch_size} must be divisible by the {rt.world_size} processes")
+    per_rank = cfg.data.batch_size // rt.world_size
+    sampler = DistributedSampler(dataset, rt.world_size, rt.rank, shuffle=shuffle, seed=cfg.seed, drop_last=True)
+    return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -307,14 +322,30 @@ def build_depth_pose(cfg: Config):
     return depth, pose
 
 
+def _stack_sources(batch: dict, name: str) -> torch.Tensor | None:
+    """(B, S, ...) -> (S*B, ...), source-major."""
+    if name not in batch:
+        return None
+    x = batch[name]
+    return x.transpose(0, 1).reshape(-1, *x.shape[2:])
+
+
 def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
-    """SF-Net's flow_tgt_src for each source of the batch."""
-    flows = []
-    for s in range(batch["images_src"].shape[1]):
-        seeds = batch["seeds"][:, s] if "seeds" in batch else None
-        mask = batch["seed_mask"][:, s] if "seed_mask" in batch else None
-        flows.append(sfnet(batch["image_tgt"], batch["images_src"][:, s], seeds, mask)["flow"])
-    return flows
+    """SF-Net's flow_tgt_src for each source of the batch, from one forward over all sources
+    (one forward per step also keeps DistributedDataParallel's reducer simple)."""
+    S = batch["images_src"].shape[1]
+    tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
+    flow = sfnet(tgt, _stack_sources(batch, "images_src"), _stack_sources(batch, "seeds"),
+                 _stack_sources(batch, "seed_mask"))["flow"]
+    return list(flow.chunk(S))
+
+
+def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
+    """PoseNet's T_src_tgt (B, 4, 4) for each source, from one forward over all sources."""
+    S = batch["images_src"].shape[1]
+    tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
+    flow = torch.cat(flows) if flows is not None else None
+    return list(posenet(tgt, _stack_sources(batch, "images_src"), flow)["T_src_tgt"].chunk(S))
 
 
 def full_res_depths(out: dict, size) -> list[torch.Tensor]:
@@ -352,6 +383,13 @@ class Stage:
             "rng": torch.get_rng_state(),
         }
 
+    def _log_param_sums(self) -> None:
+        """Debug (``MOVINGINDOOR_SYNC_LOG=1``): per-rank parameter checksums after every step, to
+        check that the ranks of a distributed run hold identical weights."""
+        sums = [float(p.detach().double().sum()) for m in self.models.values() for p in m.parameters()]
+        with open(self.run / f"param_sums.rank{self.rt.rank}.jsonl", "a") as f:
+            f.write(json.dumps({"stage": self.name, "step": self.step, "sums": sums}) + "\n")
+
     def save(self) -> None:
         if self.rt.is_main:
             atomic_save(self.state(), self.path)
@@ -385,7 +423,7 @@ class Stage:
             batch = to_device(next(batches), self.rt.device)
             out = step_fn(batch)
             loss = out["loss"]
-            if not torch.isfinite(loss):
+            if not self.rt.all_true(bool(torch.isfinite(loss))):
                 # A NaN/Inf loss never reaches the weights: skip the step, and stop if it persists.
                 nan_run += 1
                 log.warning("%s step %d: non-finite loss (%s); step skipped", self.name, self.step, float(loss))
@@ -402,8 +440,11 @@ class Stage:
             self.optimizer.step()
             self.sched.step()
             self.step += 1
+            if SYNC_LOG:
+                self._log_param_sums()
             seen += batch["image_tgt"].shape[0] * self.rt.world_size
             if self.step % self.scfg.log_every == 0 or self.step == self.scfg.steps:
+                out = self.rt.mean(out)  # the global batch's losses under torchrun
                 rate = seen / max(time.time() - t0, 1e-9)
                 record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.sched.get_last_lr()[0]}
                 record.update({f"train/{k}": float(v.detach()) for k, v in out.items()})
@@ -508,7 +549,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
                 flows = [f.detach() for f in sfnet_flows(sfnet, batch)]
         out = depthnet(tgt)
         depths = full_res_depths(out, tgt.shape[-2:])
-        poses = [posenet(tgt, s_img, f)["T_src_tgt"] for s_img, f in zip(src, flows or [None] * len(src))]
+        poses = source_poses(posenet, batch, flows)
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss)
         losses["depth_cv"] = depth_variation(depths[0].detach())
         return losses
@@ -581,13 +622,12 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    rt = Runtime("auto")
-    setup_logging(rt.rank)
+    setup_logging(int(os.environ.get("RANK", "0")))
     try:
         cfg = load_config(args.config, args.set)
     except ConfigError as e:
         raise SystemExit(f"error: {e}") from None
-    rt = Runtime(cfg.device) if cfg.device != "auto" else rt
+    rt = Runtime(cfg.device)
     torch.manual_seed(cfg.seed + rt.rank)
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
