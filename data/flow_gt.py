@@ -96,7 +96,7 @@ def epnp_pose(
     K,
     *,
     settings: SeedSettings | None = None,
-    ransac_px: float = 2.0,
+    ransac_px: float = 1.0,
     iterations: int = 2000,
     min_inliers: int = 12,
     refine: bool = True,
@@ -108,7 +108,8 @@ def epnp_pose(
         depth_tgt: (H, W) or (1, H, W) depth of the target in metres, 0 = invalid, at the images'
             resolution.
         K: (3, 3) intrinsics at that resolution.
-        settings: matching settings (default: SIFT, ratio 0.8, mutual, F-RANSAC).
+        settings: matching settings (default: :class:`data.seeds.SeedSettings` with
+            ``upsample = max(1, 256 / max(H, W))``, since small images give too few matches).
         ransac_px: EPnP-RANSAC reprojection threshold in pixels.
         iterations: RANSAC iterations.
         min_inliers: fewer inliers give reason "too few matches" and the identity pose.
@@ -116,7 +117,9 @@ def epnp_pose(
     """
     d = _depth_hw(depth_tgt)
     k = _K(K)
-    m = match_points(image_tgt, image_src, settings or SeedSettings())
+    if settings is None:
+        settings = SeedSettings(upsample=max(1.0, 256 / max(_image_size(image_tgt))))
+    m = match_points(image_tgt, image_src, settings)
     info = EPnPInfo(matches=len(m.pts_tgt), match_counts=m.counts())
     if d.shape != tuple(_image_size(image_tgt)):
         raise ValueError(f"depth_tgt must have the images' size {_image_size(image_tgt)}, got {d.shape}")

@@ -42,6 +42,7 @@ __all__ = [
     "evaluate_seeds",
     "has_surf",
     "to_gray_u8",
+    "texture_regions",
 ]
 
 # Bumped whenever the cached content or its meaning changes, so old caches are never read.
@@ -61,9 +62,14 @@ class SeedSettings:
         ratio: Lowe's ratio test, keep a match when d1 < ratio * d2.
         mutual: keep only mutual nearest neighbours (target->source best == source->target best).
         ransac: drop matches that are outliers of a fundamental-matrix RANSAC.
-        ransac_px: RANSAC threshold (distance to the epipolar line) in pixels of the input images;
-            scaled to the matching resolution internally.
+        ransac_px: RANSAC threshold (distance to the epipolar line) in pixels of the input images.
         ransac_confidence: RANSAC confidence.
+        refine: refine each match's source position by Lucas-Kanade (a ``refine_win`` square
+            window at the input resolution, starting from the match), which halves the median
+            error of SIFT's positions on the synthetic set (0.33 -> 0.15 px at 96x128). A
+            refinement that fails, moves by more than 2 px or does not track back to within 0.3 px
+            of the target keypoint is discarded (the match keeps its SIFT position).
+        refine_win: LK window side in pixels of the input images (odd).
         consistency: drop matches whose flow disagrees with the median flow of their neighbours
             (F-RANSAC cannot see a mismatch that slides along its epipolar line, e.g. one period
             of a repeated texture): with m the median flow of the ``consistency_k`` nearest matches
@@ -89,6 +95,8 @@ class SeedSettings:
     ransac: bool = True
     ransac_px: float = 1.0
     ransac_confidence: float = 0.999
+    refine: bool = True
+    refine_win: int = 9
     consistency: bool = True
     consistency_k: int = 8
     consistency_radius: float = 0.3
@@ -268,6 +276,7 @@ def match_points(image_tgt, image_src, settings: SeedSettings | None = None) -> 
     if g_t.shape != g_s.shape:
         raise ValueError(f"image_tgt and image_src must have one size, got {g_t.shape} and {g_s.shape}")
     size = g_t.shape
+    g_t0, g_s0 = g_t, g_s
     info = SeedInfo(detector=s.resolved_detector)
     msize = size
     if s.upsample != 1.0:
@@ -293,23 +302,45 @@ def match_points(image_tgt, image_src, settings: SeedSettings | None = None) -> 
     info.mutual = int(keep.sum())
     i_t = np.nonzero(keep)[0]
     p_t, p_s = kp_t[i_t], kp_s[fwd[i_t, 0]]
+    if msize != size:  # from here on, positions are at the input resolution
+        p_t, p_s = _resize_points(p_t, msize, size), _resize_points(p_s, msize, size)
     score = fdist[i_t, 0] / np.maximum(fdist[i_t, 1], 1e-12)
+    if s.refine and len(p_t):
+        p_s = _refine_lk(g_t0, g_s0, p_t, p_s, s.refine_win)
     if s.ransac and len(i_t) >= s.min_matches:
-        inl = _fundamental_inliers(p_t, p_s, s.ransac_px * msize[1] / size[1], s.ransac_confidence)
+        inl = _fundamental_inliers(p_t, p_s, s.ransac_px, s.ransac_confidence)
         p_t, p_s, score = p_t[inl], p_s[inl], score[inl]
     info.ransac = len(p_t)
     if s.consistency and len(p_t) >= 3:
-        keep = _neighbour_consistent(p_t, p_s - p_t, s.consistency_k, s.consistency_radius * max(msize),
-                                     s.consistency_px * msize[1] / size[1], s.consistency_rel)
+        keep = _neighbour_consistent(p_t, p_s - p_t, s.consistency_k, s.consistency_radius * max(size),
+                                     s.consistency_px, s.consistency_rel)
         p_t, p_s, score = p_t[keep], p_s[keep], score[keep]
     info.consistent = len(p_t)
     if len(p_t) < s.min_matches:
         info.reason = REASON_FEW_MATCHES
         return info
-    if msize != size:
-        p_t, p_s = _resize_points(p_t, msize, size), _resize_points(p_s, msize, size)
     info.pts_tgt, info.pts_src, info.score = p_t, p_s, score
     return info
+
+
+def _refine_lk(g_t: np.ndarray, g_s: np.ndarray, p_t: np.ndarray, p_s: np.ndarray, win: int,
+               max_move: float = 2.0, max_back: float = 0.3) -> np.ndarray:
+    """Source positions refined by single-level Lucas-Kanade from ``p_s``; unrefined where the
+    forward-backward check fails (see ``SeedSettings.refine``)."""
+    a = p_t.astype(np.float32).reshape(-1, 1, 2)
+    b = p_s.astype(np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+    lk = dict(winSize=(win, win), maxLevel=0, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    try:
+        fwd, st_f, _ = cv2.calcOpticalFlowPyrLK(g_t, g_s, a, b.copy(), **lk)
+        back, st_b, _ = cv2.calcOpticalFlowPyrLK(g_s, g_t, fwd, a.copy(), **lk)
+    except cv2.error as e:  # e.g. an image smaller than the window
+        log.debug("LK refinement skipped: %s", e)
+        return p_s
+    fwd = fwd.reshape(-1, 2).astype(np.float64)
+    ok = (st_f.ravel() == 1) & (st_b.ravel() == 1) & np.isfinite(fwd).all(1)
+    ok &= (np.linalg.norm(back.reshape(-1, 2) - p_t, axis=1) < max_back) & (np.linalg.norm(fwd - p_s, axis=1) < max_move)
+    return np.where(ok[:, None], fwd, p_s)
 
 
 def _fundamental_inliers(p_t: np.ndarray, p_s: np.ndarray, px: float, confidence: float) -> np.ndarray:
@@ -589,6 +620,23 @@ def _atomic_save_npz(path: Path, **arrays) -> None:
 # evaluation
 
 
+def texture_regions(image, window: int = 7, threshold: float = 0.02) -> dict[str, np.ndarray]:
+    """Textured / textureless pixels by the local standard deviation of the grey image.
+
+    textured(p) = std of grey / 255 over the ``window`` x ``window`` box around p > ``threshold``
+    (0.02, about 2.5 times the synthetic set's sensor noise of 2/255).
+
+    Returns:
+        {"textured": (H, W) bool, "textureless": its complement}.
+    """
+    g = to_gray_u8(image).astype(np.float64) / 255.0
+    m = cv2.blur(g, (window, window))
+    sd = np.sqrt(np.maximum(cv2.blur(g * g, (window, window)) - m * m, 0.0))
+    tex = sd > threshold
+    return {"textured": tex, "textureless": ~tex}
+
+
+
 def evaluate_seeds(pairs: Iterable, settings: SeedSettings | None = None, total: int | None = None) -> dict:
     """Accuracy and density of seeds against ground-truth flow.
 
@@ -640,3 +688,68 @@ def evaluate_seeds(pairs: Iterable, settings: SeedSettings | None = None, total:
             "median_epe": float(np.median(e)) if e.size else float("nan"),
         }
     return out
+
+
+# The baseline the pipeline is measured against: OpenCV's SIFT with its defaults and Lowe's ratio
+# test alone.
+PLAIN_SIFT = SeedSettings(mutual=False, ransac=False, refine=False, consistency=False, sift_contrast=0.04)
+
+
+def evaluate_synthetic(root, settings: SeedSettings | None = None, offset: int = 1) -> dict:
+    """:func:`evaluate_seeds` on a synthetic set (``data.synthetic``), split into textured and
+    textureless pixels (:func:`texture_regions`)."""
+    from data.flow_gt import synthetic_flow_pairs
+
+    pairs = ((it["image_tgt"], it["image_src"], it["flow"], it["valid"], texture_regions(it["image_tgt"]))
+             for it in synthetic_flow_pairs(root, offset))
+    return evaluate_seeds(pairs, settings)
+
+
+def evaluate_tum(root, settings: SeedSettings | None = None, offset: int = 1, size=None,
+                 out_size: tuple[int, int] | None = (192, 256), step: int = 1) -> dict:
+    """:func:`evaluate_seeds` on a TUM RGB-D sequence (``data.tum``), the truth being the rigid flow
+    of the ground-truth depth and pose (good to 1-2 px at 640x480: the mocap pose and the images
+    disagree by 0.1-0.8 degrees between frames).
+
+    Args:
+        root: a TUM sequence folder.
+        offset: source frame = target + offset.
+        size: resolution the images are loaded (and matched) at; None for 480x640.
+        out_size: resolution of the seeds and the truth; None for ``size``.
+        step: use every ``step``-th pair.
+    """
+    from data.flow_gt import dataset_flow_pairs
+    from data.tum import TUMDataset
+
+    ds = TUMDataset(root, size=size, offsets=(offset,))
+    return evaluate_seeds(dataset_flow_pairs(ds, out_size=out_size, step=step), settings,
+                          total=len(range(0, len(ds), step)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the seed figures as JSON: ``python -m data.seeds [--synthetic DIR] [--tum DIR]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--synthetic", help="a synthetic set (python -m data.synthetic --preset ... --out DIR)")
+    ap.add_argument("--upsample", type=float, default=2.0, help="matching upsampling on the synthetic set")
+    ap.add_argument("--tum", help="a TUM RGB-D sequence, e.g. ../shared/data/tum_fr1_xyz")
+    ap.add_argument("--offsets", type=int, nargs="+", default=[1, 10], help="TUM source offsets")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    keep = ("pairs", "too_few", "pairs_per_s", "all", "textured", "textureless")
+    out: dict = {}
+    for name, s in (("pipeline", SeedSettings()), ("plain_sift", PLAIN_SIFT)):
+        if args.synthetic:
+            r = evaluate_synthetic(args.synthetic, dataclasses.replace(s, upsample=args.upsample))
+            out[f"synthetic/{name}"] = {k: r[k] for k in keep if k in r}
+        for off in args.offsets if args.tum else ():
+            for label, out_size in (("192x256", (192, 256)), ("480x640", None)):
+                r = evaluate_tum(args.tum, s, off, out_size=out_size)
+                out[f"tum/offset{off}/{label}/{name}"] = {k: r[k] for k in keep if k in r}
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
