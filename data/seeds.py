@@ -82,8 +82,8 @@ class SeedSettings:
             The fundamental-matrix RANSAC needs at least 8.
         upsample: matching resolution relative to the input images (2.0 matches at twice the size;
             SIFT finds few keypoints at 96x128). Coordinates are mapped back exactly.
-        max_features: cap on keypoints per image (0 = the detector's default: all for SIFT/AKAZE,
-            5000 for ORB).
+        max_features: cap on keypoints per image, the strongest kept (0 = the detector's
+            default: all for SIFT/AKAZE/SURF, 5000 for ORB).
         sift_contrast: SIFT contrastThreshold. OpenCV's default 0.04 finds almost nothing on the
             weak textures of indoor walls and floors; 0.01 gives about twice the seeds on the
             synthetic set, and more of them right (the filters remove the weak ones that are wrong).
@@ -230,17 +230,16 @@ def _detector(settings: SeedSettings):
         return cv2.xfeatures2d.SURF_create(), cv2.NORM_L2
     if name == "orb":
         return cv2.ORB_create(nfeatures=n or 5000), cv2.NORM_HAMMING
-    det = cv2.AKAZE_create()
-    if n:
-        det.setMaxPoints(n) if hasattr(det, "setMaxPoints") else None
-    return det, cv2.NORM_HAMMING
+    # OpenCV 5 moved AKAZE into the contrib module xfeatures2d; 4.x has it in the main module.
+    create = getattr(cv2, "AKAZE_create", None) or cv2.xfeatures2d.AKAZE_create
+    return create(), cv2.NORM_HAMMING
 
 
 def _detect(det, gray: np.ndarray, n_max: int):
     kps, desc = det.detectAndCompute(gray, None)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 2)), None
-    if n_max and len(kps) > n_max:  # AKAZE has no cap of its own: keep the strongest
+    if n_max and len(kps) > n_max:  # AKAZE and SURF have no cap of their own: keep the strongest
         keep = np.argsort([-k.response for k in kps])[:n_max]
         kps = [kps[i] for i in keep]
         desc = desc[keep]
