@@ -117,12 +117,12 @@ def epnp_pose(
     """
     d = _depth_hw(depth_tgt)
     k = _K(K)
+    if d.shape != tuple(_image_size(image_tgt)):
+        raise ValueError(f"depth_tgt must have the images' size {_image_size(image_tgt)}, got {d.shape}")
     if settings is None:
         settings = SeedSettings(upsample=max(1.0, 256 / max(_image_size(image_tgt))))
     m = match_points(image_tgt, image_src, settings)
     info = EPnPInfo(matches=len(m.pts_tgt), match_counts=m.counts())
-    if d.shape != tuple(_image_size(image_tgt)):
-        raise ValueError(f"depth_tgt must have the images' size {_image_size(image_tgt)}, got {d.shape}")
     z = _sample_depth(d, m.pts_tgt) if len(m.pts_tgt) else np.zeros(0)
     ok = np.isfinite(z)
     info.with_depth = int(ok.sum())
