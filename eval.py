@@ -220,34 +220,14 @@ def markdown_table(result: dict) -> str:
 # evaluating a run
 
 
-def gt_flow_from_depth(depth_tgt, K, T_src_tgt, depth_src=None, rel_tol: float = 0.05):
-    """Ground-truth flow_tgt_src and validity from target depth and the true pose.
+def gt_flow_pair(depth_tgt, depth_src, K, T_src_tgt):
+    """Ground-truth flow_tgt_src (1, 2, H, W) and validity (1, 1, H, W) of one pair from depth and
+    the true pose, with the occlusion test of :func:`data.synthetic.gt_flow` (the one home of it)."""
+    from data.synthetic import gt_flow
 
-    valid: target depth > 0, the point lands in front of the source camera and inside the image,
-    and, when ``depth_src`` is given, it is not occluded there (its depth agrees with the source
-    depth at the landing pixel within ``rel_tol``). Tensors (B, ...) in, (B, 2, H, W) and
-    (B, 1, H, W) out.
-    """
-    from kernels.reference import bilinear_warp_ref, rigid_flow_ref
-
-    flow, valid = rigid_flow_ref(depth_tgt, K, T_src_tgt)
-    _, inside = bilinear_warp_ref(depth_tgt, flow)
-    valid = valid * inside * (depth_tgt > 0)
-    if depth_src is not None:
-        # depth of the point in the source camera vs the source depth map at its landing pixel
-        B, _, H, W = depth_tgt.shape
-        from kernels.reference import backproject_ref
-
-        X = backproject_ref(depth_tgt, torch.linalg.inv(K)).reshape(B, 3, -1)
-        z_src = (T_src_tgt[:, 2:3, :3] @ X + T_src_tgt[:, 2:3, 3:]).reshape(B, 1, H, W)
-        x = torch.arange(W, dtype=flow.dtype).view(1, 1, W) + flow[:, 0]
-        y = torch.arange(H, dtype=flow.dtype).view(1, H, 1) + flow[:, 1]
-        xi = x.round().clamp(0, W - 1).long()
-        yi = y.round().clamp(0, H - 1).long()
-        d_at = torch.gather(depth_src.reshape(B, -1), 1, (yi * W + xi).reshape(B, -1)).reshape(B, 1, H, W)
-        visible = (d_at > 0) & ((z_src - d_at).abs() <= rel_tol * d_at)
-        valid = valid * visible
-    return flow, valid.to(flow.dtype)
+    T_wc_src = np.linalg.inv(np.asarray(T_src_tgt, np.float64))  # camera-to-world with the target as world
+    flow, valid = gt_flow(np.asarray(depth_tgt), np.asarray(depth_src), np.asarray(K, np.float64), np.eye(4), T_wc_src)
+    return torch.from_numpy(flow)[None].double(), torch.from_numpy(valid)[None].double()
 
 
 def _load_models(cfg, run: Path, device):
@@ -277,6 +257,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     rt = T.Runtime(cfg.device, single=True)
     root = T.dataset_root(cfg, rt)
     val = T.build_dataset(cfg, root, "val")
+    val.with_source_depth = True  # for the ground-truth flow's occlusion test
     depthnet, posenet, sfnet = _load_models(cfg, run, rt.device)
     uses_seeds = sfnet is not None and cfg.supervision != "flow_noprop"
     val = T.WithSeeds(val, T.compute_seeds(cfg, val, root, rt) if uses_seeds else None)
@@ -307,11 +288,9 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             if poses is not None:
                 T_pred.append(poses[s].cpu())
                 T_true.append(batch["T_src_tgt"][:, s].cpu())
-            if "T_src_tgt" in batch and "depth_tgt" in batch:
-                d_src = batch["depths_src"][:, s] if "depths_src" in batch else None
-                gt_flow, valid = gt_flow_from_depth(batch["depth_tgt"].double().cpu(), batch["K"].double().cpu(),
-                                                    batch["T_src_tgt"][:, s].double().cpu(),
-                                                    None if d_src is None else d_src.double().cpu())
+            if "T_src_tgt" in batch and "depths_src" in batch:
+                gt_flow, valid = gt_flow_pair(batch["depth_tgt"][0, 0].cpu(), batch["depths_src"][0, s, 0].cpu(),
+                                              batch["K"][0].cpu(), batch["T_src_tgt"][0, s].cpu())
                 tl = torch.from_numpy(textureless_mask(tgt[0].cpu())).view(1, 1, *tgt.shape[-2:])
                 cands = {"dis": torch.from_numpy(dis_flow(tgt[0], src[0]))[None]}
                 if flows is not None:

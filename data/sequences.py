@@ -279,6 +279,8 @@ class SequenceDataset(SkippingDataset):
     """
 
     depth_units_per_metre = 1000.0
+    # Set True to also yield ``depths_src`` (S, 1, H, W): the evaluation's occlusion test needs it.
+    with_source_depth = False
 
     def __init__(
         self,
@@ -364,6 +366,10 @@ class SequenceDataset(SkippingDataset):
         if self.has_depth:
             depth = self._read_depth(seq, ft, hw, K)
             item["depth_tgt"] = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None]
+            if self.with_source_depth and src:
+                item["depths_src"] = torch.stack([
+                    torch.from_numpy(np.ascontiguousarray(self._read_depth(seq, seq.frames[j], hw, K), np.float32))[None]
+                    for j in src])
         if self.has_poses:
             T = np.stack([relative_pose(seq.frames[j].T_wc, ft.T_wc) for j in src]) if src else np.zeros((0, 4, 4))
             item["T_src_tgt"] = torch.from_numpy(T.astype(np.float32))

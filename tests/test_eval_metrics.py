@@ -77,3 +77,23 @@ def test_textureless_mask():
     img[:, :, 6:] = torch.rand(3, 10, 6)
     m = textureless_mask(img)
     assert m[:, :4].all() and m[:, 7:].mean() < 0.5
+
+
+def test_gt_flow_pair_matches_rigid_flow():
+    """A plane at 2 m seen after a small translation: the pair's ground truth equals the rigid
+    flow of the true pose, and a source depth that disagrees (an occluder) invalidates it."""
+    from eval import gt_flow_pair
+    from kernels.reference import rigid_flow_ref
+
+    H, W = 12, 16
+    K = torch.tensor([[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, 3] = torch.tensor([0.05, 0.0, 0.0])
+    depth = torch.full((H, W), 2.0, dtype=torch.float64)
+    flow, valid = gt_flow_pair(depth, depth, K, T)
+    ref, _ = rigid_flow_ref(depth[None, None], K[None], T[None])
+    sel = valid[0, 0] > 0
+    assert sel.float().mean() > 0.8
+    assert torch.allclose(flow[0][:, sel], ref[0][:, sel], atol=1e-5)
+    occluded, valid2 = gt_flow_pair(depth, torch.full((H, W), 1.0, dtype=torch.float64), K, T)
+    assert valid2.sum() == 0
