@@ -39,6 +39,20 @@ def test_all_stages_and_eval(tiny_set, tmp_path):
     with pytest.raises(SystemExit, match="already holds a run"):
         train.main(args(tiny_set, tmp_path, out))
 
+    # inference on a folder of frames: 16-bit millimetre PNGs at the input size, colour PNGs, a note
+    import cv2
+
+    import eval as evaluate
+
+    frames = sorted((tiny_set / "seq_000" / "rgb").glob("*.png"))[:3]
+    pred_out = tmp_path / "pred"
+    assert evaluate.main(["predict", "--checkpoint", str(out / "stage3.pt"), "--input", str(frames[0].parent),
+                          "--out", str(pred_out), "--device", "cpu"]) == 0
+    depth = cv2.imread(str(pred_out / f"{frames[0].stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == "uint16" and depth.shape == cv2.imread(str(frames[0])).shape[:2] and depth.max() > 0
+    assert (pred_out / f"{frames[0].stem}_depth_color.png").exists()
+    assert "unknown scale" in (pred_out / "README.txt").read_text()
+
 
 class Killed(Exception):
     pass
