@@ -107,7 +107,9 @@ def atomic_save(obj, path: Path) -> None:
 
 
 def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
-    """Load a checkpoint safely (``weights_only=True``); check it was made with a compatible config."""
+    """Load a checkpoint safely (``weights_only=True``); check that its models were built with the
+    same architecture settings as ``cfg`` (only the models it holds are compared, so an SF-Net
+    checkpoint can be shared by runs that differ in PoseNet or supervision)."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a corrupt or foreign file
@@ -115,21 +117,24 @@ def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
     if not isinstance(ckpt, dict) or "models" not in ckpt or "step" not in ckpt:
         raise RuntimeError(f"checkpoint {path} is not a movingindoor checkpoint (no 'models'/'step')")
     if cfg is not None and "config" in ckpt:
-        mine, theirs = _arch_signature(to_dict(cfg)), _arch_signature(ckpt["config"])
+        models = tuple(ckpt["models"])
+        mine, theirs = _arch_signature(to_dict(cfg), models), _arch_signature(ckpt["config"], models)
         if mine != theirs:
             diff = {k: (theirs.get(k), mine.get(k)) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k)}
             raise RuntimeError(f"checkpoint {path} was made with another model config: {diff} (checkpoint, now)")
     return ckpt
 
 
-def _arch_signature(cfgd: dict) -> dict:
-    """The config entries that change parameter shapes."""
-    return {
-        "supervision": cfgd.get("supervision"),
-        "sfnet": cfgd.get("sfnet"),
-        "depth": {k: cfgd.get("depth", {}).get(k) for k in ("num_layers", "encoder_width", "decoder_channels")},
-        "pose": cfgd.get("pose"),
-    }
+def _arch_signature(cfgd: dict, models=("sfnet", "depth", "pose")) -> dict:
+    """The config entries that change the parameter shapes of the named models."""
+    sig = {}
+    if "sfnet" in models:
+        sig["sfnet"] = dict(cfgd.get("sfnet", {}), propagation=cfgd.get("supervision") != "flow_noprop")
+    if "depth" in models:
+        sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in ("num_layers", "encoder_width", "decoder_channels")}
+    if "pose" in models:
+        sig["pose"] = cfgd.get("pose")
+    return sig
 
 
 def run_meta(rt: Runtime) -> dict:
@@ -240,17 +245,23 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
     settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
     cache = SeedCache(default_cache_dir(cfg) / "seeds", settings)
 
+    def one(i):
+        item = dataset[i]
+        flows, masks = [], []
+        for s, off in enumerate(cfg.data.offsets):
+            f, m, _ = cache.get(f"{Path(root).resolve()}/{item['key']}@{off:+d}", item["image_tgt"], item["images_src"][s])
+            flows.append(f)
+            masks.append(m)
+        return item["key"], (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))
+
     def collect() -> dict:
-        out, t0 = {}, time.time()
-        for i in progress(range(len(dataset)), desc="seeds", disable=not rt.is_main):
-            item = dataset[i]
-            flows, masks = [], []
-            for s, off in enumerate(cfg.data.offsets):
-                f, m, _ = cache.get(f"{Path(root).resolve()}/{item['key']}@{off:+d}", item["image_tgt"],
-                                    item["images_src"][s])
-                flows.append(f)
-                masks.append(m)
-            out[item["key"]] = (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))
+        # OpenCV's matching releases the GIL: threads (data.num_workers of them) overlap pairs.
+        from concurrent.futures import ThreadPoolExecutor
+
+        t0 = time.time()
+        with ThreadPoolExecutor(max(1, cfg.data.num_workers)) as pool:
+            out = dict(progress(pool.map(one, range(len(dataset))), desc="seeds", total=len(dataset),
+                                disable=not rt.is_main))
         n = len(dataset) * len(cfg.data.offsets)
         log.info("seeds: %d pairs (%d computed, %d cached) in %.1f s", n, cache.misses, cache.hits, time.time() - t0)
         return out
@@ -611,7 +622,7 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
             raise SystemExit(f"error: run folder {run} already holds a run; pass --resume to continue it or pick another --out")
         if args.resume and (run / "config.yaml").exists():
             old = load_config(run / "config.yaml")
-            if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):
+            if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):  # every model
                 raise SystemExit(f"error: --resume with a config whose models differ from the run in {run}")
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.yaml").write_text(resolved)
