@@ -95,6 +95,8 @@ PRESETS: dict[str, Preset] = {
     "quick": Preset(height=96, width=128, n_sequences=8, n_frames=40, n_val=2),
     # GPU training at the paper's 192x256: 7200 frames, render with device="cuda"
     "full": Preset(height=192, width=256, n_sequences=48, n_frames=150, n_val=6),
+    # a smaller GPU set at 192x256 (1920 frames) for runs that must fit a short GPU lease
+    "medium": Preset(height=192, width=256, n_sequences=24, n_frames=80, n_val=4),
 }
 
 # Camera: NYU Kinect's field of view (fx 518.86 at 640 px, about 63 x 49 degrees).
@@ -665,7 +667,7 @@ def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progr
     """Generate the synthetic set ``preset`` from ``seed`` into the folder ``out``.
 
     Args:
-        preset: a key of :data:`PRESETS` ("tiny", "quick", "full").
+        preset: a key of :data:`PRESETS` ("tiny", "quick", "full", "medium").
         seed: any non-negative int; the same (preset, seed, device) gives byte-identical files.
         out: the folder to create. If it already holds a complete set of the same preset, seed and
             format version (its ``meta.json``), nothing is done; any other non-empty folder is an
