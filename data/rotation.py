@@ -11,13 +11,14 @@ is below ``threshold`` (paper: 0.2, i.e. more than 80% of the pixels fit one hom
 
 The inlier threshold tau (pixels) is::
 
-    tau = inlier_px + rel_tol * median_p ||flow(p)||,   inlier_px default max(H, W) / 256
+    tau = inlier_px + rel_tol * median_p ||flow(p)||,   inlier_px default max(H, W) / 128
 
-* ``inlier_px`` is 1 px at the paper's 192x256 and scales with the resolution, because flow errors
-  (and the parallax that separates a translation from a rotation) are measured in pixels of the
-  flow's own resolution. It should be above the error of the flow being tested: with ground-truth
-  flow any small value works; with SF-Net's flow (errors of the order of 1 px at 192x256) 1 px is a
-  lower bound, and raising it drops more pairs with small parallax.
+* ``inlier_px`` is 1 px at 96x128 and 2 px at the paper's 192x256: it scales with the resolution
+  because flow errors are measured in pixels of the flow's own resolution, and it must sit above
+  the error of the flow being tested, or true rotations get outliers. With ground-truth flow any
+  value from 0.03 px up gives the same decisions (with K, below); with noisy flow a larger tau
+  helps (measured below). Without K a larger tau also calls more translating pairs rotations,
+  since their parallax must exceed tau on 20% of the pixels to count.
 * ``rel_tol`` widens tau for fast motion, where flow errors grow with the displacement. The
   parallax of a translation against its best-fitting plane Z0 is a sizeable fraction |Z0/Z - 1| of
   its flow (0.3 or more over an indoor scene's depth range), so a few percent does not absorb it.
@@ -29,7 +30,7 @@ The inlier threshold tau (pixels) is::
 
 A plane seen under a translation also maps by one homography, ``H = K (R + t n^T / d) K^-1``, so a
 view filled by one wall or floor passes the paper's test although it does carry depth (on the
-synthetic set a fifth of the translating pairs do). When the intrinsics ``K`` are given, a pair
+synthetic ``quick`` set 38% of the translating pairs do, even at tau = 0.03 px). When the intrinsics ``K`` are given, a pair
 must also have a rotation-like homography to be dropped::
 
     rotation_dev = s_max / s_min - 1 < rotation_tol,   s the singular values of K^-1 H K,
@@ -38,10 +39,14 @@ which is 0 for a rotation and about |t| / d for the plane-induced homography (de
 0.005: translations under half a percent of the scene distance count as none). Without ``K`` the
 test is the paper's alone.
 
-Measured on the synthetic ``quick`` set (96x128, 312 adjacent pairs, a third pure rotations) with
-ground-truth flow: the paper's test alone has precision 0.73 at tau = 0.03 px and 0.33 at 0.5 px
-(recall 1); with K, precision 0.99 and recall 1.0 for tau 0.1-1 px; with smooth noise of about
-0.25 px added to the flow and tau = 1 px, precision 0.99 and recall 0.96.
+Measured on the synthetic ``quick`` set (96x128, 312 adjacent pairs, 104 of them pure rotations)
+with ground-truth flow: the paper's test alone has recall 1 but precision 0.57 at tau = 0.03 px and
+0.33 (every pair dropped) at the default 1 px, because adjacent frames there have parallax under a
+pixel; with K, precision and recall are both 1.0 for tau from 0.03 to 1 px. With smooth noise added
+to the flow (std 0.13 / 0.26 / 0.52 px) and the default tau: precision 1.0 / 0.99 / 1.0, recall
+1.0 / 0.94 / 0.06; at tau = 2 px recall is 1.0 / 1.0 / 0.60. The decision is only as good as the
+flow: at 0.5 px of error per pixel it misses most rotations of this set (raise ``inlier_px`` and
+``rotation_tol``, e.g. 2 px and 0.01 gives precision 0.87, recall 0.94).
 """
 from __future__ import annotations
 
@@ -61,7 +66,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["rotation_stats", "is_pure_rotation", "filter_pure_rotation", "evaluate_rotation"]
 
-REFERENCE_SIZE = 256  # inlier_px defaults to 1 px per REFERENCE_SIZE pixels of the longer side
+REFERENCE_SIZE = 128  # inlier_px defaults to 1 px per REFERENCE_SIZE pixels of the longer side
 
 
 def _np(x, name: str) -> np.ndarray:
@@ -89,7 +94,7 @@ def rotation_stats(
     Args:
         flow: (2, H, W) flow_tgt_src (channel 0 = x), numpy or torch.
         valid: optional (1, H, W) or (H, W) mask of pixels whose flow is defined (> 0.5).
-        inlier_px: the constant part of tau in pixels (default max(H, W) / 256).
+        inlier_px: the constant part of tau in pixels (default max(H, W) / 128).
         rel_tol: the part of tau proportional to the median flow magnitude.
         samples: about this many pixels, on a regular grid, enter the fit.
         max_iters, confidence: RANSAC settings.

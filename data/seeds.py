@@ -43,6 +43,9 @@ __all__ = [
     "has_surf",
     "to_gray_u8",
     "texture_regions",
+    "evaluate_synthetic",
+    "evaluate_tum",
+    "PLAIN_SIFT",
 ]
 
 # Bumped whenever the cached content or its meaning changes, so old caches are never read.
