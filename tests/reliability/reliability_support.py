@@ -125,12 +125,14 @@ def tiny_dataset(base: Path) -> Path:
 # training runs
 
 # The whole pipeline (seeds, stage 1 SF-Net, the rotation filter, stage 3), 3 + 3 steps at 32x32,
-# a checkpoint after every step, no pictures, deterministic ops.
+# every step logged and checkpointed, no pictures, deterministic ops.
 FULL_SHORT = [
     "data.height=32",
     "data.width=32",
     "stage1.steps=3",
     "stage3.steps=3",
+    "stage1.log_every=1",
+    "stage3.log_every=1",
     "stage1.ckpt_every=1",
     "stage3.ckpt_every=1",
     "stage1.vis_every=100000",
