@@ -24,7 +24,8 @@ from data.seeds import REASON_FEW_MATCHES, REASON_OK, SeedSettings, _image_size,
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EPnPInfo", "epnp_pose", "epnp_flow", "pose_flow", "rigid_flow_np", "dataset_flow_pairs"]
+__all__ = ["EPnPInfo", "epnp_pose", "epnp_flow", "pose_flow", "rigid_flow_np", "dataset_flow_pairs",
+           "synthetic_flow_pairs", "evaluate_epnp"]
 
 
 @dataclass
@@ -274,3 +275,49 @@ def synthetic_flow_pairs(root, offset: int = 1, split: str | None = None):
                 "valid": valid.astype(np.float32),
                 "kind": synthetic.pair_kind(seq["segments"], i, j),
             }
+
+
+def evaluate_epnp(items, **kwargs) -> dict:
+    """Mean end-point error of :func:`epnp_flow` against true flow.
+
+    Args:
+        items: dicts with ``image_tgt``, ``image_src``, ``depth_tgt``, ``K``, ``flow``, ``valid``
+            (e.g. :func:`synthetic_flow_pairs`).
+        **kwargs: passed to :func:`epnp_pose`.
+
+    Returns:
+        {"pairs", "failed" (no pose), "mean_epe" (over pixels valid in both, pairs with a pose),
+        "median_pair_epe", "max_pair_epe", "pixels"}.
+    """
+    errs, failed, n = [], 0, 0
+    for it in items:
+        n += 1
+        flow, valid, info = epnp_flow(it["image_tgt"], it["image_src"], it["depth_tgt"], it["K"], return_info=True, **kwargs)
+        if info.reason != REASON_OK:
+            failed += 1
+            continue
+        m = (np.asarray(it["valid"])[0] > 0) & (valid[0] > 0)
+        errs.append(np.hypot(*(flow - np.asarray(it["flow"])))[m])
+    pair = [e.mean() for e in errs if e.size]
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    nan = float("nan")
+    return {"pairs": n, "failed": failed, "pixels": int(e.size), "mean_epe": float(e.mean()) if e.size else nan,
+            "median_pair_epe": float(np.median(pair)) if pair else nan, "max_pair_epe": float(np.max(pair)) if pair else nan}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the EPnP flow's end-point error on a synthetic set, as JSON:
+    ``python -m data.flow_gt --synthetic DIR``."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--synthetic", required=True, help="a synthetic set (python -m data.synthetic ...)")
+    ap.add_argument("--offset", type=int, default=1)
+    args = ap.parse_args(argv)
+    print(json.dumps(evaluate_epnp(synthetic_flow_pairs(args.synthetic, args.offset)), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

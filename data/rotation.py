@@ -262,3 +262,26 @@ def evaluate_rotation(items: Iterable, threshold: float = 0.2, use_K: bool = Tru
     return {"pairs": n, "pure_rotation": tp + fn, "dropped": dropped, "dropped_fraction": dropped / n if n else float("nan"),
             "precision": tp / dropped if dropped else float("nan"), "recall": tp / (tp + fn) if tp + fn else float("nan"),
             "tp": tp, "fp": fp, "fn": fn}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the filter's precision / recall on a synthetic set with ground-truth flow, as JSON:
+    ``python -m data.rotation --synthetic DIR``."""
+    import argparse
+
+    from data.flow_gt import synthetic_flow_pairs
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--synthetic", required=True, help="a synthetic set (python -m data.synthetic ...)")
+    ap.add_argument("--threshold", type=float, default=0.2)
+    ap.add_argument("--offset", type=int, default=1)
+    args = ap.parse_args(argv)
+    items = list(synthetic_flow_pairs(args.synthetic, args.offset))
+    out = {"with_K": evaluate_rotation(items, args.threshold),
+           "paper_test_alone": evaluate_rotation(items, args.threshold, use_K=False)}
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

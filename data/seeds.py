@@ -69,7 +69,7 @@ class SeedSettings:
         ransac_confidence: RANSAC confidence.
         refine: refine each match's source position by Lucas-Kanade (a ``refine_win`` square
             window at the input resolution, starting from the match), which halves the median
-            error of SIFT's positions on the synthetic set (0.33 -> 0.15 px at 96x128). A
+            error of SIFT's positions on the synthetic set (0.29 -> 0.14 px at 96x128). A
             refinement that fails, moves by more than 2 px or does not track back to within 0.3 px
             of the target keypoint is discarded (the match keeps its SIFT position).
         refine_win: LK window side in pixels of the input images (odd).
@@ -87,9 +87,10 @@ class SeedSettings:
             SIFT finds few keypoints at 96x128). Coordinates are mapped back exactly.
         max_features: cap on keypoints per image, the strongest kept (0 = the detector's
             default: all for SIFT/AKAZE/SURF, 5000 for ORB).
-        sift_contrast: SIFT contrastThreshold. OpenCV's default 0.04 finds almost nothing on the
-            weak textures of indoor walls and floors; 0.01 gives about twice the seeds on the
-            synthetic set, and more of them right (the filters remove the weak ones that are wrong).
+        sift_contrast: SIFT contrastThreshold. OpenCV's default 0.04 finds little on the weak
+            textures of indoor walls and floors; 0.01 gives three times the seeds on the synthetic
+            ``quick`` set at the same accuracy (the filters remove the weak ones that are wrong),
+            and leaves 17 instead of 60 of its 312 pairs without seeds.
     """
 
     detector: str = "sift"

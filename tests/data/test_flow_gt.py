@@ -38,6 +38,8 @@ def test_epnp_flow_epe_on_synthetic(tiny):
     logging.getLogger(__name__).info("EPnP flow on tiny: mean EPE %.3f px over %d pixels, %d failed pairs", e.mean(), e.size, failed)
     assert failed <= 1
     assert e.mean() < 0.5, e.mean()
+    r = G.evaluate_epnp(tiny[1])
+    assert r["failed"] == failed and r["pixels"] == e.size and r["mean_epe"] == pytest.approx(float(e.mean()))
 
 
 def test_pose_flow_equals_synthetic_gt_flow(tiny):
