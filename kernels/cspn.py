@@ -28,22 +28,26 @@ weight is channel 4 and the affinity channel ``n`` is stencil channel ``n + n //
 
 Tiled kernels. A block of ``TILE_BLOCK`` = 320 threads owns a ``TILE_H`` x ``TILE_COLS`` = 32 x 40
 tile: its ``INNER_H`` x ``INNER_W`` = 24 x 32 output pixels and a halo of ``FUSE`` = 4 pixels. Thread
-``lane`` owns the ``TILE_ROWS`` = 4 pixels of column ``lane % 40``, rows ``4 (lane // 40) + 0..3``,
-and keeps their weights, mask and seeds in registers; only the field, which the neighbours read,
-goes through shared memory (a ping-pong pair of slots, each written with one ``tile_assign`` of the
-threads' values, whose barrier orders the steps). Replicate padding: a tap reads the tile position
-of the clamped *image* coordinate, exactly as the global kernels; taps that would leave the tile
-(only on its outer ring, at interior tile edges) are clamped into it, which spoils one more ring per
-step, so after n <= 4 steps the 24 x 32 interior is exact. Pixels of a tile that lie outside the
-image are computed but never read by a pixel inside it, and never written. The backward is the same
+``lane`` owns the ``TILE_ROWS`` = 4 pixels of column ``lane % 40`` in rows ``r * 8 + lane // 40``,
+r = 0..3, and keeps their mask and seeds (and in the forward their weights) in registers; only
+the field, which the neighbours read, goes through shared memory (and in the backward the staged
+weights, which in registers would spill). A slot (one field tile) is ``TILE_ROWS`` rows of 320
+values, one per lane, which with that row interleaving is the tile in row-major order: a slot is
+written with one ``tile_assign`` of the threads' values (whose barrier orders the steps) and every
+3x3 tap is one shared load at a constant offset. Replicate padding: a tile pixel outside the image
+computes its clamped image pixel (the weights, mask, seeds and taps of that pixel), so it holds
+exactly the value that replicate padding reads there, and the taps need no clamping. Taps of the
+tile's outer ring fall outside the tile (into a padding row or a neighbouring slot); that spoils one
+more ring per step, so after n <= 4 steps the 24 x 32 interior is exact. The backward is the same
 stencil run backwards: its gather weights ``A_j(p) = sum_k [clamp(p + r_j + off_k) = p] w_k(p + r_j)``
-(the weights of the neighbours ``p + r_j`` whose clamped taps land on ``p``, replicate padding
-folded in) are built once per launch from the weights staged in shared memory, after which every
-adjoint step is ``U_t(p) = (1 - m(p)) sum_j A_j(p) U_{t+1}(p + r_j)``. The segment's states
-F_s .. F_{s+L-1} are recomputed in shared memory (one slot each), and each thread accumulates the
-nine weight gradients of its pixels in registers over the channels and steps of the segment: no
-atomics anywhere. Shared memory per block: forward 2 slots = 10 KiB (float32), backward 9 slots =
-45 KiB (float32; float64 twice that, which H100 / A100 / RTX 40 allow per block).
+(the weights of the neighbours ``p + r_j`` whose clamped taps land on ``p``, replicate padding folded
+in) are built once per launch from the weights staged in shared memory, after which every adjoint
+step is ``U_t(p) = (1 - m(p)) sum_j A_j(p) U_{t+1}(p + r_j)`` (U held at 0 outside the image). The
+segment's states F_s .. F_{s+L-1} are recomputed in shared memory (one slot each), and each thread
+accumulates the nine weight gradients of its 3 output pixels in registers over the channels and
+steps of the segment: no atomics anywhere. Shared memory per block: forward 2 slots (12.5 KiB
+float32), backward 9 weight + 4 state + 2 adjoint slots (77.5 KiB float32, 155 KiB float64; CUDA
+devices with less per block run the ``step`` kernels).
 
 On the CPU, tiles run one thread per block unless ``wp.config.enable_cpu_blocks`` lets Warp run
 the 320 lanes of a block as cooperative fibers; the tiled kernels need the real block (each lane
@@ -53,27 +57,31 @@ tiled kernels, barriers included, on the CPU.
 Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 steps, one H100):
 
 * Sizes: one state 3.1 MB, affinity 12.6 MB, the 9-channel weights 14.2 MB, seeds 3.1 MB, mask
-  1.6 MB. A step is 9 FMAs per pixel and channel: 14 MFLOP, nothing for a GPU; the op is bound by
-  memory traffic, launches and instruction issue.
+  1.6 MB. A step is 9 FMAs per pixel and channel, 14 MFLOP: nothing for a GPU. The op is bound by
+  launches, memory traffic and, once fused, shared-memory loads.
 * ``step``: every step re-reads the 9-channel weights and the state and writes a state (~25 MB
-  of L2/HBM traffic), and fwd + bwd takes ~47 launches (9 + 38) of 7-15 us host time each.
+  of L2/HBM traffic per step), and fwd + bwd takes ~47 launches (9 + 38) of 7-15 us host time each.
 * Per-thread cone recompute (``cspn_step2`` for k = 2): fusing k steps that way costs
   sum_{i<k} (2i + 1)^2 pixel-steps per output pixel (84 for k = 4), each with the 9 weights of
-  its pixel, against (32 * 40) / (24 * 32) * 4 = 6.7 pixel-steps for the shared-memory tile.
-  Rejected beyond k = 2.
+  its pixel, against (32 * 40) / (24 * 32) * 4 = 6.7 pixel-steps for a shared-memory tile with a
+  4-pixel halo. Rejected beyond k = 2.
 * ``tiled``: a launch reads affinity, mask, seeds and the state of its tile once (13 floats per
-  pixel, 1.67x for the halo: ~34 MB, ~21 MB of it distinct, L2-resident between the launches of
-  one call) and writes one state (3.1 MB); the 4 steps run in shared memory, ~5 shared accesses
-  per pixel-step (the 3x3 window over a thread's 4 rows is 18 loads) instead of 9 global taps
-  plus 9 weights. Fwd + bwd = 8 launches for S = 16 (4 forward, 4 backward), instead of ~47;
-  weights are normalised on the fly from the raw 8 affinities (no 9-channel weight buffer), the
-  seeding of ``flow0`` is done by the first forward launch, the masking of the upstream gradient
-  by the first backward launch and the normalisation adjoint by the last one.
-* Expected H100 time, from instruction counts (each thread issues ~1.1k instructions per forward
-  launch and ~2.4k per backward launch, 512 blocks at this size, 2 resp. 1 resident per SM):
-  ~8-10 us per forward launch, ~20-25 us per backward launch, so fwd + bwd ~0.12-0.15 ms of GPU
-  time. Eagerly the host side (launches, tensor conversions, torch dispatch) is of the same order;
-  CUDA-graph replay removes it. Unmeasured here (no GPU): see ``bench/bench_cspn.py``.
+  pixel and the 1.67x of the halo: ~34 MB, ~21 MB of it distinct and L2-resident across the
+  launches of one call) and writes one state (3.1 MB); the 4 steps run in shared memory. Fwd + bwd
+  = 8 launches for S = 16 (4 + 4) instead of ~47; the weights are normalised on the fly from the 8
+  raw affinities (no 9-channel weight buffer), the first forward launch seeds ``flow0``, the first
+  backward launch masks the upstream gradient and the last one does the normalisation adjoint.
+* Inner loops (sm_90 SASS of the float32 kernels, compiled here with Warp's NVRTC): a forward step
+  is 36 shared loads, 40 FFMA, 4 shared stores and one barrier per thread (4 pixels); a backward
+  adjoint step 63 loads (27 for the weight gradient of 3 pixels, 36 for the adjoint) and 63 FFMA,
+  a recompute step 72 loads (taps and staged weights) and 40 FFMA; no local-memory traffic in any
+  of these loops (the backward spills only setup values, reloaded 21 times per channel).
+  Forward 96 registers (2 blocks of 10 warps per SM), backward 168 (1 block per SM).
+* Expected H100 time (shared-load bound, ~1 warp load per clock per SM, 512 blocks at this size):
+  forward ~8 us per launch (288 loads per thread), backward ~20-25 us per launch (~1050 loads per
+  thread), so fwd + bwd ~0.13 ms of GPU time plus launch gaps. Eagerly, the host side (8 launches
+  with their tensor conversions, torch dispatch) is of the same order; CUDA-graph replay removes
+  it. Unmeasured here (no GPU): ``bench/bench_cspn.py`` compares the variants.
 """
 from __future__ import annotations
 
@@ -102,8 +110,15 @@ TILE_H = TILE_STRIPS * TILE_ROWS
 INNER_H = TILE_H - 2 * FUSE  # output rows per tile
 INNER_W = TILE_COLS - 2 * FUSE  # output columns per tile
 FWD_SLOTS = 2  # shared-memory slots (one field tile each) of the forward: a ping-pong pair
+# A thread's rows r * TILE_STRIPS + strip are all output rows but row 0 (strips < FUSE) or row
+# TILE_ROWS - 1 (the others): OUT_ROWS each, which cspn_bwd_tiled relies on.
+OUT_ROWS = TILE_ROWS - 1
+assert 2 * FUSE == TILE_STRIPS and INNER_H == OUT_ROWS * TILE_STRIPS, "tile geometry"
 BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (ping-pong)
 _TILED_OPTIONS = {"block_dim": TILE_BLOCK}
+# CUDA launch bounds of the forward: 2 blocks per SM caps it at 96 registers (float32: no spills
+# in the step loop, checked in the sm_90 SASS); the backward needs its 168 (one block per SM).
+FWD_BLOCKS_PER_SM = 2
 
 # ----------------------------------------------------------------------------------------------
 # per-pixel pieces shared by both variants
@@ -338,23 +353,18 @@ declare_float_overloads(cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn
 
 
 @wp.func
-def _tile_coord(g: int, origin: int, n: int, size: int) -> int:
-    """Tile index of the image index clamp(g, 0, n - 1) in a tile starting at ``origin``, clamped
-    into [0, size) too (only taps from the tile's outer ring, whose values never reach the
-    interior, need that)."""
-    return wp.clamp(wp.clamp(g, 0, n - 1) - origin, 0, size - 1)
+def _buf_row(slot: int, flat: int) -> int:
+    """Shared-buffer row of the slot-relative flat index ``flat`` (row-major tile index, allowed up to
+    one buffer row outside the slot: the tile's outer ring reads there, into a neighbouring slot or
+    a padding row, values that never reach the interior)."""
+    return slot + (flat + TILE_BLOCK) // TILE_BLOCK - 1
 
 
 @wp.func
-def _slot_col(t: int, u: int) -> int:
-    """Shared-memory column of tile pixel (t, u): the lane owning it (a slot row is t % TILE_ROWS)."""
-    return (t // TILE_ROWS) * TILE_COLS + u
-
-
-@wp.func
-def _inner(t: int, origin: int, n: int, halo_end: int) -> bool:
-    """Whether tile index t (of a tile of ``halo_end + FUSE`` pixels) is an output pixel in the image."""
-    return t >= FUSE and t < halo_end and origin + t < n
+def _buf_col(slot: int, flat: int, row: int) -> int:
+    """Shared-buffer column of ``flat`` given its row; row * TILE_BLOCK + column = slot * TILE_BLOCK
+    + flat, which the compiler folds, so every tap is one shared load at a constant offset."""
+    return flat - (row - slot) * TILE_BLOCK
 
 
 @wp.func
@@ -367,7 +377,7 @@ def _lands(r: int, d: int, p: int, n: int) -> bool:
     return d == 0 or (d == -1 and p == 0) or (d == 1 and p == n - 1)
 
 
-@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
+@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=(TILE_BLOCK, FWD_BLOCKS_PER_SM))
 def cspn_fwd_tiled(
     f_in: wp.array4d(dtype=wp.Float),
     affinity: wp.array4d(dtype=wp.Float),
@@ -388,46 +398,51 @@ def cspn_fwd_tiled(
     oy = by * INNER_H - FUSE  # image coordinates of tile pixel (0, 0)
     ox = bx * INNER_W - FUSE
     tx = lane % TILE_COLS
-    ty0 = (lane // TILE_COLS) * TILE_ROWS
-    gx = ox + tx
-    lx = wp.clamp(gx, 0, W - 1)  # loads of pixels outside the image read a valid one, never used
-    out_x = _inner(tx, ox, W, TILE_COLS - FUSE)
+    lx = wp.clamp(ox + tx, 0, W - 1)
+    out_x = tx >= FUSE and tx < TILE_COLS - FUSE and ox + tx < W
+    # Row r of the thread is tile row r * TILE_STRIPS + lane // TILE_COLS, so that a slot's rows
+    # (TILE_BLOCK values each, one per lane) are the tile in row-major order. A pixel outside the
+    # image computes its clamped image pixel (weights, mask, seeds and taps of that pixel): it
+    # then holds that pixel's value, which is what replicate padding reads there.
+    base = wp.vector(length=TILE_ROWS, dtype=int)  # flat tile index of the clamped pixel
     w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_in.dtype)
     m = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
     for r in range(TILE_ROWS):
-        ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+        ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
+        base[r] = (ly - oy) * TILE_COLS + lx - ox
         wr = _stencil_weights(affinity, b, ly, lx)
         for k in range(9):
             w[k, r] = wr[k]
         m[r] = seed_mask[b, 0, ly, lx]
-    buf = wp.tile_zeros(shape=(wp.static(FWD_SLOTS * TILE_ROWS), TILE_BLOCK), dtype=f_in.dtype, storage="shared")
+    buf = wp.tile_zeros(shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared")
     for c in range(f_in.shape[1]):
         s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
         v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
         for r in range(TILE_ROWS):
-            ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+            ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
             s[r] = seeds[b, c, ly, lx]
             v[r] = f_in[b, c, ly, lx]
             if seed_input != 0:
                 v[r] = (one - m[r]) * v[r]
                 v[r] = v[r] + m[r] * s[r]
-                if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
-                    f_seeded[b, c, oy + ty0 + r, gx] = v[r]
-        wp.tile_assign(buf, wp.tile(v), offset=(0, 0))
+                ty = r * TILE_STRIPS + lane // TILE_COLS
+                if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                    f_seeded[b, c, oy + ty, ox + tx] = v[r]
+        wp.tile_assign(buf, wp.tile(v), offset=(1, 0))  # slot 0 (row 0 pads the slots' top)
         for i in range(n_steps):
-            src = (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
+            src = 1 + (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
             for r in range(TILE_ROWS):
-                gy = oy + ty0 + r
                 acc = f_in.dtype(0.0)
                 for k in range(9):
-                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
-                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
-                    acc += w[k, r] * buf[src + t % TILE_ROWS, _slot_col(t, u)]
+                    f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                    row = _buf_row(src, f)
+                    acc += w[k, r] * wp.tile_extract(buf, row, _buf_col(src, f, row))
                 v[r] = (one - m[r]) * acc + m[r] * s[r]
-            wp.tile_assign(buf, wp.tile(v), offset=(TILE_ROWS - src, 0))
+            wp.tile_assign(buf, wp.tile(v), offset=(2 + TILE_ROWS - src, 0))
         for r in range(TILE_ROWS):
-            if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
-                f_out[b, c, oy + ty0 + r, gx] = v[r]
+            ty = r * TILE_STRIPS + lane // TILE_COLS
+            if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                f_out[b, c, oy + ty, ox + tx] = v[r]
 
 
 @wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
@@ -452,7 +467,8 @@ def cspn_bwd_tiled(
     gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out: U_s (``u_out``) and the weight
     gradient of the segment, added to ``grad_w`` (read with ``accumulate``: the later segments' sum,
     each pixel read and written by its own thread), or with ``finish`` chained through the
-    normalisation into ``grad_affinity`` instead.
+    normalisation into ``grad_affinity`` instead. Same tile layout as ``cspn_fwd_tiled``; the
+    adjoints of pixels outside the image are held at 0 (their gather weights are 0 anyway).
     """
     b, by, bx, lane = wp.tid()
     H = f_start.shape[2]
@@ -462,95 +478,105 @@ def cspn_bwd_tiled(
     oy = by * INNER_H - FUSE
     ox = bx * INNER_W - FUSE
     tx = lane % TILE_COLS
-    ty0 = (lane // TILE_COLS) * TILE_ROWS
     gx = ox + tx
     lx = wp.clamp(gx, 0, W - 1)
-    out_x = _inner(tx, ox, W, TILE_COLS - FUSE)
-    # Slots 0..8 hold the weights (read-only after this; in registers they would spill), then
-    # FUSE state slots and the adjoints' ping-pong pair.
-    buf = wp.tile_zeros(shape=(wp.static(BWD_SLOTS * TILE_ROWS), TILE_BLOCK), dtype=f_start.dtype, storage="shared")
+    out_x = tx >= FUSE and tx < TILE_COLS - FUSE and gx < W
+    # Buffer rows: a padding row, 9 weight slots (read-only once staged; in registers they would
+    # spill), FUSE state slots, the adjoints' ping-pong pair, a padding row.
+    buf = wp.tile_zeros(shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared")
+    f0 = 1 + 9 * TILE_ROWS  # the first state slot
+    u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
+    base = wp.vector(length=TILE_ROWS, dtype=int)
+    inside = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)  # 1 for pixels in the image, else 0
     w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
     m = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
     for r in range(TILE_ROWS):
-        ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
+        ly = wp.clamp(gy, 0, H - 1)
+        base[r] = (ly - oy) * TILE_COLS + lx - ox
+        if gy == ly and gx == lx:
+            inside[r] = one
         wr = _stencil_weights(affinity, b, ly, lx)
         for k in range(9):
             w[k, r] = wr[k]
         m[r] = seed_mask[b, 0, ly, lx]
     for k in range(9):
-        wp.tile_assign(buf, wp.tile(w[k]), offset=(k * TILE_ROWS, 0))
+        wp.tile_assign(buf, wp.tile(w[k]), offset=(1 + k * TILE_ROWS, 0))
     # The gather weights A_j(p), j over the neighbours q = p + r_j, from the staged weights of q.
     wt = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
     for r in range(TILE_ROWS):
-        ty = ty0 + r
-        gy = oy + ty
+        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
         for j in range(9):
             ry = j // 3 - 1
             rx = j % 3 - 1
             acc = zero
             if gy + ry >= 0 and gy + ry < H and gx + rx >= 0 and gx + rx < W:
-                t = wp.clamp(ty + ry, 0, TILE_H - 1)
-                u = wp.clamp(tx + rx, 0, TILE_COLS - 1)
+                f = base[r] + ry * TILE_COLS + rx
                 for k in range(9):
                     if _lands(ry, k // 3 - 1, gy, H) and _lands(rx, k % 3 - 1, gx, W):
-                        acc += buf[k * TILE_ROWS + t % TILE_ROWS, _slot_col(t, u)]
+                        row = _buf_row(1 + k * TILE_ROWS, f)
+                        acc += wp.tile_extract(buf, row, _buf_col(1 + k * TILE_ROWS, f, row))
             wt[j, r] = acc
-    g = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
-    f0 = 9 * TILE_ROWS  # the first state slot
-    u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
+    # Each thread has OUT_ROWS output rows, its rows shift + i (shift: 1 for the strips whose row 0
+    # is halo); only they need a weight gradient.
+    shift = lane // TILE_COLS < FUSE
+    obase = wp.vector(length=OUT_ROWS, dtype=int)
+    for i in range(OUT_ROWS):
+        obase[i] = wp.where(shift, base[i + 1], base[i])
+    g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
     for c in range(f_start.shape[1]):
         s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
         v = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
         uv = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
         for r in range(TILE_ROWS):
-            ly = wp.clamp(oy + ty0 + r, 0, H - 1)
+            ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
             s[r] = seeds[b, c, ly, lx]
             v[r] = f_start[b, c, ly, lx]
-            uv[r] = u_top[b, c, ly, lx]
+            uv[r] = inside[r] * u_top[b, c, ly, lx]
             if top_is_grad != 0:
                 uv[r] = (one - m[r]) * uv[r]
-        # State slot j holds F_{s+j}, j < n_steps.
+        # State slot j holds F_{s+j}, j < n_steps, recomputed as in cspn_fwd_tiled.
         wp.tile_assign(buf, wp.tile(v), offset=(f0, 0))
         for j in range(1, n_steps):
             src = f0 + (j - 1) * TILE_ROWS
             for r in range(TILE_ROWS):
-                gy = oy + ty0 + r
                 acc = zero
                 for k in range(9):
-                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
-                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
-                    acc += buf[k * TILE_ROWS + r, lane] * buf[src + t % TILE_ROWS, _slot_col(t, u)]
+                    f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                    row = _buf_row(src, f)
+                    acc += wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane) * wp.tile_extract(buf, row, _buf_col(src, f, row))
                 v[r] = (one - m[r]) * acc + m[r] * s[r]
-            wp.tile_assign(buf, wp.tile(v), offset=(f0 + j * TILE_ROWS, 0))
+            wp.tile_assign(buf, wp.tile(v), offset=(src + TILE_ROWS, 0))
         wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
         for i in range(n_steps):
             # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
             fs = f0 + (n_steps - 1 - i) * TILE_ROWS
             us = u0 + (i % 2) * TILE_ROWS
-            for r in range(TILE_ROWS):
-                gy = oy + ty0 + r
+            for i in range(OUT_ROWS):
+                ui = wp.where(shift, uv[i + 1], uv[i])
                 for k in range(9):
-                    t = _tile_coord(gy + k // 3 - 1, oy, H, TILE_H)
-                    u = _tile_coord(gx + k % 3 - 1, ox, W, TILE_COLS)
-                    g[k, r] = g[k, r] + uv[r] * buf[fs + t % TILE_ROWS, _slot_col(t, u)]
+                    f = obase[i] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                    row = _buf_row(fs, f)
+                    g[k, i] = g[k, i] + ui * wp.tile_extract(buf, row, _buf_col(fs, f, row))
             for r in range(TILE_ROWS):
-                ty = ty0 + r
                 acc = zero
                 for j in range(9):
-                    t = wp.clamp(ty + j // 3 - 1, 0, TILE_H - 1)
-                    u = wp.clamp(tx + j % 3 - 1, 0, TILE_COLS - 1)
-                    acc += wt[j, r] * buf[us + t % TILE_ROWS, _slot_col(t, u)]
-                uv[r] = (one - m[r]) * acc
+                    f = base[r] + (j // 3 - 1) * TILE_COLS + j % 3 - 1
+                    row = _buf_row(us, f)
+                    acc += wt[j, r] * wp.tile_extract(buf, row, _buf_col(us, f, row))
+                uv[r] = inside[r] * ((one - m[r]) * acc)
             wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + TILE_ROWS - us, 0))
         for r in range(TILE_ROWS):
-            if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
-                u_out[b, c, oy + ty0 + r, gx] = uv[r]
-    for r in range(TILE_ROWS):
-        gy = oy + ty0 + r
-        if out_x and _inner(ty0 + r, oy, H, TILE_H - FUSE):
+            ty = r * TILE_STRIPS + lane // TILE_COLS
+            if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                u_out[b, c, oy + ty, gx] = uv[r]
+    for i in range(OUT_ROWS):
+        r = i + wp.where(shift, 1, 0)
+        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
+        if out_x and gy < H:
             gk = wp.vector(length=9, dtype=f_start.dtype)
             for k in range(9):
-                gk[k] = g[k, r]
+                gk[k] = g[k, i]
                 if accumulate != 0:
                     gk[k] = grad_w[b, k, gy, gx] + gk[k]
                 if finish == 0:
@@ -559,7 +585,7 @@ def cspn_bwd_tiled(
                 total = _affinity_total(affinity, b, gy, gx)
                 hw = zero
                 for n in range(8):
-                    hw += (gk[n + n // 4] - gk[4]) * buf[(n + n // 4) * TILE_ROWS + r, lane]
+                    hw += (gk[n + n // 4] - gk[4]) * wp.tile_extract(buf, 1 + (n + n // 4) * TILE_ROWS + r, lane)
                 for n in range(8):
                     h = gk[n + n // 4] - gk[4]
                     grad_affinity[b, n, gy, gx] = _affinity_grad(
@@ -572,7 +598,7 @@ declare_float_overloads(cspn_fwd_tiled, cspn_bwd_tiled)
 
 def tiled_smem_bytes(dtype: torch.dtype) -> int:
     """Shared memory of the tiled backward block (the larger of the two kernels) for ``dtype``."""
-    return BWD_SLOTS * TILE_ROWS * TILE_BLOCK * torch.tensor([], dtype=dtype).element_size()
+    return (BWD_SLOTS * TILE_ROWS + 2) * TILE_BLOCK * torch.tensor([], dtype=dtype).element_size()
 
 
 def use_tiled(t: torch.Tensor) -> bool:
