@@ -2,9 +2,24 @@
 
 For a target/source pair: detect and describe features (SIFT by default; SURF, the paper's choice,
 when the installed OpenCV has it; ORB and AKAZE as options), match target to source with Lowe's ratio
-test, keep mutual nearest neighbours, and drop gross outliers with a fundamental-matrix RANSAC. Each
-surviving match ``(p_tgt, p_src)`` writes ``p_src - p_tgt`` into the pixel of the sparse map nearest
-to ``p_tgt`` (the best match wins when several fall in one pixel).
+test, keep mutual nearest neighbours, refine each source position by Lucas-Kanade, drop gross
+outliers with a fundamental-matrix RANSAC and then the matches whose flow disagrees with their
+neighbours'. Each surviving match ``(p_tgt, p_src)`` writes ``p_src - p_tgt`` into the pixel of the
+sparse map nearest to ``p_tgt`` (the best match wins when several fall in one pixel).
+
+Measured against ground-truth flow (``python -m data.seeds --synthetic DIR --tum DIR``):
+
+================================  ==================  ==================  ====================
+set, resolution                   seeds within 1 px   within 2 px         seeds / 1000 px
+================================  ==================  ==================  ====================
+synthetic quick 96x128 (2x up)    0.93 (plain 0.58)   0.97 (plain 0.66)   6.4 (plain 3.3)
+TUM fr1_xyz, +1 frame, 192x256    0.94 (plain 0.84)   1.00 (plain 0.92)   22.6 (plain 19.9)
+TUM fr1_xyz, +1 frame, 480x640    0.52 (plain 0.44)   0.86 (plain 0.76)   3.6 (plain 3.2)
+================================  ==================  ==================  ====================
+
+"plain" is OpenCV's SIFT with Lowe's ratio test alone (:data:`PLAIN_SIFT`). TUM's truth is the
+rigid flow of its depth and mocap pose, itself good to 1-2 px at 480x640 (the mocap pose and an
+EPnP pose from the images differ by 0.1-0.8 degrees), which caps the 480x640 figures.
 
 Conventions are those of :mod:`kernels`: pixel centres at integer coordinates, flow channel 0 = x,
 ``flow_tgt_src(p) = p_src - p_tgt``. Resolutions relate by the half-pixel rule of ``cv2.resize`` and
@@ -16,6 +31,7 @@ Entry points: :func:`match_seeds` (one pair), :class:`SeedCache` (batched, cache
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -120,10 +136,13 @@ class SeedSettings:
             raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
         if self.upsample <= 0:
             raise ValueError(f"upsample must be > 0, got {self.upsample}")
+        if self.refine_win < 3 or self.refine_win % 2 == 0:
+            raise ValueError(f"refine_win must be odd and >= 3, got {self.refine_win}")
         if self.ransac_px <= 0:
             raise ValueError(f"ransac_px must be > 0, got {self.ransac_px}")
         if self.min_matches < (8 if self.ransac else 1):
-            raise ValueError(f"min_matches must be >= {8 if self.ransac else 1} (ransac={self.ransac}), got {self.min_matches}")
+            raise ValueError(f"min_matches must be >= {8 if self.ransac else 1} (ransac={self.ransac}), "
+                             f"got {self.min_matches}")
 
     @property
     def resolved_detector(self) -> str:
@@ -172,10 +191,11 @@ class SeedInfo:
 
     def counts(self) -> dict[str, Any]:
         """The stage counts and the reason, JSON-friendly."""
-        return {k: getattr(self, k) for k in ("keypoints_tgt", "keypoints_src", "ratio", "mutual", "ransac", "consistent", "seeds", "reason",
-                                             "detector")}
+        keys = ("keypoints_tgt", "keypoints_src", "ratio", "mutual", "ransac", "consistent", "seeds", "reason", "detector")
+        return {k: getattr(self, k) for k in keys}
 
 
+@functools.lru_cache(maxsize=None)
 def has_surf() -> bool:
     """True when this OpenCV build provides SURF (non-free contrib modules)."""
     try:
@@ -205,7 +225,8 @@ def to_gray_u8(image, name: str = "image") -> np.ndarray:
     if a.ndim == 3 and a.shape[0] == 3 and a.shape[-1] != 3:
         a = np.moveaxis(a, 0, -1)
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[-1] == 3)) or min(a.shape[:2]) < 1:
-        raise ValueError(f"{name} must be (3, H, W), (H, W, 3) or (H, W); got shape {tuple(image.shape)}, dtype {image.dtype}")
+        raise ValueError(f"{name} must be (3, H, W), (H, W, 3) or (H, W); "
+                         f"got shape {tuple(image.shape)}, dtype {image.dtype}")
     if a.dtype != np.uint8:
         if not np.issubdtype(a.dtype, np.floating):
             raise TypeError(f"{name} must be uint8 or float in [0, 1]; got dtype {image.dtype}, shape {tuple(image.shape)}")
@@ -296,7 +317,7 @@ def match_points(image_tgt, image_src, settings: SeedSettings | None = None) -> 
 
     matcher = cv2.BFMatcher(norm)
     fwd, fdist = _knn(matcher, d_t, d_s, 2)
-    # A tie at the top (d1 == d2 == 0, identical descriptors) fails d1 < ratio * d2 and is rejected, as an ambiguous match should be.
+    # A tie at the top (d1 == d2, e.g. two identical descriptors) fails d1 < ratio * d2: ambiguous.
     keep = (fwd[:, 0] >= 0) & (fdist[:, 0] < s.ratio * fdist[:, 1])
     info.ratio = int(keep.sum())
     if s.mutual:
@@ -505,7 +526,8 @@ class SeedCache:
     their content.
     """
 
-    def __init__(self, root: str | os.PathLike, settings: SeedSettings | None = None, out_size: tuple[int, int] | None = None):
+    def __init__(self, root: str | os.PathLike, settings: SeedSettings | None = None,
+                 out_size: tuple[int, int] | None = None):
         self.settings = settings or SeedSettings()
         self.out_size = tuple(out_size) if out_size is not None else None
         self.dir = Path(root) / self.settings.digest()
@@ -574,7 +596,8 @@ class SeedCache:
             for numpy input), at ``out_size`` when set.
         """
         if len(keys) != len(images_tgt) or len(keys) != len(images_src):
-            raise ValueError(f"keys, images_tgt, images_src must have one length, got {len(keys)}, {len(images_tgt)}, {len(images_src)}")
+            raise ValueError(f"keys, images_tgt, images_src must have one length, "
+                             f"got {len(keys)}, {len(images_tgt)}, {len(images_src)}")
         out = [self.get(k, a, b)[:2] for k, a, b in zip(keys, images_tgt, images_src)]
         device = images_tgt.device if isinstance(images_tgt, torch.Tensor) else "cpu"
         flow = torch.from_numpy(np.stack([o[0] for o in out])).to(device)

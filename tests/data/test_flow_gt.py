@@ -35,7 +35,8 @@ def test_epnp_flow_epe_on_synthetic(tiny):
         assert m.sum() >= 0.8 * (it["valid"][0] > 0).sum()  # the composed flow covers the truth
         errs.append(np.hypot(*(flow - it["flow"]))[m])
     e = np.concatenate(errs)
-    logging.getLogger(__name__).info("EPnP flow on tiny: mean EPE %.3f px over %d pixels, %d failed pairs", e.mean(), e.size, failed)
+    logging.getLogger(__name__).info("EPnP flow on tiny: mean EPE %.3f px over %d pixels, %d failed pairs",
+                                     e.mean(), e.size, failed)
     assert failed <= 1
     assert e.mean() < 0.5, e.mean()
     r = G.evaluate_epnp(tiny[1])
@@ -92,7 +93,8 @@ def test_degenerate_pairs_give_empty_flow():
 
 def test_no_depth_gives_too_few_matches(tiny):
     it = tiny[1][0]
-    flow, valid, info = G.epnp_flow(it["image_tgt"], it["image_src"], np.zeros_like(it["depth_tgt"]), it["K"], return_info=True)
+    no_depth = np.zeros_like(it["depth_tgt"])
+    flow, valid, info = G.epnp_flow(it["image_tgt"], it["image_src"], no_depth, it["K"], return_info=True)
     assert info.matches > 0 and info.with_depth == 0 and info.reason == S.REASON_FEW_MATCHES
     assert np.all(valid == 0)
 

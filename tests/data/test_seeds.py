@@ -30,8 +30,8 @@ def tiny_items(tmp_path_factory):
 
 
 def _pairs(items, regions=True):
-    return [(it["image_tgt"], it["image_src"], it["flow"], it["valid"], S.texture_regions(it["image_tgt"]) if regions else {})
-            for it in items]
+    return [(it["image_tgt"], it["image_src"], it["flow"], it["valid"],
+             S.texture_regions(it["image_tgt"]) if regions else {}) for it in items]
 
 
 def _texture(h=96, w=128, seed=0):
