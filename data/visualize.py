@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["to_rgb8", "flow_to_rgb", "depth_to_rgb", "image_grid", "save_grid"]
+__all__ = ["to_rgb8", "flow_to_rgb", "depth_to_rgb", "image_grid", "save_grid", "label", "zoom", "draw_seeds",
+           "nice_ticks", "render_curves", "plot_curves"]
 
 
 def to_rgb8(image) -> np.ndarray:
@@ -136,5 +137,215 @@ def save_grid(rows, path: str | Path, pad: int = 2) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     grid = image_grid(rows, pad=pad)
     if not cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# labels, seed maps and line plots (added for scripts/figures.py)
+
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+# Curve colours (RGB), given to the sorted curve labels in turn: blue, orange, green, red, purple, brown.
+PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75))
+
+
+def label(image, text: str, scale: float = 0.4) -> np.ndarray:
+    """A copy of ``image`` (anything :func:`to_rgb8` takes) with ``text`` in white on a black box
+    at the top-left corner."""
+    out = to_rgb8(image).copy()
+    (tw, th), base = cv2.getTextSize(text, FONT, scale, 1)
+    cv2.rectangle(out, (0, 0), (tw + 4, th + base + 4), (0, 0, 0), cv2.FILLED)
+    cv2.putText(out, text, (2, th + 2), FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def zoom(image, factor: int) -> np.ndarray:
+    """``image`` as RGB uint8 enlarged ``factor`` times by pixel repetition (nearest neighbour)."""
+    out = to_rgb8(image)
+    return out if factor == 1 else np.repeat(np.repeat(out, factor, 0), factor, 1)
+
+
+def draw_seeds(seeds, seed_mask, max_magnitude: float | None = None, radius: int = 1, background=None) -> np.ndarray:
+    """Sparse seed flow in the colours of :func:`flow_to_rgb`, each seed drawn as a
+    (2 radius + 1)^2 square so that single pixels are visible.
+
+    Args:
+        seeds: (2, H, W) or (H, W, 2) flow at the seed pixels (other values are ignored).
+        seed_mask: (H, W) or (1, H, W); nonzero marks a seed.
+        max_magnitude: the fully saturated magnitude; default the largest seed magnitude.
+        radius: the half-width of a seed's square, in pixels.
+        background: optional image (anything :func:`to_rgb8` takes) under the seeds; default black.
+
+    Returns:
+        RGB uint8 (H, W, 3). Where squares overlap, the later seed in row-major order wins.
+    """
+    mask = np.asarray(seed_mask.detach().cpu().numpy() if hasattr(seed_mask, "detach") else seed_mask)
+    colours = flow_to_rgb(seeds, valid=mask, max_magnitude=max_magnitude)  # read at the seeds only
+    H, W = colours.shape[:2]
+    mask = mask.reshape(H, W) != 0
+    out = np.zeros((H, W, 3), np.uint8) if background is None else to_rgb8(background).copy()
+    ys, xs = np.nonzero(mask)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            y, x = np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)
+            out[y, x] = colours[ys, xs]
+    return out
+
+
+def nice_ticks(lo: float, hi: float, n: int = 5, log: bool = False) -> tuple[float, float, np.ndarray]:
+    """Axis limits and tick values covering [lo, hi].
+
+    Linear: the step is the power of ten times 1, 2 or 5 nearest (hi - lo) / (n - 1); the limits
+    are lo and hi rounded out to multiples of the step. Log (lo > 0): the limits are lo and hi
+    padded by 5 % of the range in log10; the ticks are the values m * 10^k inside them, m in
+    (1, 2, 5), or 1..9 where that gives fewer than four, or only 1 where it gives more than
+    ``2 n``; linear ticks inside the limits where the range is too narrow for any of these.
+
+    Returns:
+        (axis_lo, axis_hi, ticks).
+    """
+    lo, hi = float(lo), float(hi)
+    if log:
+        if lo <= 0:
+            raise ValueError(f"nice_ticks(log=True) needs lo > 0, got lo={lo}")
+        a, b = np.log10(lo), np.log10(hi)
+        pad = 0.05 * (b - a) if b > a else 0.1
+        a, b = a - pad, b + pad
+
+        def inside(mantissas):
+            t = np.array([m * 10.0**k for k in range(int(np.floor(a)), int(np.ceil(b)) + 1) for m in mantissas])
+            return t[(t >= 10**a) & (t <= 10**b)]
+
+        ticks = inside((1, 2, 5))
+        if len(ticks) < 4:
+            ticks = inside(range(1, 10))
+        elif len(ticks) > 2 * n:
+            ticks = inside((1,))
+        if len(ticks) < 2:  # less than a factor of two: linear ticks inside the limits
+            t = nice_ticks(10**a, 10**b, n)[2]
+            ticks = t[(t >= 10**a) & (t <= 10**b)]
+        return float(10**a), float(10**b), ticks
+    if hi <= lo:
+        half = max(abs(lo) * 0.1, 0.5)
+        lo, hi = lo - half, hi + half
+    raw = (hi - lo) / max(n - 1, 1)
+    e = np.floor(np.log10(raw))
+    f = raw / 10**e
+    step = (1 if f < 1.5 else 2 if f < 3 else 5 if f < 7 else 10) * 10**e
+    a, b = np.floor(lo / step + 1e-9) * step, np.ceil(hi / step - 1e-9) * step
+    ticks = np.round(np.arange(a, b + step / 2, step) / step) * step
+    return float(a), float(b), ticks
+
+
+def _tick_text(v: float, ticks: np.ndarray) -> str:
+    if np.all(np.abs(ticks - np.round(ticks)) < 1e-9) and np.abs(ticks).max() < 1e6:
+        return str(int(round(v)))
+    return f"{v:.3g}"
+
+
+# Panel layout of render_curves, in pixels: margins left, right, top (title + legend), bottom.
+PLOT_MARGINS = (58, 14, 42, 34)
+
+
+def render_curves(panels, panel_size: tuple[int, int] = (360, 240), cols: int = 3, log_y: bool = False,
+                  x_label: str = "step") -> np.ndarray:
+    """Line plots, one panel per entry, drawn with OpenCV: axes box, grid, ticks, tick labels,
+    title, legend and one polyline per curve.
+
+    Args:
+        panels: a list of ``(title, {curve_label: (x, y)})``, x and y 1-D sequences of one length;
+            non-finite points (and, with ``log_y``, non-positive ones) are dropped. A label has
+            the same colour in every panel: :data:`PALETTE` in the sorted order of all labels.
+        panel_size: (width, height) of one panel.
+        cols: panels per row (fewer when there are fewer panels).
+        log_y: logarithmic y axis.
+        x_label: the x axis' caption.
+
+    Returns:
+        RGB uint8 (rows * height, cols * width, 3). In a panel, the data point (x, y) lands on
+        pixel column ``L + (x - x_lo) / (x_hi - x_lo) * (width - L - R)`` and row
+        ``height - B - (y - y_lo) / (y_hi - y_lo) * (height - T - B)`` (log10 of y and the limits
+        with ``log_y``), with the margins (L, R, T, B) = :data:`PLOT_MARGINS` and the limits of
+        :func:`nice_ticks`; the axes box runs along those limits.
+    """
+    if not panels:
+        raise ValueError("render_curves needs at least one panel")
+    labels = sorted({k for _, curves in panels for k in curves})
+    colour = {k: PALETTE[i % len(PALETTE)] for i, k in enumerate(labels)}
+    pw, ph = panel_size
+    cols = min(cols, len(panels))
+    rows = -(-len(panels) // cols)
+    out = np.full((rows * ph, cols * pw, 3), 255, np.uint8)
+    for i, (title, curves) in enumerate(panels):
+        r, c = divmod(i, cols)
+        out[r * ph : (r + 1) * ph, c * pw : (c + 1) * pw] = _panel(title, curves, colour, pw, ph, log_y, x_label)
+    return out
+
+
+def _panel(title, curves, colour, pw, ph, log_y, x_label) -> np.ndarray:
+    img = np.full((ph, pw, 3), 255, np.uint8)
+    L, R, T, B = PLOT_MARGINS
+    x0, x1, y0, y1 = L, pw - R, T, ph - B
+    cv2.putText(img, title, (6, 15), FONT, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    data = {}
+    for name, (x, y) in curves.items():
+        x, y = np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()
+        if x.shape != y.shape:
+            raise ValueError(f"curve {name!r} of panel {title!r}: x has {x.size} points, y has {y.size}")
+        keep = np.isfinite(x) & np.isfinite(y) & ((y > 0) if log_y else True)
+        if keep.any():
+            data[name] = (x[keep], np.log10(y[keep]) if log_y else y[keep])
+    lx = 6  # legend: a short line and the label, left to right under the title
+    for name in curves:
+        cv2.line(img, (lx, 30), (lx + 16, 30), colour[name], 2, cv2.LINE_AA)
+        cv2.putText(img, name, (lx + 20, 34), FONT, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        lx += 28 + cv2.getTextSize(name, FONT, 0.38, 1)[0][0]
+    if not data:
+        cv2.rectangle(img, (x0, y0), (x1, y1), (60, 60, 60), 1)
+        cv2.putText(img, "no data", ((x0 + x1) // 2 - 28, (y0 + y1) // 2), FONT, 0.45, (120, 120, 120), 1, cv2.LINE_AA)
+        return img
+    xs = np.concatenate([d[0] for d in data.values()])
+    ys = np.concatenate([d[1] for d in data.values()])
+    xa, xb, xt = nice_ticks(xs.min(), xs.max())
+    if log_y:
+        ya, yb, yt = nice_ticks(10 ** ys.min(), 10 ** ys.max(), log=True)
+        ya, yb, ypos = np.log10(ya), np.log10(yb), np.log10(yt)
+    else:
+        ya, yb, yt = nice_ticks(ys.min(), ys.max())
+        ypos = yt
+    px = lambda v: x0 + (np.asarray(v) - xa) / (xb - xa) * (x1 - x0)  # noqa: E731
+    py = lambda v: y1 - (np.asarray(v) - ya) / (yb - ya) * (y1 - y0)  # noqa: E731
+    for v, p in zip(xt, px(xt)):
+        p = int(round(p))
+        cv2.line(img, (p, y0), (p, y1), (225, 225, 225), 1)
+        cv2.line(img, (p, y1), (p, y1 + 4), (60, 60, 60), 1)
+        s = _tick_text(v, xt)
+        w = cv2.getTextSize(s, FONT, 0.35, 1)[0][0]
+        cv2.putText(img, s, (p - w // 2, y1 + 16), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    for v, p in zip(yt, py(ypos)):
+        p = int(round(p))
+        cv2.line(img, (x0, p), (x1, p), (225, 225, 225), 1)
+        cv2.line(img, (x0 - 4, p), (x0, p), (60, 60, 60), 1)
+        s = _tick_text(v, yt)
+        w = cv2.getTextSize(s, FONT, 0.35, 1)[0][0]
+        cv2.putText(img, s, (x0 - 7 - w, p + 4), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    w = cv2.getTextSize(x_label, FONT, 0.38, 1)[0][0]
+    cv2.putText(img, x_label, ((x0 + x1 - w) // 2, ph - 5), FONT, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    for name, (x, y) in data.items():
+        pts = np.stack([px(x), py(y)], -1)
+        if len(pts) == 1:
+            cv2.circle(img, tuple(int(round(v)) for v in pts[0]), 3, colour[name], cv2.FILLED, cv2.LINE_AA)
+        else:
+            # 3 fractional bits: sub-pixel vertices, so a line sits where its data says
+            cv2.polylines(img, [np.round(pts * 8).astype(np.int32)], False, colour[name], 2, cv2.LINE_AA, shift=3)
+    cv2.rectangle(img, (x0, y0), (x1, y1), (60, 60, 60), 1)
+    return img
+
+
+def plot_curves(panels, path: str | Path, **kwargs) -> Path:
+    """Write :func:`render_curves` of ``panels`` (keyword arguments passed on) to ``path`` as PNG."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(render_curves(panels, **kwargs), cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")
     return path
