@@ -1,15 +1,40 @@
-"""kernels.cspn.cspn_propagate against the plain-torch reference, on the CPU backend."""
+"""kernels.cspn.cspn_propagate against the plain-torch reference, on the CPU backend.
+
+Both implementations run here: ``step`` (the CPU default) and ``tiled`` (the CUDA default), whose
+320-lane blocks Warp runs on the CPU as cooperative fibers once ``wp.config.enable_cpu_blocks`` is
+set (barriers included, so a missing one shows up as wrong values here too).
+"""
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
 from conftest import assert_close, noncontig
 
+import kernels.cspn as cspn
 from bench.bench_cspn import make_inputs
+from kernels._warp import wp
 from kernels.cspn import cspn_propagate
 from kernels.reference import cspn_propagate_ref
 
 DTYPES = (torch.float32, torch.float64)
+VARIANTS = ("step", "tiled")
+# (H, W) spanning several tiles, with partial tiles at the bottom and right (tiles are 24 x 32).
+MULTI_TILE = (53, 70)
+
+
+def _select(monkeypatch, variant: str) -> None:
+    monkeypatch.setattr(cspn, "VARIANT", variant)
+    if variant == "tiled":
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+
+
+@pytest.fixture(params=VARIANTS)
+def variant(request, monkeypatch):
+    """Runs the test once per implementation."""
+    _select(monkeypatch, request.param)
+    return request.param
 
 
 def _fwd_bwd(fn, inputs, steps, grad_out):
@@ -32,7 +57,7 @@ def _check_against_reference(inputs, steps, dtype):
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("steps", [1, 2, 5, 16])
 @pytest.mark.parametrize("shape", [(2, 2, 13, 17), (2, 1, 13, 17), (1, 3, 11, 9)])
-def test_matches_reference(shape, steps, dtype):
+def test_matches_reference(shape, steps, dtype, variant):
     flow0, affinity, seeds, seed_mask = make_inputs(*shape, dtype=dtype)
     # Non-contiguous leaves: the op makes them contiguous, the gradients must still reach them.
     inputs = [noncontig(t).requires_grad_(t.requires_grad) for t in (flow0, affinity, seeds, seed_mask)]
@@ -40,20 +65,28 @@ def test_matches_reference(shape, steps, dtype):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("steps", [3, 7, 10, 13])
-def test_short_last_segment(steps, dtype):
-    """Step counts whose last checkpoint segment is shorter than k (1 or 2 steps)."""
+@pytest.mark.parametrize("steps", [3, 16])
+def test_several_tiles(steps, dtype, variant):
+    """Halos across tile boundaries, partial tiles at the bottom and right edges."""
+    _check_against_reference(make_inputs(1, 2, *MULTI_TILE, dtype=dtype), steps, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("steps", [3, 7, 10, 13, 17])
+def test_short_last_segment(steps, dtype, variant):
+    """Step counts whose last checkpoint segment is shorter than k (1 or 2 steps); 17: k capped at 4."""
     _check_against_reference(make_inputs(2, 2, 9, 10, dtype=dtype), steps, dtype)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("hw", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 7), (6, 1), (2, 5)])
-def test_tiny_images(hw, dtype):
+@pytest.mark.parametrize("hw", [(1, 1), (1, 2), (2, 1), (2, 2), (1, 7), (6, 1), (2, 5), (25, 1), (1, 33)])
+def test_tiny_images(hw, dtype, variant):
+    """Images of one or two rows / columns (and a column or row just over one tile)."""
     _check_against_reference(make_inputs(2, 2, *hw, dtype=dtype), 5, dtype)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_zero_affinity_floor(dtype):
+def test_zero_affinity_floor(dtype, variant):
     """Pixels whose affinities are all 0 hit the 1e-8 floor of the normaliser (and its gradient)."""
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 7, 8, dtype=dtype)
     with torch.no_grad():
@@ -63,12 +96,19 @@ def test_zero_affinity_floor(dtype):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
+def test_fractional_mask(dtype, variant):
+    """A seed mask in (0, 1) (CSPN's is binary): seeds and field are blended at every step."""
+    flow0, affinity, seeds, _ = make_inputs(1, 2, 30, 37, dtype=dtype)
+    seed_mask = torch.rand(1, 1, 30, 37, dtype=dtype)
+    _check_against_reference((flow0, affinity, seeds, seed_mask), 6, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("steps", [2, 5, 16])
 def test_fused_forward_matches_single_steps(steps, dtype, monkeypatch):
     """Two steps per launch (per-thread halo recompute) evaluate the same expression as two launches."""
-    import kernels.cspn as cspn
-
     inputs = make_inputs(2, 2, 13, 17, dtype=dtype, requires_grad=False)
+    _select(monkeypatch, "step")
     monkeypatch.setattr(cspn, "STEPS_PER_LAUNCH", 2)
     fused = cspn_propagate(*inputs, steps)
     monkeypatch.setattr(cspn, "STEPS_PER_LAUNCH", 1)
@@ -76,21 +116,31 @@ def test_fused_forward_matches_single_steps(steps, dtype, monkeypatch):
     assert torch.equal(fused, single)  # bitwise on the CPU backend (a GPU compiler may contract differently)
 
 
-@pytest.mark.parametrize("steps", [1, 5, 16])
-def test_forward_keeps_sqrt_checkpoints(steps):
-    """The op saves ceil(S / k) states, k = ceil(sqrt(S)): the seeded states F_0, F_k, F_2k, ..."""
-    import math
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_tiled_forward_matches_steps_bitwise(dtype, monkeypatch):
+    """The tiled forward evaluates the step kernels' expression per pixel, checkpoints included."""
+    inputs = make_inputs(2, 2, *MULTI_TILE, dtype=dtype, requires_grad=False)
+    results = {}
+    for variant in VARIANTS:
+        _select(monkeypatch, variant)
+        results[variant] = torch.ops.movingindoor.cspn_propagate(*inputs, 16)
+    for name, a, b in zip(("output", "checkpoints"), results["step"], results["tiled"]):
+        assert torch.equal(a, b), name  # bitwise on the CPU backend (a GPU compiler may contract differently)
 
+
+@pytest.mark.parametrize("steps", [1, 5, 16, 25])
+def test_forward_keeps_checkpoints(steps, variant):
+    """The op saves ceil(S / k) states, k = min(ceil(sqrt(S)), 4): the seeded states F_0, F_k, ..."""
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 7, 9, dtype=torch.float64, requires_grad=False)
     out, ckpt = torch.ops.movingindoor.cspn_propagate(flow0, affinity, seeds, seed_mask, steps)
-    k = math.ceil(math.sqrt(steps))
+    k = min(math.ceil(math.sqrt(steps)), 4)
     assert ckpt.shape == (math.ceil(steps / k), 1, 2, 7, 9)
     for j in range(ckpt.shape[0]):
         assert_close(ckpt[j], cspn_propagate_ref(flow0, affinity, seeds, seed_mask, j * k), name=f"F_{j * k}")
     assert_close(out, cspn_propagate_ref(flow0, affinity, seeds, seed_mask, steps), name="output")
 
 
-def test_gradcheck_float64():
+def test_gradcheck_float64(variant):
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64, seed_ratio=0.2)
     assert torch.autograd.gradcheck(
         lambda f, a: cspn_propagate(f, a, seeds, seed_mask, 3), (flow0, affinity), eps=1e-6, atol=1e-7
@@ -98,7 +148,7 @@ def test_gradcheck_float64():
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_output_equals_seeds_on_mask(dtype):
+def test_output_equals_seeds_on_mask(dtype, variant):
     flow0, affinity, seeds, seed_mask = make_inputs(2, 3, 13, 17, dtype=dtype)
     out = cspn_propagate(flow0, affinity, seeds, seed_mask, 16)
     on = (seed_mask == 1).expand_as(out)
@@ -107,9 +157,9 @@ def test_output_equals_seeds_on_mask(dtype):
     assert not torch.equal(out[~on], seeds[~on])
 
 
-def test_backward_bitwise_reproducible():
-    inputs = make_inputs(2, 2, 13, 17, dtype=torch.float32)
-    grad_out = torch.randn(2, 2, 13, 17)
+def test_backward_bitwise_reproducible(variant):
+    inputs = make_inputs(2, 2, *MULTI_TILE, dtype=torch.float32)
+    grad_out = torch.randn(2, 2, *MULTI_TILE)
     _, first = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
     _, second = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
     # The same graph backpropagated twice (saved checkpoints must not be consumed).
@@ -127,7 +177,7 @@ def test_seeds_and_mask_get_no_gradient():
     assert seeds.grad is None and flow0.grad is not None and affinity.grad is not None
 
 
-def test_custom_op_registration():
+def test_custom_op_registration(variant):
     """Schema, fake (meta) implementation and autograd registration, as torch.compile sees them."""
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 5, 6, dtype=torch.float64)
     torch.library.opcheck(
@@ -135,6 +185,24 @@ def test_custom_op_registration():
         (flow0, affinity, seeds, seed_mask, 3),
         test_utils=("test_schema", "test_autograd_registration", "test_faketensor"),
     )
+
+
+def test_variant_selection(monkeypatch):
+    """"auto" takes the tiled kernels where they can run: on the CPU only with cooperative blocks."""
+    t = torch.zeros(1)
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", False)
+    assert not cspn.use_tiled(t)
+    monkeypatch.setattr(cspn, "VARIANT", "tiled")
+    with pytest.raises(RuntimeError, match="enable_cpu_blocks"):
+        cspn.use_tiled(t)
+    monkeypatch.setattr(cspn, "VARIANT", "auto")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    assert cspn.use_tiled(t)
+    monkeypatch.setattr(cspn, "VARIANT", "step")
+    assert not cspn.use_tiled(t)
+    monkeypatch.setattr(cspn, "VARIANT", "fast")
+    with pytest.raises(ValueError, match="VARIANT must be"):
+        cspn.use_tiled(t)
 
 
 def _bad(**changes):
@@ -173,3 +241,13 @@ def test_bad_inputs_raise(changes, error, match):
 def test_device_mismatch_raises():
     with pytest.raises(ValueError, match="seeds is on"):
         cspn_propagate(**_bad(seeds=lambda t: t.cuda()))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_cuda_variants_match_reference(dtype, monkeypatch):
+    """On the GPU: both variants against the reference at a size of many tiles, S = 16."""
+    inputs = [t.cuda().detach().requires_grad_(t.requires_grad) for t in make_inputs(2, 2, 100, 130, dtype=dtype)]
+    for variant in VARIANTS:
+        monkeypatch.setattr(cspn, "VARIANT", variant)
+        _check_against_reference(inputs, 16, dtype)
