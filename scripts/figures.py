@@ -84,7 +84,7 @@ def depth_row(item: dict, runs: dict, eval_cfg, z: int) -> list[np.ndarray]:
     ok = np.isfinite(gt) & (gt > 0)
     vmin, vmax = (np.percentile(gt[ok], [2, 98]) if ok.any() else (None, None))
     row = [label(zoom(tgt[0].cpu(), z), f"RGB {item['key']}"),
-           label(zoom(depth_to_rgb(gt, vmin, vmax), z), "ground-truth depth")]
+           label(zoom(depth_to_rgb(gt, vmin, vmax), z), "GT depth")]
     for role in ("baseline", "ours"):
         pred = T.full_res_depths(runs[role]["depth"](tgt), tgt.shape[-2:])[0][0, 0].double().cpu().numpy()
         m = evaluate.depth_metrics(pred, gt, eval_cfg.min_depth, eval_cfg.max_depth, eval_cfg.crop, median_scaling=True)
@@ -104,7 +104,7 @@ def flow_row(item: dict, runs: dict, z: int) -> list[np.ndarray]:
         gt, valid = evaluate.gt_flow_pair(item["depth_tgt"][0], item["depths_src"][0, 0], item["K"],
                                           item["T_src_tgt"][0])
     preds = {}
-    for role, name in (("noprop", "no propagation"), ("ours", "propagation")):
+    for role, name in (("noprop", "no prop"), ("ours", "prop")):
         if role in runs:
             sfnet = runs[role]["sfnet"]
             preds[name] = T.sfnet_flows(sfnet, _batch(item, device, seeds=sfnet.propagation))[0][0].double().cpu()
@@ -116,11 +116,11 @@ def flow_row(item: dict, runs: dict, z: int) -> list[np.ndarray]:
            label(zoom(draw_seeds(seeds, seed_mask, scale, radius=1, background=dark), z),
                  f"seeds ({int(seed_mask.sum())})")]
     for name, f in preds.items():
-        text = f"{name} EPE {evaluate.flow_epe(f[None], gt, valid):.2f}px" if gt is not None else name
+        text = f"{name} EPE {evaluate.flow_epe(f[None], gt, valid):.2f}" if gt is not None else name
         row.append(label(zoom(flow_to_rgb(f.numpy(), max_magnitude=scale), z), text))
     if gt is not None:
         row.append(label(zoom(flow_to_rgb(gt[0].numpy(), valid[0, 0].numpy(), max_magnitude=scale), z),
-                         f"ground truth, full {scale:.2f}px"))
+                         f"GT, full={scale:.2f}px"))
     else:
         row.append(label(np.zeros((H * z, W * z, 3), np.uint8), "no ground truth"))
     return row
@@ -164,7 +164,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+                        datefmt="%H:%M:%S")
     rt = T.Runtime(args.device, single=True)
     runs = {role: load_run(path, rt.device) for role, path in
             (("baseline", args.baseline), ("ours", args.ours), ("noprop", args.noprop)) if path is not None}
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
     for role in ("ours", "noprop"):
         if role in runs and runs[role]["sfnet"] is None:
             raise SystemExit(f"error: --{role} {runs[role]['run']} has no stage1.pt (SF-Net); the flow figure needs it")
-    if runs["ours"]["sfnet"].propagation is False:
+    if not runs["ours"]["sfnet"].propagation:
         log.warning("--ours %s: its SF-Net has no propagation", args.ours)
     if "noprop" in runs and runs["noprop"]["sfnet"].propagation:
         log.warning("--noprop %s: its SF-Net uses propagation", args.noprop)
@@ -205,7 +206,8 @@ def main(argv=None) -> int:
         panels.append((f"{role}: {path.resolve().name}" if role else path.resolve().name, curves))
     values = [v for c in (p[1] for p in panels) for _, ys in c.values() for v in ys]
     log_y = bool(values) and min(values) > 0
-    written.append(plot_curves(panels, args.out / "losses.png", log_y=log_y))
+    written.append(plot_curves(panels, args.out / "losses.png", log_y=log_y,
+                               x_label="step (train/loss" + (", log y axis)" if log_y else ")")))
     for p in written:
         log.info("wrote %s", p)
     return 0
