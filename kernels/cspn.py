@@ -601,6 +601,16 @@ def tiled_smem_bytes(dtype: torch.dtype) -> int:
     return (BWD_SLOTS * TILE_ROWS + 2) * TILE_BLOCK * torch.tensor([], dtype=dtype).element_size()
 
 
+def _tiled_runs(t: torch.Tensor) -> tuple[bool, str]:
+    """Whether the tiled kernels can run on ``t``'s device and dtype, and if not why."""
+    if t.device.type == "cuda":
+        have = wp.get_device(wp_device(t)).max_shared_memory_per_block
+        need = tiled_smem_bytes(t.dtype)
+        return have >= need, f"their blocks need {need} bytes of shared memory, {t.device} has {have}"
+    # Without cooperative CPU blocks Warp would run them with one thread per block: wrong results.
+    return bool(wp.config.enable_cpu_blocks), "on the CPU they need wp.config.enable_cpu_blocks = True"
+
+
 def use_tiled(t: torch.Tensor) -> bool:
     """Whether the op on ``t``'s device and dtype runs the tiled kernels (see ``VARIANT``).
 
@@ -612,12 +622,7 @@ def use_tiled(t: torch.Tensor) -> bool:
         raise ValueError(f"kernels.cspn.VARIANT must be 'auto', 'tiled' or 'step', got {VARIANT!r}")
     if VARIANT == "step":
         return False
-    if t.device.type == "cuda":
-        have = wp.get_device(wp_device(t)).max_shared_memory_per_block
-        need = tiled_smem_bytes(t.dtype)
-        ok, why = have >= need, f"its blocks need {need} bytes of shared memory, {t.device} has {have}"
-    else:
-        ok, why = bool(wp.config.enable_cpu_blocks), "on the CPU they need wp.config.enable_cpu_blocks"
+    ok, why = _tiled_runs(t)
     if VARIANT == "tiled" and not ok:
         raise RuntimeError(f"kernels.cspn.VARIANT = 'tiled' cannot run on {t.device} ({t.dtype}): {why}")
     return ok
@@ -773,30 +778,41 @@ def _cspn_backward(
     seed_mask: torch.Tensor,
     ckpt: torch.Tensor,
     steps: int,
+    tiled: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gradients of flow0 and affinity; ``tiled``: the variant the forward ran (either backward
+    works from either forward's checkpoints, but the one that ran forward is the one benchmarked)."""
     grad_flow0 = torch.empty_like(grad_out)
     grad_affinity = torch.empty_like(affinity)
-    backward = _backward_tiled if use_tiled(grad_out) else _backward_steps
-    backward(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
+    if tiled:
+        ok, why = _tiled_runs(grad_out)
+        if not ok:
+            raise RuntimeError(f"the CSPN forward ran the tiled kernels, but its backward cannot: {why}")
+        _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
+    else:
+        _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
     return grad_flow0, grad_affinity
 
 
 @_cspn_backward.register_fake
-def _(grad_out, affinity, seeds, seed_mask, ckpt, steps):
+def _(grad_out, affinity, seeds, seed_mask, ckpt, steps, tiled):
     return torch.empty_like(grad_out), torch.empty_like(affinity)
 
 
 def _cspn_setup(ctx, inputs, output):
-    _, affinity, seeds, seed_mask, steps = inputs
+    flow0, affinity, seeds, seed_mask, steps = inputs
     _, ckpt = output
     ctx.mark_non_differentiable(ckpt)
     ctx.save_for_backward(affinity, seeds, seed_mask, ckpt)
     ctx.steps = steps
+    ctx.tiled = use_tiled(flow0)  # the forward's choice (module settings may change before backward)
 
 
 def _cspn_grad(ctx, grad_out, _grad_ckpt):
     affinity, seeds, seed_mask, ckpt = ctx.saved_tensors
-    grad_flow0, grad_affinity = _cspn_backward(grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps)
+    grad_flow0, grad_affinity = _cspn_backward(
+        grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps, ctx.tiled
+    )
     return grad_flow0, grad_affinity, None, None, None
 
 

@@ -205,6 +205,24 @@ def test_variant_selection(monkeypatch):
         cspn.use_tiled(t)
 
 
+def test_backward_follows_forward_variant(monkeypatch):
+    """The backward runs the variant its forward ran, whatever the settings are by then."""
+    inputs = make_inputs(1, 2, 9, 10, dtype=torch.float64)
+    grad_out = torch.randn(1, 2, 9, 10, dtype=torch.float64)
+    _, expected = _fwd_bwd(cspn_propagate_ref, inputs, 5, grad_out)
+    _select(monkeypatch, "step")
+    out = cspn_propagate(*inputs, 5)
+    _select(monkeypatch, "tiled")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", False)  # the tiled backward could not run
+    for got, want in zip(torch.autograd.grad(out, inputs[:2], grad_out), expected):
+        assert_close(got, want, name="step forward, backward after switching to tiled")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    out = cspn_propagate(*inputs, 5)
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", False)
+    with pytest.raises(RuntimeError, match="its backward cannot"):
+        torch.autograd.grad(out, inputs[:2], grad_out)
+
+
 def _bad(**changes):
     flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 4, 5, dtype=torch.float32, requires_grad=False)
     kwargs = dict(flow0=flow0, affinity=affinity, seeds=seeds, seed_mask=seed_mask, steps=3)
