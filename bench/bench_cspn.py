@@ -3,18 +3,22 @@
 Times the forward, the backward (of a forward done beforehand) and both, at the paper's
 8x192x256, at 32x192x256 and at 4x480x640, C = 2, 16 steps, float32, for
 
-* ``warp``           the Warp op, eager (two forward steps per launch, the default);
+* ``warp``           the Warp op as shipped, eager (on CUDA the ``tiled`` kernels: 4 fused steps
+  per launch in shared memory, 4 + 4 launches);
+* ``warp-step``      the ``step`` kernels (two forward steps per launch, the previous default);
 * ``torch``          ``kernels.reference.cspn_propagate_ref``, eager;
-* on CUDA also ``warp+graph`` / ``torch+graph`` (the same call captured once per input set in a
-  CUDA graph and replayed), ``warp-1step+graph`` (one forward step per launch, to compare the
-  fused forward against) and ``torch.compile`` (the reference compiled by inductor).
+* on CUDA also ``warp-step1`` (one forward step per launch), ``warp+graph`` /
+  ``warp-step+graph`` / ``torch+graph`` (the same call captured once per input set in a CUDA
+  graph and replayed) and ``torch.compile`` (the reference compiled by inductor).
 
-Each case first checks the Warp op against the reference (max relative error of the output and of
-both gradients), so a first run on a new device doubles as a smoke test.
+Each case first checks every Warp variant against the reference (max relative error of the output
+and of both gradients, in its rows), so a first run on a new device doubles as a smoke test. On
+the CPU (``--tiny``) the benchmark turns on Warp's cooperative CPU blocks, so ``warp`` runs the
+tiled kernels there too.
 
     PYTHONPATH=. python bench/bench_cspn.py --tiny           # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_cspn.py --out            # GPU, JSON into bench/results/
-    PYTHONPATH=. python bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph,warp-1step+graph
+    PYTHONPATH=. python bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph,warp-step+graph
 """
 from __future__ import annotations
 
@@ -86,16 +90,20 @@ def runners(impl, sets, grads, steps, mode):
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
-def _single_step_launches(*args):
-    """The Warp op with one step per forward launch (``kernels.cspn.STEPS_PER_LAUNCH = 1``)."""
+def _variant(variant: str, steps_per_launch: int = 2):
+    """The Warp op with ``kernels.cspn.VARIANT`` / ``STEPS_PER_LAUNCH`` set for the call (its
+    backward runs the variant the forward ran)."""
     from kernels import cspn
 
-    saved = cspn.STEPS_PER_LAUNCH
-    cspn.STEPS_PER_LAUNCH = 1
-    try:
-        return cspn.cspn_propagate(*args)
-    finally:
-        cspn.STEPS_PER_LAUNCH = saved
+    def run(*args):
+        saved = cspn.VARIANT, cspn.STEPS_PER_LAUNCH
+        cspn.VARIANT, cspn.STEPS_PER_LAUNCH = variant, steps_per_launch
+        try:
+            return cspn.cspn_propagate(*args)
+        finally:
+            cspn.VARIANT, cspn.STEPS_PER_LAUNCH = saved
+
+    return run
 
 
 def implementations(device: torch.device) -> dict:
@@ -103,10 +111,17 @@ def implementations(device: torch.device) -> dict:
     from kernels.cspn import cspn_propagate
     from kernels.reference import cspn_propagate_ref
 
-    impls = {"warp": (cspn_propagate, False), "torch": (cspn_propagate_ref, False)}
+    if device.type == "cpu":
+        from kernels._warp import wp
+
+        wp.config.enable_cpu_blocks = True  # this process only: lets the tiled kernels run on the CPU
+        log.info("CPU: wp.config.enable_cpu_blocks = True, so 'warp' runs the tiled kernels")
+    step = _variant("step")
+    impls = {"warp": (cspn_propagate, False), "warp-step": (step, False), "torch": (cspn_propagate_ref, False)}
     if device.type == "cuda":
+        impls["warp-step1"] = (_variant("step", 1), False)
         impls["warp+graph"] = (cspn_propagate, True)
-        impls["warp-1step+graph"] = (_single_step_launches, True)
+        impls["warp-step+graph"] = (step, True)
         impls["torch+graph"] = (cspn_propagate_ref, True)
         impls["torch.compile"] = (torch.compile(cspn_propagate_ref, dynamic=False), False)
     return impls
@@ -120,12 +135,16 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
     sets = [probe] + [make_inputs(B, C, H, W, device=device, seed=i) for i in range(1, n_sets)]
     grads = [torch.randn_like(s[0]) for s in sets]
     base = {"B": B, "C": C, "H": H, "W": W, "steps": steps, "dtype": "float32", "n_sets": n_sets}
-    errs = check_case(impls["warp"][0], impls["torch"][0], sets[0], steps)
-    log.info("%s: warp vs reference max rel. error %s", shape, {k: f"{v:.1e}" for k, v in errs.items()})
+    errs = {}  # per Warp function (a graphed impl shares its eager twin's check)
+    for name, (impl, graphed) in impls.items():
+        if name.startswith("warp") and not graphed:
+            errs[impl] = check_case(impl, impls["torch"][0], sets[0], steps)
+            shown = {k: f"{v:.1e}" for k, v in errs[impl].items()}
+            log.info("%s: %s vs reference max rel. error %s", shape, name, shown)
     rows = []
     for name, (impl, graphed) in impls.items():
         for mode in MODES:
-            row = dict(base, impl=name, mode=mode)
+            row = dict(base, impl=name, mode=mode, **errs.get(impl, {}))
             fn = None
             try:
                 if graphed:
@@ -151,7 +170,6 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
     for r in rows:
         if r.get("median_ms") and ref_ms.get(r["mode"]):
             r["speedup_vs_torch"] = ref_ms[r["mode"]] / r["median_ms"]
-        r.update(errs)
     return rows
 
 
@@ -177,7 +195,7 @@ def main(argv=None):
         if args.device.type == "cuda":
             torch.cuda.empty_cache()
     cols = ["B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "held_mib", "peak_mib"]
-    cols += ["error"]
+    cols += ["err_out", "err_grad_affinity", "error"]
     print_table(rows, cols)
     if args.tiny:
         log.info("(--tiny: CPU timings of a tiny size, a smoke test, not a speed measurement)")
