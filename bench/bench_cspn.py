@@ -135,9 +135,9 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
     sets = [probe] + [make_inputs(B, C, H, W, device=device, seed=i) for i in range(1, n_sets)]
     grads = [torch.randn_like(s[0]) for s in sets]
     base = {"B": B, "C": C, "H": H, "W": W, "steps": steps, "dtype": "float32", "n_sets": n_sets}
-    errs = {}  # per Warp function (a graphed impl shares its eager twin's check)
-    for name, (impl, graphed) in impls.items():
-        if name.startswith("warp") and not graphed:
+    errs = {}  # per Warp function, checked eagerly (a graphed impl shares its eager twin's check)
+    for name, (impl, _) in impls.items():
+        if name.startswith("warp") and impl not in errs:
             errs[impl] = check_case(impl, impls["torch"][0], sets[0], steps)
             shown = {k: f"{v:.1e}" for k, v in errs[impl].items()}
             log.info("%s: %s vs reference max rel. error %s", shape, name, shown)
