@@ -377,7 +377,12 @@ def _lands(r: int, d: int, p: int, n: int) -> bool:
     return d == 0 or (d == -1 and p == 0) or (d == 1 and p == n - 1)
 
 
-@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=(TILE_BLOCK, FWD_BLOCKS_PER_SM))
+@wp.kernel(
+    enable_backward=False,
+    module="unique",
+    module_options=_TILED_OPTIONS,
+    launch_bounds=(TILE_BLOCK, FWD_BLOCKS_PER_SM),
+)
 def cspn_fwd_tiled(
     f_in: wp.array4d(dtype=wp.Float),
     affinity: wp.array4d(dtype=wp.Float),
@@ -414,7 +419,9 @@ def cspn_fwd_tiled(
         for k in range(9):
             w[k, r] = wr[k]
         m[r] = seed_mask[b, 0, ly, lx]
-    buf = wp.tile_zeros(shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared")
+    buf = wp.tile_zeros(
+        shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared"
+    )
     for c in range(f_in.shape[1]):
         s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
         v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
@@ -483,7 +490,9 @@ def cspn_bwd_tiled(
     out_x = tx >= FUSE and tx < TILE_COLS - FUSE and gx < W
     # Buffer rows: a padding row, 9 weight slots (read-only once staged; in registers they would
     # spill), FUSE state slots, the adjoints' ping-pong pair, a padding row.
-    buf = wp.tile_zeros(shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared")
+    buf = wp.tile_zeros(
+        shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared"
+    )
     f0 = 1 + 9 * TILE_ROWS  # the first state slot
     u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
     base = wp.vector(length=TILE_ROWS, dtype=int)
@@ -521,8 +530,8 @@ def cspn_bwd_tiled(
     # is halo); only they need a weight gradient.
     shift = lane // TILE_COLS < FUSE
     obase = wp.vector(length=OUT_ROWS, dtype=int)
-    for i in range(OUT_ROWS):
-        obase[i] = wp.where(shift, base[i + 1], base[i])
+    for o in range(OUT_ROWS):
+        obase[o] = wp.where(shift, base[o + 1], base[o])
     g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
     for c in range(f_start.shape[1]):
         s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
@@ -544,7 +553,8 @@ def cspn_bwd_tiled(
                 for k in range(9):
                     f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
                     row = _buf_row(src, f)
-                    acc += wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane) * wp.tile_extract(buf, row, _buf_col(src, f, row))
+                    wk = wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane)  # staged weight k of the pixel
+                    acc += wk * wp.tile_extract(buf, row, _buf_col(src, f, row))
                 v[r] = (one - m[r]) * acc + m[r] * s[r]
             wp.tile_assign(buf, wp.tile(v), offset=(src + TILE_ROWS, 0))
         wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
@@ -552,12 +562,12 @@ def cspn_bwd_tiled(
             # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
             fs = f0 + (n_steps - 1 - i) * TILE_ROWS
             us = u0 + (i % 2) * TILE_ROWS
-            for i in range(OUT_ROWS):
-                ui = wp.where(shift, uv[i + 1], uv[i])
+            for o in range(OUT_ROWS):
+                uo = wp.where(shift, uv[o + 1], uv[o])
                 for k in range(9):
-                    f = obase[i] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                    f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
                     row = _buf_row(fs, f)
-                    g[k, i] = g[k, i] + ui * wp.tile_extract(buf, row, _buf_col(fs, f, row))
+                    g[k, o] = g[k, o] + uo * wp.tile_extract(buf, row, _buf_col(fs, f, row))
             for r in range(TILE_ROWS):
                 acc = zero
                 for j in range(9):
@@ -570,13 +580,13 @@ def cspn_bwd_tiled(
             ty = r * TILE_STRIPS + lane // TILE_COLS
             if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
                 u_out[b, c, oy + ty, gx] = uv[r]
-    for i in range(OUT_ROWS):
-        r = i + wp.where(shift, 1, 0)
+    for o in range(OUT_ROWS):
+        r = o + wp.where(shift, 1, 0)
         gy = oy + r * TILE_STRIPS + lane // TILE_COLS
         if out_x and gy < H:
             gk = wp.vector(length=9, dtype=f_start.dtype)
             for k in range(9):
-                gk[k] = g[k, i]
+                gk[k] = g[k, o]
                 if accumulate != 0:
                     gk[k] = grad_w[b, k, gy, gx] + gk[k]
                 if finish == 0:
@@ -585,7 +595,8 @@ def cspn_bwd_tiled(
                 total = _affinity_total(affinity, b, gy, gx)
                 hw = zero
                 for n in range(8):
-                    hw += (gk[n + n // 4] - gk[4]) * wp.tile_extract(buf, 1 + (n + n // 4) * TILE_ROWS + r, lane)
+                    wn = wp.tile_extract(buf, 1 + (n + n // 4) * TILE_ROWS + r, lane)  # staged weight
+                    hw += (gk[n + n // 4] - gk[4]) * wn
                 for n in range(8):
                     h = gk[n + n // 4] - gk[4]
                     grad_affinity[b, n, gy, gx] = _affinity_grad(
