@@ -6,8 +6,9 @@
   ``--resume`` until it finishes. After every kill each checkpoint file loads with
   ``torch.load(weights_only=True)``, the recorded steps never go back, ``filter.json``,
   ``config.yaml`` and every ``metrics.jsonl`` line parse. At the end both stages are done at their
-  step count, every step that was logged twice (before a kill and again after the resume) logged
-  the same losses, and the final weights equal those of an uninterrupted run bit for bit.
+  step count with every step logged. Exactness (every step logged twice, before a kill and again
+  after the resume, logged the same losses; the final weights and RNG state equal those of an
+  uninterrupted run) fails today: see ``RNG_REASON``.
 * Non-finite losses: ``train.Stage`` with a small model and a step function that returns NaN or
   Inf on chosen steps: those steps leave the weights and Adam's state untouched, are logged, and 20
   in a row stop the run with a clear error.
@@ -178,32 +179,53 @@ def campaign(tmp_path_factory) -> Campaign:
     return Campaign(run, kills, final, stale)
 
 
-def test_sigkill_at_random_moments_always_resumes(campaign, tmp_path_factory):
+def test_sigkill_at_random_moments_always_resumes(campaign):
+    """Robustness: whatever the moment of the kill, the next --resume continues from the last
+    complete checkpoint and the run finishes with the right step counts (the per-kill invariants
+    are checked in the fixture)."""
     kills = [k for k in campaign.kills if k.exit == "killed"]
     assert len(kills) >= 4, [k.exit for k in campaign.kills]
-    assert any(k.partial_tmp for k in kills), "no kill landed inside a checkpoint write"
+    assert sum(k.partial_tmp for k in kills) >= 2, "fewer than two kills landed inside a checkpoint write"
     assert campaign.final.returncode == 0, campaign.final.stderr[-3000:]
-    run = campaign.run
     for stage, n in STEPS.items():
-        ck = _load_ckpt(run / f"{stage}.pt")
+        ck = _load_ckpt(campaign.run / f"{stage}.pt")
         assert ck["done"] and ck["step"] == n
         assert all(int(s["step"]) == n for s in ck["optimizer"]["state"].values()), "Adam's step count"
-    # every logged step, however often it was replayed after a kill, logged the same losses
+    logged = {(json.loads(ln)["stage"], json.loads(ln)["step"])
+              for ln in (campaign.run / "metrics.jsonl").read_text().splitlines()}
+    assert logged == {(s, k) for s, n in STEPS.items() for k in range(1, n + 1)}, "every step was logged"
+
+
+RNG_REASON = (
+    "train.py resume is not exact: iterating a DataLoader without a generator draws its base seed from "
+    "the global torch RNG. (1) infinite_batches creates the epoch's iterator again on a mid-epoch resume, "
+    "but the checkpoint's RNG state was saved after that epoch's draw, so the resumed stream is one draw "
+    "ahead; (2) stage2_filter's DataLoader draws once before stage 3's models are built, and a resume "
+    "that finds filter.json skips that draw. Either way stage 3 starts from another initialisation than "
+    "an uninterrupted run (here: stage3 step 1 logged loss 0.5303 after a mid-stage-1 resume, 0.5253 "
+    "uninterrupted). Fix: give every DataLoader its own torch.Generator (the training loader and the "
+    "filter's), so iteration never touches the global RNG"
+)
+
+
+@pytest.mark.xfail(strict=True, reason=RNG_REASON)
+def test_resumed_run_equals_the_uninterrupted_run(campaign, tmp_path_factory):
+    """Exactness: every step logged twice (before a kill and again after the resume) logged the
+    same losses, and the final weights and RNG state are the uninterrupted run's, bit for bit."""
+    assert campaign.final.returncode == 0
     by_step: dict = {}
-    for line in (run / "metrics.jsonl").read_text().splitlines():
+    for line in (campaign.run / "metrics.jsonl").read_text().splitlines():
         r = json.loads(line)
-        losses = {k: v for k, v in r.items() if k.startswith("train/")}
-        by_step.setdefault((r["stage"], r["step"]), []).append(losses)
-    assert {s for s, _ in by_step} == set(STEPS)
+        by_step.setdefault((r["stage"], r["step"]), []).append({k: v for k, v in r.items() if k.startswith("train/")})
     for key, records in by_step.items():
         assert all(rec == records[0] for rec in records), f"{key} logged different losses after a resume: {records}"
-    # and the result is the uninterrupted run's, bit for bit
     ref = finished_run(tmp_path_factory.getbasetemp())
     for stage in STEPS:
-        mine, theirs = _load_ckpt(run / f"{stage}.pt")["models"], _load_ckpt(ref / f"{stage}.pt")["models"]
-        for model in theirs:
-            for name, t in theirs[model].items():
-                assert torch.equal(mine[model][name], t), f"{stage} {model}.{name} differs from the uninterrupted run"
+        mine, theirs = _load_ckpt(campaign.run / f"{stage}.pt"), _load_ckpt(ref / f"{stage}.pt")
+        for model, state in theirs["models"].items():
+            for name, t in state.items():
+                assert torch.equal(mine["models"][model][name], t), f"{stage} {model}.{name} differs"
+        assert torch.equal(mine["rng"], theirs["rng"]), f"{stage}: RNG state differs from the uninterrupted run"
 
 
 @pytest.mark.xfail(strict=True, reason="train.py atomic_save leaves the temporary file of a killed write "
@@ -212,6 +234,44 @@ def test_sigkill_at_random_moments_always_resumes(campaign, tmp_path_factory):
 def test_killed_writes_leave_no_stale_temporaries(campaign):
     assert campaign.final.returncode == 0
     assert not campaign.stale_tmp, campaign.stale_tmp
+
+
+class _Killed(Exception):
+    pass
+
+
+def _draws(run: Path, kill_at: int | None, resume: bool) -> list[float]:
+    """One process's torch.rand draws per step (a stand-in for dropout or augmentation) of a
+    4-step Stage with a checkpoint after every step; ``kill_at``: the call that dies."""
+    run.mkdir(exist_ok=True)
+    torch.manual_seed(0)  # what train.main does at the start of every process
+    stage, model, loader, metrics = _stage(run, steps=4, ckpt_every=1)
+    if resume:
+        assert stage.try_resume()
+    draws = []
+
+    def step_fn(batch):
+        if len(draws) == kill_at:
+            raise _Killed
+        draws.append(float(torch.rand(())))
+        return {"loss": model(batch["image_tgt"].flatten(1)).pow(2).mean()}
+
+    try:
+        stage.train(loader, step_fn, metrics)
+    except _Killed:
+        pass
+    return draws
+
+
+@pytest.mark.xfail(strict=True, reason=RNG_REASON)
+def test_resumed_stage_continues_the_random_stream(tmp_path):
+    """Killed after step 1 (mid-epoch: 8 items, batch 4) and resumed, a stage must draw the same
+    random numbers at steps 2-4 as an uninterrupted one."""
+    uninterrupted = _draws(tmp_path / "a", None, False)
+    first = _draws(tmp_path / "b", 1, False)
+    assert first == uninterrupted[:1]
+    resumed = _draws(tmp_path / "b", None, True)
+    assert first + resumed == uninterrupted
 
 
 # ----------------------------------------------------------------------------------------------
@@ -230,15 +290,14 @@ class _Items(torch.utils.data.Dataset):
         return {"key": f"item{i}", "image_tgt": self.x[i]}
 
 
-def _stage(tmp_path, steps, lr=0.05):
+def _stage(tmp_path, steps, lr=0.05, ckpt_every=1000):
     import train
     from configs import Config, StageConfig
 
     cfg = Config()
     rt = train.Runtime("cpu")
-    torch.manual_seed(0)
     model = torch.nn.Linear(12, 1)
-    scfg = StageConfig(steps=steps, lr=lr, log_every=1, ckpt_every=1000, vis_every=1000)
+    scfg = StageConfig(steps=steps, lr=lr, log_every=1, ckpt_every=ckpt_every, vis_every=1000)
     stage = train.Stage("stageX", {"m": model}, scfg, tmp_path, cfg, rt)
     loader = train.make_loader(cfg, _Items(), rt)
     metrics = train.MetricsLog(tmp_path / "metrics.jsonl", True)
@@ -251,6 +310,7 @@ def _snapshot(model):
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")], ids=["nan", "+inf", "-inf"])
 def test_non_finite_loss_skips_the_step(tmp_path, caplog, bad):
+    torch.manual_seed(0)
     stage, model, loader, metrics = _stage(tmp_path, steps=8)
     bad_calls = {2, 3, 6}
     before = []
