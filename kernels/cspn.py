@@ -388,14 +388,18 @@ def cspn_fwd_tiled(
     affinity: wp.array4d(dtype=wp.Float),
     seeds: wp.array4d(dtype=wp.Float),
     seed_mask: wp.array4d(dtype=wp.Float),
+    in_b0: int,
     n_steps: int,
     seed_input: int,
+    out_b0: int,
     # outputs
     f_seeded: wp.array4d(dtype=wp.Float),
     f_out: wp.array4d(dtype=wp.Float),
 ):
-    """``n_steps`` (<= FUSE) steps of one tile, from a seeded state (or, with ``seed_input``, from
-    flow0, seeding it first and writing the seeded F_0 to ``f_seeded``). Grid (B, tiles_y, tiles_x)."""
+    """``n_steps`` (<= FUSE) steps of one tile, from the seeded state ``f_in[in_b0 + b]`` (or, with
+    ``seed_input``, from flow0, seeding it first and writing the seeded F_0 to ``f_seeded[b]``) to
+    ``f_out[out_b0 + b]``. The batch offsets let all checkpoints be one array (one conversion).
+    Grid (B, tiles_y, tiles_x)."""
     b, by, bx, lane = wp.tid()
     H = f_in.shape[2]
     W = f_in.shape[3]
@@ -428,7 +432,7 @@ def cspn_fwd_tiled(
         for r in range(TILE_ROWS):
             ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
             s[r] = seeds[b, c, ly, lx]
-            v[r] = f_in[b, c, ly, lx]
+            v[r] = f_in[in_b0 + b, c, ly, lx]
             if seed_input != 0:
                 v[r] = (one - m[r]) * v[r]
                 v[r] = v[r] + m[r] * s[r]
@@ -449,13 +453,15 @@ def cspn_fwd_tiled(
         for r in range(TILE_ROWS):
             ty = r * TILE_STRIPS + lane // TILE_COLS
             if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
-                f_out[b, c, oy + ty, ox + tx] = v[r]
+                f_out[out_b0 + b, c, oy + ty, ox + tx] = v[r]
 
 
 @wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
 def cspn_bwd_tiled(
     f_start: wp.array4d(dtype=wp.Float),
+    f_b0: int,
     u_top: wp.array4d(dtype=wp.Float),
+    u_top_b0: int,
     affinity: wp.array4d(dtype=wp.Float),
     seeds: wp.array4d(dtype=wp.Float),
     seed_mask: wp.array4d(dtype=wp.Float),
@@ -463,6 +469,7 @@ def cspn_bwd_tiled(
     top_is_grad: int,
     accumulate: int,
     finish: int,
+    u_out_b0: int,
     # outputs
     u_out: wp.array4d(dtype=wp.Float),
     grad_w: wp.array4d(dtype=wp.Float),
@@ -470,8 +477,9 @@ def cspn_bwd_tiled(
 ):
     """The backward of one segment F_s -> F_{s+L} (L = ``n_steps`` <= FUSE) of one tile.
 
-    In: the checkpoint F_s (``f_start``) and U_{s+L} (``u_top``; with ``top_is_grad`` the upstream
-    gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out: U_s (``u_out``) and the weight
+    In: the checkpoint F_s (``f_start[f_b0 + b]``) and U_{s+L} (``u_top[u_top_b0 + b]``; with
+    ``top_is_grad`` the upstream gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out:
+    U_s (``u_out[u_out_b0 + b]``) and the weight
     gradient of the segment, added to ``grad_w`` (read with ``accumulate``: the later segments' sum,
     each pixel read and written by its own thread), or with ``finish`` chained through the
     normalisation into ``grad_affinity`` instead. Same tile layout as ``cspn_fwd_tiled``; the
@@ -540,8 +548,8 @@ def cspn_bwd_tiled(
         for r in range(TILE_ROWS):
             ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
             s[r] = seeds[b, c, ly, lx]
-            v[r] = f_start[b, c, ly, lx]
-            uv[r] = inside[r] * u_top[b, c, ly, lx]
+            v[r] = f_start[f_b0 + b, c, ly, lx]
+            uv[r] = inside[r] * u_top[u_top_b0 + b, c, ly, lx]
             if top_is_grad != 0:
                 uv[r] = (one - m[r]) * uv[r]
         # State slot j holds F_{s+j}, j < n_steps, recomputed as in cspn_fwd_tiled.
@@ -579,7 +587,7 @@ def cspn_bwd_tiled(
         for r in range(TILE_ROWS):
             ty = r * TILE_STRIPS + lane // TILE_COLS
             if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
-                u_out[b, c, oy + ty, gx] = uv[r]
+                u_out[u_out_b0 + b, c, oy + ty, gx] = uv[r]
     for o in range(OUT_ROWS):
         r = o + wp.where(shift, 1, 0)
         gy = oy + r * TILE_STRIPS + lane // TILE_COLS
@@ -677,14 +685,17 @@ def _segments(steps: int) -> list[tuple[int, int]]:
 
 
 def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
-    # Convert the arguments every launch shares once (each conversion costs host time).
+    # Each tensor is converted once per call (a conversion costs about as much host time as a
+    # launch); the checkpoints travel as one (n * B, C, H, W) array with batch offsets.
+    B = flow0.shape[0]
     shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
-    f0 = to_wp(ckpt[0])
+    states = to_wp(ckpt.view(-1, *flow0.shape[1:]))
     segments = _segments(steps)
     for j, (_, n) in enumerate(segments):
-        src = flow0 if j == 0 else ckpt[j]
-        dst = out if j == len(segments) - 1 else ckpt[j + 1]
-        _launch_tiled(cspn_fwd_tiled, flow0.shape, [src, *shared, n, int(j == 0), f0, dst], flow0.device)
+        src, src_b0 = (to_wp(flow0), 0) if j == 0 else (states, j * B)
+        dst, dst_b0 = (to_wp(out), 0) if j == len(segments) - 1 else (states, (j + 1) * B)
+        inputs = [src, *shared, src_b0, n, int(j == 0), dst_b0, states, dst]
+        _launch_tiled(cspn_fwd_tiled, flow0.shape, inputs, flow0.device)
 
 
 def _forward_steps(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
@@ -739,16 +750,18 @@ def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow
     # grad_w carries the weight gradient of the later segments to the earlier ones; with one
     # segment the (only) launch finishes straight into grad_affinity and never touches it.
     grad_w = grad_out.new_empty((B, 9, H, W) if n_seg > 1 else (1, 9, 1, 1))
-    u_bufs = [to_wp(torch.empty_like(grad_out)) for _ in range(min(2, n_seg - 1))]
+    # The adjoints between segments ping-pong between the two halves of one (2B, C, H, W) buffer.
+    u_pair = to_wp(grad_out.new_empty((2 * B if n_seg > 2 else B, C, H, W))) if n_seg > 1 else None
+    states = to_wp(ckpt.view(-1, C, H, W))
     shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
     outputs = [to_wp(grad_w), to_wp(grad_affinity)]
-    u_top = to_wp(grad_out)
+    u_top, u_top_b0 = to_wp(grad_out), 0
     for i, j in enumerate(reversed(range(n_seg))):
-        u_out = to_wp(grad_flow0) if j == 0 else u_bufs[i % 2]
+        u_out, u_out_b0 = (to_wp(grad_flow0), 0) if j == 0 else (u_pair, (i % 2) * B)
         flags = [int(i == 0), int(i > 0), int(j == 0)]  # top_is_grad, accumulate, finish
-        inputs = [ckpt[j], u_top, *shared, segments[j][1], *flags, u_out, *outputs]
+        inputs = [states, j * B, u_top, u_top_b0, *shared, segments[j][1], *flags, u_out_b0, u_out, *outputs]
         _launch_tiled(cspn_bwd_tiled, grad_out.shape, inputs, grad_out.device)
-        u_top = u_out
+        u_top, u_top_b0 = u_out, u_out_b0
 
 
 def _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity) -> None:
