@@ -75,13 +75,14 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   is 36 shared loads, 40 FFMA, 4 shared stores and one barrier per thread (4 pixels); a backward
   adjoint step 63 loads (27 for the weight gradient of 3 pixels, 36 for the adjoint) and 63 FFMA,
   a recompute step 72 loads (taps and staged weights) and 40 FFMA; no local-memory traffic in any
-  of these loops (the backward spills only setup values, reloaded 21 times per channel).
-  Forward 96 registers (2 blocks of 10 warps per SM), backward 168 (1 block per SM).
+  of these loops (spilled setup values are reloaded once per channel: 27 in the forward, 21 in
+  the backward). Forward 96 registers (2 blocks of 10 warps per SM), backward 168 (1 block).
+  float64 (gradcheck) spills inside its loops too: correct, not tuned.
 * Expected H100 time (shared-load bound, ~1 warp load per clock per SM, 512 blocks at this size):
   forward ~8 us per launch (288 loads per thread), backward ~20-25 us per launch (~1050 loads per
-  thread), so fwd + bwd ~0.13 ms of GPU time plus launch gaps. Eagerly, the host side (8 launches
-  with their tensor conversions, torch dispatch) is of the same order; CUDA-graph replay removes
-  it. Unmeasured here (no GPU): ``bench/bench_cspn.py`` compares the variants.
+  thread), so fwd + bwd ~0.13 ms of GPU time plus launch gaps. Eagerly, the host side (8 launches,
+  15 ``wp.from_torch`` conversions, two custom-op dispatches) is of the same order; CUDA-graph
+  replay removes it. Unmeasured here (no GPU): ``bench/bench_cspn.py`` compares the variants.
 """
 from __future__ import annotations
 
