@@ -161,18 +161,17 @@ def test_kernels_ssim_attribute_stays_the_op():
 # ops: NaN and Inf in data tensors
 
 
-def _poison(t: torch.Tensor, kind: str, interior: bool = True) -> torch.Tensor:
+def _poison(t: torch.Tensor, kind: str) -> torch.Tensor:
     """A copy of ``t`` with NaN (or +Inf and -Inf) at interior pixels of different batch items and
     channels (off the image border: see test_warp_reference_leaks_nan_from_outside_corners)."""
     t = t.detach().clone()
     H, W = t.shape[-2:]
-    ys, xs = (2, H - 3, 3) if interior else (0, H - 1, 0), (3, 2, W - 2) if interior else (0, W - 1, 2)
     c = t.shape[1] - 1
     if kind == "nan":
-        t[0, 0, ys[0], xs[0]] = t[-1, c, ys[1], xs[1]] = float("nan")
+        t[0, 0, 2, 3] = t[-1, c, H - 3, 2] = float("nan")
     else:
-        t[-1, c, ys[1], xs[1]] = float("inf")
-        t[0, 0, ys[2], xs[2]] = -float("inf")
+        t[-1, c, H - 3, 2] = float("inf")
+        t[0, 0, 3, W - 2] = -float("inf")
     return t
 
 
