@@ -409,3 +409,26 @@ def test_train_py_trains_through_an_unreadable_frame(damaged_tiny, tmp_path):
     ck = torch.load(out / "stage3.pt", weights_only=True)
     assert ck["done"] and ck["step"] == 4
     assert all(torch.isfinite(t).all() for m in ck["models"].values() for t in m.values() if t.is_floating_point())
+
+
+# ----------------------------------------------------------------------------------------------
+# pictures during training
+
+
+@pytest.mark.xfail(strict=True, reason="train.py _vis_depth runs the DepthNet on one image while it is in train "
+                   "mode: BatchNorm updates its running statistics from the picture (so weights depend on "
+                   "vis_every) and, at 32x32, raises 'Expected more than 1 value per channel when training'")
+def test_training_pictures_leave_the_model_alone(tmp_path):
+    import train
+    from configs import load_config
+
+    cfg = load_config(ROOT / "configs" / "tiny.yaml", SHORT_RUN)
+    torch.manual_seed(0)
+    depthnet, _ = train.build_depth_pose(cfg)
+    depthnet.train()
+    before = {k: v.clone() for k, v in depthnet.state_dict().items()}
+    batch = {"image_tgt": torch.rand(2, 3, cfg.data.height, cfg.data.width)}
+    train._vis_depth(tmp_path, depthnet, batch, 1)
+    assert (tmp_path / "vis" / "stage3_000001.png").exists()
+    changed = [k for k, v in depthnet.state_dict().items() if not torch.equal(v, before[k])]
+    assert not changed, f"drawing a picture changed {changed[:4]}"
