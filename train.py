@@ -51,7 +51,7 @@ class Runtime:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device == "cuda":
-            device = f"cuda:{self.local_rank}" if "LOCAL_RANK" in os.environ else "cuda"
+            device = f"cuda:{self.local_rank}"
         self.device = torch.device(device)
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
@@ -312,6 +312,7 @@ def build_sfnet(cfg: Config):
         base_channels=cfg.sfnet.base_channels,
         propagation=cfg.supervision != "flow_noprop",
         cspn_steps=cfg.sfnet.cspn_steps,
+        seed_fill=cfg.sfnet.seed_fill,
         ops=cfg.ops,
     )
 

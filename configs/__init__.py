@@ -53,6 +53,7 @@ class SeedConfig:
 class SFNetConfig:
     base_channels: int = 32
     cspn_steps: int = 16
+    seed_fill: bool = True  # coarse flow = learned residual on a dense fill of the seeds (off = the paper's)
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 import torch.nn as nn
 
 import kernels
@@ -16,6 +17,31 @@ _WIDTHS = (1, 2, 4, 8, 8, 8)
 # while every layer still receives a gradient through it.
 _FLOW_INIT_SCALE = 0.01
 _AFFINITY_CHANNELS = 8
+
+
+def densify_seeds(seeds: torch.Tensor, seed_mask: torch.Tensor, levels: int = 7) -> torch.Tensor:
+    """Dense flow (B, 2, H, W) from sparse seeds by normalised convolution on an image pyramid.
+
+    Level l averages the seeds in cells of 2^l x 2^l pixels (sum of seeds / number of seeds). From
+    the coarsest level down, each level's cell mean is blended with the upsampled coarser fill by
+    its seed count n as n / (n + 1), so dense seeds are kept and empty regions take the smooth
+    interpolation from further away. No seeds at all gives zeros. No parameters; differentiable
+    (but the seeds carry no gradient in training).
+    """
+    num, den = seeds * seed_mask, seed_mask
+    nums, dens = [num], [den]
+    for _ in range(levels):
+        nums.append(F.avg_pool2d(nums[-1], 2, ceil_mode=True))
+        dens.append(F.avg_pool2d(dens[-1], 2, ceil_mode=True))
+    fill = torch.zeros_like(nums[-1])
+    for lvl in reversed(range(levels + 1)):
+        if lvl < levels:
+            fill = F.interpolate(fill, size=nums[lvl].shape[-2:], mode="bilinear", align_corners=False)
+        count = dens[lvl] * 4**lvl  # seeds per cell (the pooled mask is a fraction of the cell)
+        mean = nums[lvl] / dens[lvl].clamp(min=1e-12)
+        w = count / (count + 1)
+        fill = w * mean + (1 - w) * fill
+    return fill
 
 
 class SFNet(nn.Module):
@@ -47,6 +73,7 @@ class SFNet(nn.Module):
         cspn_steps: int = 16,
         max_flow: float = 0.5,
         ops: str = "warp",
+        seed_fill: bool = True,
     ):
         super().__init__()
         if ops not in ("warp", "torch"):
@@ -56,6 +83,7 @@ class SFNet(nn.Module):
                 f"need base_channels >= 1, cspn_steps >= 0, max_flow > 0; got {base_channels}, {cspn_steps}, {max_flow}"
             )
         self.propagation = bool(propagation)
+        self.seed_fill = bool(seed_fill) and self.propagation
         self.cspn_steps = int(cspn_steps)
         self.max_flow = float(max_flow)
         self.ops = ops
@@ -115,6 +143,11 @@ class SFNet(nn.Module):
             x = self.fuse[i](torch.cat([x, feats[i]], 1))
         out = self.head(x)
         coarse = torch.tanh(out[:, :2]) * (self.max_flow * size)
+        if self.seed_fill:
+            # The net predicts a residual on a dense interpolation of the seeds: photometric
+            # gradients vanish on textureless walls, so without a prior there the coarse flow
+            # stays at its initial zero and 16 CSPN steps spread the seeds only 16 pixels.
+            coarse = coarse + densify_seeds(seeds, seed_mask)
         if not self.propagation:
             return {"flow": coarse, "coarse": coarse, "affinity": None}
         affinity = out[:, 2:]

@@ -129,7 +129,7 @@ def test_relative_pose_error_hand_computed():
 @pytest.mark.parametrize("size", SIZES)
 def test_sfnet_shapes_seeds_and_cspn_wiring(size):
     H, W = size
-    net = SFNet(base_channels=4, cspn_steps=5, max_flow=0.5, ops="torch")
+    net = SFNet(base_channels=4, cspn_steps=5, max_flow=0.5, ops="torch", seed_fill=False)
     tgt, src = torch.rand(2, 3, H, W), torch.rand(2, 3, H, W)
     seeds, mask = _seeds(2, H, W)
     out = net(tgt, src, seeds, mask)
@@ -421,3 +421,34 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path, caplog):
         load_state(fresh["pose"], path, key="model.pose")
     with pytest.raises(ValueError, match="shape mismatch"):
         load_state(PoseNet(input="rgb", base_channels=4), path, key="models.pose")
+
+
+def test_densify_seeds_interpolates():
+    """Normalised-convolution fill: constant seeds give that constant everywhere (exactly), an affine
+    flow sampled at 2% of the pixels comes back to a small fraction of its magnitude, no seeds
+    give zeros."""
+    from models.sfnet import densify_seeds
+
+    torch.manual_seed(0)
+    H, W = 48, 64
+    mask = (torch.rand(2, 1, H, W) < 0.02).float()
+    const = torch.tensor([3.0, -1.5]).view(1, 2, 1, 1).expand(2, 2, H, W)
+    torch.testing.assert_close(densify_seeds(const * mask, mask), const.contiguous(), rtol=1e-5, atol=1e-5)
+    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    affine = torch.stack([0.1 * x + 2, -0.05 * y + 1])[None].expand(2, 2, H, W)
+    err = (densify_seeds(affine * mask, mask) - affine).abs().mean()
+    assert err < 0.1 * affine.abs().mean()
+    assert densify_seeds(torch.zeros(1, 2, 5, 7), torch.zeros(1, 1, 5, 7)).abs().max() == 0
+
+
+def test_sfnet_seed_fill_gives_the_seeds_prior():
+    """With seed_fill the untrained net's coarse flow already follows constant seeds."""
+    from models.sfnet import SFNet
+
+    torch.manual_seed(0)
+    img = torch.rand(1, 3, 32, 40)
+    mask = (torch.rand(1, 1, 32, 40) < 0.05).float()
+    seeds = torch.tensor([4.0, 2.0]).view(1, 2, 1, 1) * mask
+    with_fill = SFNet(base_channels=4, cspn_steps=2, ops="torch")(img, img, seeds, mask)["coarse"]
+    without = SFNet(base_channels=4, cspn_steps=2, ops="torch", seed_fill=False)(img, img, seeds, mask)["coarse"]
+    assert (with_fill[:, 0] - 4.0).abs().mean() < 0.5 and without[:, 0].abs().mean() < 0.5
