@@ -6,7 +6,11 @@
 #   phase figs  : pictures and the summary into $OUT
 # Environment: STEPS1, STEPS3 (training steps), OUT (results folder).
 set -uo pipefail
-phase=${1:?phase: sfnet | depth | figs}
+phase=${1:?phase: sfnet | depth | figs | all}
+if [ "$phase" = all ]; then
+  for p in sfnet depth figs; do bash "$0" $p; done
+  exit 0
+fi
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MOVINGINDOOR_CACHE=/tmp/mi_cache OMP_NUM_THREADS=2
