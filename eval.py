@@ -230,11 +230,25 @@ def gt_flow_pair(depth_tgt, depth_src, K, T_src_tgt):
     return torch.from_numpy(flow)[None].double(), torch.from_numpy(valid)[None].double()
 
 
+def load_stage3_checkpoint(path: Path, cfg=None) -> dict:
+    """:func:`train.load_checkpoint`, refusing (with the file named) a checkpoint that lacks the
+    DepthNet and PoseNet, such as a stage-1 (SF-Net) one."""
+    import train as T
+
+    ckpt = T.load_checkpoint(path, cfg)
+    models = ckpt["models"]
+    if not isinstance(models, dict) or not {"depth", "pose"} <= set(models) or "config" not in ckpt:
+        held = sorted(models) if isinstance(models, dict) else type(models).__name__
+        raise RuntimeError(f"checkpoint {path} holds models {held} of stage {ckpt.get('stage', '?')!r}: "
+                           "this needs a stage-3 checkpoint (models 'depth' and 'pose', and its config)")
+    return ckpt
+
+
 def _load_models(cfg, run: Path, device):
     import train as T
 
     depthnet, posenet = T.build_depth_pose(cfg)
-    ckpt = T.load_checkpoint(run / "stage3.pt", cfg)
+    ckpt = load_stage3_checkpoint(run / "stage3.pt", cfg)
     depthnet.load_state_dict(ckpt["models"]["depth"])
     posenet.load_state_dict(ckpt["models"]["pose"])
     sfnet = None
@@ -379,7 +393,7 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
     from data.progress import progress
     from data.visualize import depth_to_rgb
 
-    ckpt = T.load_checkpoint(checkpoint)
+    ckpt = load_stage3_checkpoint(checkpoint)
     cfg = from_dict(Config, ckpt["config"])
     dev = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
     depthnet, _ = T.build_depth_pose(cfg)
@@ -445,12 +459,11 @@ def _run_from_checkpoint(checkpoint: Path, data: Path | None, dataset: str | Non
 
     import yaml
 
-    import train as T
     from configs import apply_overrides, from_dict, Config, to_dict
 
     if data is None or dataset is None:
         raise SystemExit("error: --checkpoint needs --data DIR and --dataset KIND")
-    ckpt = T.load_checkpoint(checkpoint)
+    ckpt = load_stage3_checkpoint(checkpoint)
     cfgd = apply_overrides(ckpt["config"], [f"data.root={data}", f"data.dataset={dataset}"])
     cfg = from_dict(Config, cfgd)
     run = Path(tempfile.mkdtemp(prefix="movingindoor_eval_"))

@@ -12,9 +12,11 @@ Runs under ``torchrun`` with DistributedDataParallel (one process per GPU, gloo 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 import time
@@ -54,6 +56,13 @@ class Runtime:
             device = f"cuda:{self.local_rank}"
         self.device = torch.device(device)
         if self.device.type == "cuda":
+            # torch's own error for a missing GPU comes from deep inside set_device and names no cause.
+            if not torch.cuda.is_available():
+                raise ConfigError(f"device: {device!r} asked for, but CUDA is not available on this machine "
+                                  f"(torch {torch.__version__}); use device=cpu or device=auto")
+            if self.device.index >= torch.cuda.device_count():
+                raise ConfigError(f"device: {device!r} asked for, but this machine has "
+                                  f"{torch.cuda.device_count()} CUDA device(s)")
             torch.cuda.set_device(self.device)
         if self.distributed and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
@@ -90,12 +99,18 @@ class Runtime:
         return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
 
 
-def atomic_save(obj, path: Path) -> None:
-    """torch.save to a temporary file in the same folder, fsync, then rename over ``path``."""
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+def atomic_write(path: Path, write) -> None:
+    """``write(f)`` into a temporary file beside ``path`` (``.<name>.tmp<pid>``), fsync, then rename
+    it over ``path``: a reader (or a resume after a kill) sees the old file or the new one, never
+    part of one."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = _tmp_path(path)
     with open(tmp, "wb") as f:
-        torch.save(obj, f)
+        write(f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -104,6 +119,28 @@ def atomic_save(obj, path: Path) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save through :func:`atomic_write`."""
+    atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Delete what killed :func:`atomic_write` calls for ``path`` left behind: files named
+    ``.<name>.tmp<pid>`` beside it, nothing else (a checkpoint's temporary is as large as it)."""
+    path = Path(path)
+    pattern = re.compile(re.escape(f".{path.name}.tmp") + r"\d+")
+    if not path.parent.is_dir():
+        return
+    for p in path.parent.iterdir():
+        if pattern.fullmatch(p.name):
+            log.info("removing %s, left by a write that was killed", p)
+            p.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
@@ -273,13 +310,16 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
 
 def infinite_batches(loader: DataLoader, start_step: int, seed: int):
     """Batches in an order that depends only on (seed, step), so a resumed run sees exactly the
-    batches an uninterrupted one would have."""
+    batches an uninterrupted one would have. ``loader`` comes from :func:`make_loader`."""
     n = len(loader)
     if n == 0:
         raise ValueError(f"the training set has fewer items ({len(loader.dataset)}) than one batch")
     epoch, offset = divmod(start_step, n)
     while True:
         loader.sampler.set_epoch(epoch)
+        # Each epoch's iterator draws its workers' base seed from this generator: a function of
+        # (seed, epoch) too, however the run got to this epoch.
+        loader.generator.manual_seed(seed + epoch)
         for i, batch in enumerate(loader):
             if epoch == start_step // n and i < offset:
                 continue
@@ -289,12 +329,18 @@ def infinite_batches(loader: DataLoader, start_step: int, seed: int):
 
 def make_loader(cfg: Config, dataset: Dataset, rt: Runtime, shuffle=True) -> DataLoader:
     """A DistributedSampler for every world size (1 included): global batch k holds the same items
-    whether one process or N processes (each taking batch_size / N of it) train."""
+    whether one process or N processes (each taking batch_size / N of it) train.
+
+    The loader has its own generator: without one, every new iterator draws its workers' base seed
+    from the global torch RNG, which a resumed run restores from its checkpoint (so an extra draw
+    would shift every later random number).
+    """
     if cfg.data.batch_size % rt.world_size:
         raise ConfigError(f"data.batch_size {cfg.data.batch_size} must be divisible by the {rt.world_size} processes")
     per_rank = cfg.data.batch_size // rt.world_size
     sampler = DistributedSampler(dataset, rt.world_size, rt.rank, shuffle=shuffle, seed=cfg.seed, drop_last=True)
-    return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True)
+    return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True,
+                      generator=torch.Generator().manual_seed(cfg.seed))
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -408,6 +454,9 @@ class Stage:
         self.rt.barrier()
 
     def try_resume(self) -> bool:
+        """Load the stage's checkpoint if there is one (and clear temporaries of killed writes)."""
+        if self.rt.is_main:
+            remove_stale_temporaries(self.path)
         if not self.path.exists():
             return False
         ckpt = load_checkpoint(self.path, self.cfg)
@@ -431,24 +480,35 @@ class Stage:
         bar = progress(range(self.step, self.scfg.steps), desc=self.name, total=self.scfg.steps - self.step,
                        disable=not self.rt.is_main)
         t0, seen, nan_run = time.time(), 0, 0
+        params = [p for m in self.models.values() for p in m.parameters()]
+
+        def skip(what: str, value: torch.Tensor) -> None:
+            # A NaN/Inf loss or gradient never reaches the weights (nor Adam's moments): skip the
+            # step, and stop if it persists.
+            nonlocal nan_run
+            nan_run += 1
+            log.warning("%s step %d: non-finite %s (%s); step skipped", self.name, self.step, what, float(value.detach()))
+            self.optimizer.zero_grad(set_to_none=True)
+            if nan_run >= 20:
+                raise FloatingPointError(f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
+            self.step += 1
+
         for _ in bar:
             batch = to_device(next(batches), self.rt.device)
             out = step_fn(batch)
             loss = out["loss"]
+            # Both checks are collectives under torchrun: every rank skips the same steps.
             if not self.rt.all_true(bool(torch.isfinite(loss))):
-                # A NaN/Inf loss never reaches the weights: skip the step, and stop if it persists.
-                nan_run += 1
-                log.warning("%s step %d: non-finite loss (%s); step skipped", self.name, self.step, float(loss))
-                self.optimizer.zero_grad(set_to_none=True)
-                if nan_run >= 20:
-                    raise FloatingPointError(f"{self.name}: 20 consecutive non-finite losses at step {self.step}")
-                self.step += 1
+                skip("loss", loss)
                 continue
-            nan_run = 0
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            params = [p for m in self.models.values() for p in m.parameters()]
-            torch.nn.utils.clip_grad_norm_(params, self.scfg.grad_clip)
+            # A finite loss can still have a NaN gradient (sqrt at 0, a 0/0 in a backward).
+            norm = torch.nn.utils.clip_grad_norm_(params, self.scfg.grad_clip)
+            if not self.rt.all_true(bool(torch.isfinite(norm))):
+                skip("gradient norm", norm)
+                continue
+            nan_run = 0
             self.optimizer.step()
             self.sched.step()
             self.step += 1
@@ -480,6 +540,8 @@ def _unwrap(m: torch.nn.Module) -> torch.nn.Module:
 
 def stage1_sfnet(cfg, rt, run, train_set, metrics):
     ops = kernels.ops(cfg.ops)
+    # The initialisation depends on the seed and the stage only, not on what drew before.
+    torch.manual_seed(cfg.seed + 1)
     sfnet = rt.wrap(build_sfnet(cfg).to(rt.device))
     stage = Stage("stage1", {"sfnet": sfnet}, cfg.stage1, run, cfg, rt)
     stage.try_resume()
@@ -507,7 +569,8 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
 
     kept, ratios = [], {}
     if rt.is_main:
-        loader = DataLoader(train_set, batch_size=max(1, cfg.data.batch_size), shuffle=False)
+        loader = DataLoader(train_set, batch_size=cfg.data.batch_size, shuffle=False,
+                            generator=torch.Generator().manual_seed(cfg.seed))  # keep the global RNG
         with torch.no_grad():
             for batch in progress(loader, desc="filter"):
                 batch = to_device(batch, rt.device)
@@ -536,9 +599,7 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
             "kept": kept,
             "outlier_ratios": ratios,
         }
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=1))
-        os.replace(tmp, path)
+        atomic_write_text(path, json.dumps(record, indent=1))
         log.info("filter: dropped %.1f%% of %d samples as pure rotations", 100 * record["dropped_fraction"], total)
     rt.barrier()
     return json.loads(path.read_text())["kept"]
@@ -546,6 +607,7 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
 
 def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     ops = kernels.ops(cfg.ops)
+    torch.manual_seed(cfg.seed + 3)  # as in stage 1: whether stage 1 and the filter ran or resumed
     depthnet, posenet = build_depth_pose(cfg)
     depthnet, posenet = rt.wrap(depthnet.to(rt.device)), rt.wrap(posenet.to(rt.device))
     stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt)
@@ -570,11 +632,26 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     return _unwrap(depthnet).eval(), _unwrap(posenet).eval()
 
 
+@contextlib.contextmanager
+def _picture_mode(model: torch.nn.Module):
+    """``model`` unwrapped, in eval mode and without autograd, then back in its previous mode: a
+    picture must not update BatchNorm's running statistics (nor need more than one image for them)."""
+    model = _unwrap(model)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield model
+    finally:
+        model.train(was_training)
+
+
 def _vis_flow(run: Path, sfnet, batch, step):
     from data.visualize import flow_to_rgb, save_grid
 
-    with torch.no_grad():
-        flow = sfnet_flows(_unwrap(sfnet), batch)[0][0].float().cpu().numpy()
+    with _picture_mode(sfnet) as net:
+        one = {k: v[:1] for k, v in batch.items() if k in ("image_tgt", "images_src", "seeds", "seed_mask")}
+        flow = sfnet_flows(net, one)[0][0].float().cpu().numpy()
     img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
     (run / "vis").mkdir(exist_ok=True)
     save_grid([[img, flow_to_rgb(flow)]], run / "vis" / f"stage1_{step:06d}.png")
@@ -583,8 +660,8 @@ def _vis_flow(run: Path, sfnet, batch, step):
 def _vis_depth(run: Path, depthnet, batch, step):
     from data.visualize import depth_to_rgb, save_grid
 
-    with torch.no_grad():
-        d = _unwrap(depthnet)(batch["image_tgt"][:1])["depth"][0][0, 0].float().cpu().numpy()
+    with _picture_mode(depthnet) as net:
+        d = net(batch["image_tgt"][:1])["depth"][0][0, 0].float().cpu().numpy()
     img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
     row = [img, depth_to_rgb(d)]
     if "depth_tgt" in batch:
@@ -626,8 +703,11 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
             if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):  # every model
                 raise SystemExit(f"error: --resume with a config whose models differ from the run in {run}")
         run.mkdir(parents=True, exist_ok=True)
-        (run / "config.yaml").write_text(resolved)
-        (run / "meta.json").write_text(json.dumps(run_meta(rt), indent=1))
+        for name in ("config.yaml", "meta.json"):
+            remove_stale_temporaries(run / name)
+        # Atomic: a kill while rewriting them on --resume must not leave a truncated config.yaml.
+        atomic_write_text(run / "config.yaml", resolved)
+        atomic_write_text(run / "meta.json", json.dumps(run_meta(rt), indent=1))
     rt.barrier()
     return run
 
@@ -639,7 +719,10 @@ def main(argv=None) -> int:
         cfg = load_config(args.config, args.set)
     except ConfigError as e:
         raise SystemExit(f"error: {e}") from None
-    rt = Runtime(cfg.device)
+    try:
+        rt = Runtime(cfg.device)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
     torch.manual_seed(cfg.seed + rt.rank)
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)

@@ -1,9 +1,11 @@
 """Run configuration: nested frozen dataclasses loaded from YAML.
 
 ``load_config(path, overrides)`` reads a YAML file with ``yaml.safe_load``, applies ``--set a.b=v``
-overrides, and builds the dataclasses. Unknown keys and values of the wrong type raise
-``ConfigError`` naming the key. A YAML file may name a ``base:`` file (relative to itself) whose
-values it overrides. Modules receive the part of the config they need, never the whole thing.
+overrides, and builds the dataclasses. Unknown keys, values of the wrong type and counts, sizes or
+rates out of range (``BOUNDS``) raise ``ConfigError`` naming the key; YAML syntax errors and tags
+(``!!python/...``) raise it naming the file or the ``--set`` item. A YAML file may name a ``base:``
+file (relative to itself) whose values it overrides. Modules receive the part of the config they
+need, never the whole thing.
 
 The paper's ablation (Table 2) is spanned by three switches:
 ``supervision`` (photometric | flow_noprop | flow_prop), ``pose.input`` (rgb | flow) and
@@ -12,6 +14,7 @@ The paper's ablation (Table 2) is spanned by three switches:
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -151,6 +154,21 @@ CHOICES = {
 }
 
 
+# Lower bounds of numeric fields: (bound, whether the bound itself is allowed). Checked by from_dict
+# with the full key (stage1.ckpt_every, ...); NaN and infinity are outside every range.
+BOUNDS = {
+    StageConfig: {"steps": (0, True), "lr": (0, False), "weight_decay": (0, True), "grad_clip": (0, False),
+                  "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True)},
+    DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True)},
+}
+
+
+def _check_bound(value, bound: tuple, key: str) -> None:
+    lo, inclusive = bound
+    if not (math.isfinite(value) and (value >= lo if inclusive else value > lo)):
+        raise ConfigError(f"{key}: must be {'>=' if inclusive else '>'} {lo}, got {value!r}")
+
+
 def _coerce(value, tp, key: str):
     """Check (and gently convert) one YAML value against a field type."""
     origin = typing.get_origin(tp)
@@ -205,6 +223,8 @@ def from_dict(cls, data: dict, prefix: str = ""):
             kwargs[name] = from_dict(tp, value, key + ".")
         else:
             kwargs[name] = _coerce(value, tp, key)
+            if name in BOUNDS.get(cls, {}):
+                _check_bound(kwargs[name], BOUNDS[cls][name], key)
             allowed = CHOICES.get(key)
             if allowed and kwargs[name] not in allowed:
                 raise ConfigError(f"{key}: must be one of {', '.join(map(str, allowed))}, got {value!r}")
@@ -229,12 +249,24 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """PyYAML's complaint on one line (its message spans several, with an excerpt of the text).
+    A tag such as ``!!python/object`` lands here too: ``safe_load`` has no constructor for it."""
+    mark = getattr(e, "problem_mark", None)
+    what = " ".join(x for x in (getattr(e, "context", None), getattr(e, "problem", None)) if x) or str(e)
+    what = " ".join(what.split())
+    return f"at line {mark.line + 1}, column {mark.column + 1}: {what}" if mark is not None else what
+
+
 def _read_yaml(path: Path, seen: tuple = ()) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     if path in seen:
         raise ConfigError(f"config {path} includes itself through 'base'")
-    data = yaml.safe_load(path.read_text()) or {}
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path}: YAML error {_yaml_problem(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping at the top level")
     base = data.pop("base", None)
@@ -258,7 +290,10 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
                 raise ConfigError(f"--set {key}: {p} is not a section")
             node[p] = dict(child)
             node = node[p]
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item}: YAML error in the value {_yaml_problem(e)}") from None
     return data
 
 

@@ -135,10 +135,17 @@ def _affinity_total(affinity: wp.array4d(dtype=wp.Float), b: int, y: int, x: int
 
 
 @wp.func
+def _floored(total: wp.Float, eps: wp.Float):
+    """max(total, eps) keeping a NaN total NaN, as the reference's ``torch.clamp`` does: ``wp.max``
+    would return eps, and a NaN affinity would then spoil one weight instead of all nine."""
+    return wp.where(total < eps, eps, total)
+
+
+@wp.func
 def _stencil_weights(affinity: wp.array4d(dtype=wp.Float), b: int, y: int, x: int):
     """The nine normalised weights of pixel (y, x) in stencil order (centre 4), as a vector."""
     w = wp.vector(length=9, dtype=affinity.dtype)
-    norm = wp.max(_affinity_total(affinity, b, y, x), affinity.dtype(CSPN_EPS))
+    norm = _floored(_affinity_total(affinity, b, y, x), affinity.dtype(CSPN_EPS))
     wsum = affinity.dtype(0.0)
     for n in range(8):
         wn = affinity[b, n, y, x] / norm
@@ -161,7 +168,7 @@ def _affinity_grad(a: wp.Float, h: wp.Float, hw: wp.Float, total: wp.Float, eps:
             g = g - hw
         elif a < zero:
             g = g + hw
-    return g / wp.max(total, eps)
+    return g / _floored(total, eps)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -122,6 +122,12 @@ def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
 
 
 @wp.func
+def clamp_min(v: wp.Float, lo: wp.Float):
+    """max(v, lo) keeping a NaN ``v`` NaN, as ``torch.clamp`` does (``wp.max(NaN, lo)`` is ``lo``)."""
+    return wp.where(v < lo, lo, v)
+
+
+@wp.func
 def load_mat33(M: wp.array3d(dtype=wp.Float), b: int):
     return wp.matrix(
         M[b, 0, 0], M[b, 0, 1], M[b, 0, 2],
@@ -180,7 +186,7 @@ def rigid_flow_fwd(
     _ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
     z = Xs[2]
     num = Km @ Xs
-    zc = wp.max(z, min_z)
+    zc = clamp_min(z, min_z)
     flow[b, 0, y, x] = num[0] / zc - depth.dtype(x)
     flow[b, 1, y, x] = num[1] / zc - depth.dtype(y)
     valid[b, 0, y, x] = wp.where(z > min_z, depth.dtype(1.0), depth.dtype(0.0))
@@ -204,7 +210,7 @@ def rigid_flow_bwd(
     ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
     z = Xs[2]
     num = Km @ Xs
-    zc = wp.max(z, min_z)
+    zc = clamp_min(z, min_z)
     g0 = grad_flow[b, 0, y, x]
     g1 = grad_flow[b, 1, y, x]
     # flow_i = num_i / zc with num = K X_s: the numerator path, then the denominator path, which
@@ -271,6 +277,18 @@ def _rigid_flow_grad(ctx, grad_flow, grad_valid):
 _rigid_flow.register_autograd(_rigid_flow_grad, setup_context=_rigid_flow_setup)
 
 
+def _check_invertible(name: str, M: torch.Tensor) -> None:
+    """Refuse a singular (B, 3, 3) matrix, where the kernel's ``wp.inverse`` would silently give
+    zeros. A host check like check_matrices' finiteness one, skipped where a sync is illegal."""
+    if torch.compiler.is_compiling() or (M.is_cuda and torch.cuda.is_current_stream_capturing()):
+        return
+    det = (M[:, 0] * torch.linalg.cross(M[:, 1], M[:, 2])).sum(-1)  # elementwise: no linalg solver
+    if not bool((det != 0).all()):
+        bad = (det == 0).nonzero().flatten().tolist()
+        raise ValueError(f"{name} must be invertible, got a singular matrix (determinant 0) at batch index "
+                         f"{bad} of shape {tuple(M.shape)}, dtype {M.dtype}, device {M.device}")
+
+
 def rigid_flow(
     depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -287,7 +305,7 @@ def rigid_flow(
 
     Args:
         depth: (B, 1, H, W) target depth along the optical axis.
-        K: (B, 3, 3) intrinsics in pixels, finite and invertible.
+        K: (B, 3, 3) intrinsics in pixels, finite and invertible (else ``ValueError``).
         T_src_tgt: (B, 4, 4) pose mapping target-camera points to source-camera points, finite
             (only its top 3x4 block is read).
 
@@ -297,6 +315,7 @@ def rigid_flow(
     """
     depth = check_tensor("depth", depth, channels=1)
     K = check_matrices("K", K, 3, depth.shape[0], depth)
+    _check_invertible("K", K)
     T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
     return _rigid_flow(depth, K, T_src_tgt)
 

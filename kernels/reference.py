@@ -48,16 +48,29 @@ def bilinear_warp_ref(
 
     Equals ``grid_sample(image, grid, align_corners=True, padding_mode=padding)`` (for H, W > 1).
     Written with explicit gathers so that H or W of 1 follows the same definition.
+
+    Non-finite values, as in the Warp op: a NaN flow samples nowhere (warped NaN at its pixel, its
+    flow gradient NaN, no image gradient); corners outside the image read 0 whatever the pixel the
+    clamped index lands on holds (a NaN border pixel reaches only samples that include it).
     """
     B, C, H, W = image.shape
     gx, gy = pixel_grid(H, W, image)
     x = gx + flow[:, 0]
     y = gy + flow[:, 1]
     valid = ((x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)).to(image.dtype).unsqueeze(1)
+    # floor(NaN) is no index: sample a NaN-flow pixel at (0, 0) and put the NaN back at the end.
+    nan = torch.isnan(x) | torch.isnan(y)
+    x = torch.where(nan, 0, x)
+    y = torch.where(nan, 0, y)
     if padding == "border":
         x = x.clamp(0, W - 1)
         y = y.clamp(0, H - 1)
-    elif padding != "zeros":
+    elif padding == "zeros":
+        # Every corner of a sample beyond this reads 0 anyway; the clamp keeps an infinite flow's
+        # corner an index (and its weights finite).
+        x = x.clamp(-2, W + 1)
+        y = y.clamp(-2, H + 1)
+    else:
         raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
     x0 = torch.floor(x)
     y0 = torch.floor(y)
@@ -72,8 +85,12 @@ def bilinear_warp_ref(
             inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
             idx = (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1)).long().reshape(B, 1, H * W)
             vals = torch.gather(flat, 2, idx.expand(B, C, H * W)).reshape(B, C, H, W)
-            out = out + vals * (wx * wy * inside.to(image.dtype)).unsqueeze(1)
-    return out, valid
+            # where, not a product with inside: NaN * 0 is NaN (and the gradient would be too).
+            vals = torch.where(inside.unsqueeze(1), vals, 0)
+            out = out + vals * (wx * wy).unsqueeze(1)
+    # s * s is NaN there, with a NaN derivative in both flow channels (as the op's backward).
+    s = torch.where(nan, flow[:, 0] + flow[:, 1], 0).unsqueeze(1)
+    return torch.where(nan.unsqueeze(1), s * s, out), valid
 
 
 def ssim_ref(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

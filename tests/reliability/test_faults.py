@@ -6,9 +6,9 @@
   ``--resume`` until it finishes. After every kill each checkpoint file loads with
   ``torch.load(weights_only=True)``, the recorded steps never go back, ``filter.json``,
   ``config.yaml`` and every ``metrics.jsonl`` line parse. At the end both stages are done at their
-  step count with every step logged. Exactness (every step logged twice, before a kill and again
-  after the resume, logged the same losses; the final weights and RNG state equal those of an
-  uninterrupted run) fails today: see ``RNG_REASON``.
+  step count with every step logged. Exactness: every step logged twice (before a kill and again
+  after the resume) logged the same losses, and the final weights and RNG state equal those of an
+  uninterrupted run; no temporary file of a killed write is left at the end.
 * Non-finite losses: ``train.Stage`` with a small model and a step function that returns NaN or
   Inf on chosen steps: those steps leave the weights and Adam's state untouched, are logged, and 20
   in a row stop the run with a clear error.
@@ -196,19 +196,6 @@ def test_sigkill_at_random_moments_always_resumes(campaign):
     assert logged == {(s, k) for s, n in STEPS.items() for k in range(1, n + 1)}, "every step was logged"
 
 
-RNG_REASON = (
-    "train.py resume is not exact: iterating a DataLoader without a generator draws its base seed from "
-    "the global torch RNG. (1) infinite_batches creates the epoch's iterator again on a mid-epoch resume, "
-    "but the checkpoint's RNG state was saved after that epoch's draw, so the resumed stream is one draw "
-    "ahead; (2) stage2_filter's DataLoader draws once before stage 3's models are built, and a resume "
-    "that finds filter.json skips that draw. Either way stage 3 starts from another initialisation than "
-    "an uninterrupted run (here: stage3 step 1 logged loss 0.5303 after a mid-stage-1 resume, 0.5253 "
-    "uninterrupted). Fix: give every DataLoader its own torch.Generator (the training loader and the "
-    "filter's), so iteration never touches the global RNG"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=RNG_REASON)
 def test_resumed_run_equals_the_uninterrupted_run(campaign, tmp_path_factory):
     """Exactness: every step logged twice (before a kill and again after the resume) logged the
     same losses, and the final weights and RNG state are the uninterrupted run's, bit for bit."""
@@ -228,9 +215,6 @@ def test_resumed_run_equals_the_uninterrupted_run(campaign, tmp_path_factory):
         assert torch.equal(mine["rng"], theirs["rng"]), f"{stage}: RNG state differs from the uninterrupted run"
 
 
-@pytest.mark.xfail(strict=True, reason="train.py atomic_save leaves the temporary file of a killed write "
-                   "(.stage3.pt.tmp<pid>, a whole checkpoint's size) behind for good: nothing removes stale "
-                   "temporaries on resume")
 def test_killed_writes_leave_no_stale_temporaries(campaign):
     assert campaign.final.returncode == 0
     assert not campaign.stale_tmp, campaign.stale_tmp
@@ -263,10 +247,10 @@ def _draws(run: Path, kill_at: int | None, resume: bool) -> list[float]:
     return draws
 
 
-@pytest.mark.xfail(strict=True, reason=RNG_REASON)
 def test_resumed_stage_continues_the_random_stream(tmp_path):
     """Killed after step 1 (mid-epoch: 8 items, batch 4) and resumed, a stage must draw the same
-    random numbers at steps 2-4 as an uninterrupted one."""
+    random numbers at steps 2-4 as an uninterrupted one (regression: iterating a DataLoader without
+    its own generator drew from the global RNG after the checkpoint's state was restored)."""
     uninterrupted = _draws(tmp_path / "a", None, False)
     first = _draws(tmp_path / "b", 1, False)
     assert first == uninterrupted[:1]
@@ -346,28 +330,34 @@ def test_persistent_non_finite_loss_stops_the_run(tmp_path):
     def step_fn(batch):
         return {"loss": model(batch["image_tgt"].flatten(1)).sum() * math.nan}
 
-    with pytest.raises(FloatingPointError, match=r"stageX: 20 consecutive non-finite losses at step 19"):
+    with pytest.raises(FloatingPointError, match=r"stageX: 20 consecutive non-finite losses or gradients at step 19"):
         stage.train(loader, step_fn, metrics)
     assert all(torch.equal(a, b) for a, b in zip(start, _snapshot(model)))
 
 
-@pytest.mark.xfail(strict=True, reason="train.Stage.train checks only the loss: a finite loss with a NaN gradient "
-                   "(here d sqrt(u)/du at u = 0) passes, clip_grad_norm_ returns a NaN norm, the clipped gradients are "
-                   "NaN and Adam writes NaN into every weight (fix: skip the step when the returned norm is not finite)")
-def test_non_finite_gradient_does_not_poison_the_weights(tmp_path):
+def test_non_finite_gradient_does_not_poison_the_weights(tmp_path, caplog):
+    """A finite loss with a NaN gradient (d sqrt(u)/du at u = 0): clip_grad_norm_ returns a NaN
+    norm, and the step is skipped like a non-finite loss (weights and Adam untouched, logged)."""
     stage, model, loader, metrics = _stage(tmp_path, steps=4)
-    losses = []
+    losses, before = [], []
 
     def step_fn(batch):
+        before.append(_snapshot(model))
         loss = model(batch["image_tgt"].flatten(1)).pow(2).mean()
         if len(losses) == 1:
             loss = loss + torch.sqrt(model.weight.sum() * 0)  # value 0, gradient 0 * inf = NaN
         losses.append(float(loss.detach()))
         return {"loss": loss}
 
-    stage.train(loader, step_fn, metrics)
+    with caplog.at_level(logging.WARNING, logger="train"):
+        stage.train(loader, step_fn, metrics)
     assert math.isfinite(losses[1]), "the second step's loss is finite (only its gradient is not)"
     assert all(torch.isfinite(p).all() for p in model.parameters()), f"NaN weights after a NaN gradient; losses {losses}"
+    assert all(torch.equal(a, b) for a, b in zip(before[1], before[2])), "the skipped step changed the weights"
+    assert not all(torch.equal(a, b) for a, b in zip(before[2], before[3])), "the next step trains again"
+    assert all(int(s["step"]) == 3 for s in stage.optimizer.state_dict()["state"].values()), "Adam's step count"
+    warned = [r.getMessage() for r in caplog.records if "non-finite" in r.getMessage()]
+    assert warned == ["stageX step 1: non-finite gradient norm (nan); step skipped"], warned
 
 
 # ----------------------------------------------------------------------------------------------
@@ -415,9 +405,6 @@ def test_train_py_trains_through_an_unreadable_frame(damaged_tiny, tmp_path):
 # pictures during training
 
 
-@pytest.mark.xfail(strict=True, reason="train.py _vis_depth runs the DepthNet on one image while it is in train "
-                   "mode: BatchNorm updates its running statistics from the picture (so weights depend on "
-                   "vis_every) and, at 32x32, raises 'Expected more than 1 value per channel when training'")
 def test_training_pictures_leave_the_model_alone(tmp_path):
     import train
     from configs import load_config

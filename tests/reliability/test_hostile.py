@@ -17,8 +17,6 @@ What "a clear error" means here:
   :func:`reliability_support.assert_clear_failure`); never a hang (every run has a timeout).
 
 The table of what was tried, with the outcome of each, is in ``tests/reliability/README.md``.
-Inputs that get no clear error today are ``xfail(strict=True)`` with the reason: they pass (and
-must lose the mark) once the owner fixes them.
 """
 from __future__ import annotations
 
@@ -138,8 +136,6 @@ def test_op_rejects_bad_input(call, exc, pattern):
         call()
 
 
-@pytest.mark.xfail(strict=True, reason="kernels.geometry.rigid_flow does not check that K is invertible: a singular K "
-                   "gives finite garbage (wp.inverse returns zeros) where the reference raises")
 @pytest.mark.parametrize("K_bad", [torch.zeros(2, 3, 3), torch.tensor([[5.0, 0, 3], [0, 5, 2], [0, 0, 0]]).repeat(2, 1, 1)],
                          ids=["zero", "rank 2"])
 def test_rigid_flow_rejects_a_singular_K(K_bad):
@@ -209,16 +205,6 @@ def _nan_cases():
 
 
 NAN_CASES = _nan_cases()
-# NaN reaches fewer gradient elements than in the reference (Warp's min/max/clamp return the
-# other operand for NaN, torch's propagate it): bugs in files this suite does not own.
-NAN_GRAD_XFAIL = {
-    "rigid_flow/depth": "kernels/geometry.py rigid_flow_bwd: zc = wp.max(z, min_z) turns a NaN z into min_z and "
-    "wp.where(z >= min_z, ...) into 0, so a NaN depth pixel gets a finite depth gradient (the reference: NaN) "
-    "and fewer T_src_tgt gradient entries are NaN",
-    "cspn_propagate/affinity": "kernels/cspn.py cspn_prepare: norm = wp.max(sum |a|, eps) is eps for a NaN "
-    "affinity, so only the NaN neighbour's weight is NaN (the reference: all 8 and the centre), and the flow0 "
-    "gradient has fewer NaN entries",
-}
 
 
 def _run(fn, args, wrt, upstream_seed=5):
@@ -233,14 +219,12 @@ def _run(fn, args, wrt, upstream_seed=5):
 
 @pytest.mark.parametrize("kind", ["nan", "inf"])
 @pytest.mark.parametrize("case", NAN_CASES, ids=[c[0] for c in NAN_CASES])
-def test_nonfinite_data_propagates_like_the_reference(case, kind, request):
+def test_nonfinite_data_propagates_like_the_reference(case, kind):
     """NaN: the same output and gradient elements are NaN as in the reference, the rest equal it.
     ±Inf: outputs non-finite exactly where the reference's are, the rest equal (gradients are not
     compared: the reference's own Inf gradients carry autograd artefacts such as torch.where's
     0 * NaN in berhu)."""
     name, op, ref, args, k, wrt = case
-    if kind == "nan" and name in NAN_GRAD_XFAIL:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=NAN_GRAD_XFAIL[name]))
     args = tuple(_poison(a, kind) if i == k else a for i, a in enumerate(args))
     out, grads = _run(op, args, wrt)
     out_ref, grads_ref = _run(ref, args, wrt)
@@ -290,10 +274,8 @@ def test_warp_zeros_padding_never_reads_outside_corners():
     assert torch.equal(warped, _grid_sample_warp(image, flow, "zeros"))
 
 
-@pytest.mark.xfail(strict=True, reason="kernels/reference.py bilinear_warp_ref gathers out-of-image corners at "
-                   "clamped indices and multiplies by inside = 0: a NaN/Inf border pixel leaks as NaN * 0 = NaN "
-                   "into samples that lie wholly outside (use torch.where(inside, vals, 0))")
-def test_warp_reference_leaks_nan_from_outside_corners():
+def test_warp_reference_never_reads_outside_corners():
+    """The reference too: no NaN from a clamped out-of-image corner (NaN * 0 is NaN)."""
     image, flow = _outside_samples_and_border_nan()
     warped, _ = R.bilinear_warp_ref(image, flow, "zeros")
     assert torch.equal(warped, _grid_sample_warp(image, flow, "zeros"))
@@ -325,12 +307,31 @@ def test_warp_nan_flow_gives_nan_at_its_pixel_only(padding):
     assert torch.equal(torch.isnan(gf), bad.expand_as(gf))
 
 
-@pytest.mark.xfail(strict=True, reason="kernels/reference.py bilinear_warp_ref crashes on a NaN flow: "
-                   "floor(NaN).long() is INT64_MIN and torch.gather raises 'index out of bounds'")
-def test_warp_reference_accepts_nan_flow():
+@pytest.mark.parametrize("padding", ["zeros", "border"])
+def test_warp_reference_nan_flow_follows_the_op(padding):
+    """The reference's rule for a NaN flow is the op's, element for element: NaN at its pixel
+    (valid 0), a NaN flow gradient there in both channels, a finite image gradient."""
     image, flow = _nan_flow()
-    warped, _ = R.bilinear_warp_ref(image, flow, "zeros")
-    assert torch.isnan(warped[0, :, 1, 1]).all()
+    (warped, valid), grads = _run(OPS.bilinear_warp, (image, flow, padding), (0, 1))
+    (warped_ref, valid_ref), grads_ref = _run(R.bilinear_warp_ref, (image, flow, padding), (0, 1))
+    bad = torch.isnan(flow).any(1, keepdim=True)
+    assert torch.equal(torch.isnan(warped_ref), bad.expand_as(warped_ref)) and torch.isfinite(grads_ref[0]).all()
+    for what, a, e in (("warped", warped, warped_ref), ("valid", valid, valid_ref), ("image gradient", grads[0], grads_ref[0]),
+                       ("flow gradient", grads[1], grads_ref[1])):
+        assert_same(a, e, torch.float64, what)
+
+
+@pytest.mark.parametrize("padding", ["zeros", "border"])
+def test_warp_reference_infinite_flow_samples_outside(padding):
+    """An infinite flow samples outside: 0 (zeros) or the edge (border) in the op and the reference."""
+    image = torch.rand(1, 2, 5, 6, dtype=torch.float64)
+    flow = torch.randn(1, 2, 5, 6, dtype=torch.float64)
+    flow[0, 0, 2, 2], flow[0, 1, 0, 5] = float("inf"), -float("inf")
+    warped, valid = OPS.bilinear_warp(image, flow, padding)
+    warped_ref, valid_ref = R.bilinear_warp_ref(image, flow, padding)
+    assert torch.isfinite(warped_ref).all() and not valid_ref[0, 0, 2, 2] and not valid_ref[0, 0, 0, 5]
+    assert_same(warped, warped_ref, torch.float64, "warped")
+    assert torch.equal(valid, valid_ref)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -542,20 +543,6 @@ def test_png_reader_accepts_a_valid_file_and_checks_every_chunk(tmp_path):
 # train.py and eval.py
 
 
-SCRIPT_XFAIL = {
-    "train/malformed YAML file": "configs/__init__.py _read_yaml lets yaml.YAMLError (ScannerError) escape: a "
-    "traceback from inside PyYAML whose last line is the YAML excerpt, not the file name",
-    "train/malformed --set value": "configs/__init__.py apply_overrides lets yaml.YAMLError from yaml.safe_load(raw) "
-    "escape: a PyYAML traceback instead of 'error: --set name=[1: ...'",
-    "train/python tag in YAML": "configs/__init__.py: safe_load refuses the tag (safe) but its ConstructorError "
-    "escapes as a PyYAML traceback instead of a ConfigError naming the file",
-    "train/ckpt_every 0": "configs / train.py: zero or negative stage ckpt_every (also log_every, vis_every) is "
-    "accepted and crashes at the first step with 'ZeroDivisionError: integer modulo by zero'",
-    "train/device cuda without CUDA": "train.py Runtime: device=cuda on a machine without CUDA fails inside "
-    "torch.cuda.set_device ('Expected a torch.device with a specified index...') instead of saying CUDA is absent",
-    "eval/predict with a stage1 checkpoint": "eval.py predict indexes ckpt['models']['depth'] unchecked: a stage1 "
-    "(SF-Net) checkpoint gives \"KeyError: 'depth'\" without naming the file or the stage",
-}
 SCRIPT_CASES = (
     "train/unknown key in the config", "train/wrong type in the config", "train/--set wrong type",
     "train/--set unknown key", "train/--set without =", "train/--set bad choice", "train/missing config file",
@@ -681,10 +668,8 @@ def script_results(tmp_path_factory, tiny):
 
 
 @pytest.mark.parametrize("case", SCRIPT_CASES)
-def test_script_fails_clearly(case, script_results, request):
-    if case in SCRIPT_XFAIL:
-        if case == "train/device cuda without CUDA" and torch.cuda.is_available():
-            pytest.skip("CUDA is available here")
-        request.applymarker(pytest.mark.xfail(strict=True, reason=SCRIPT_XFAIL[case]))
+def test_script_fails_clearly(case, script_results):
+    if case == "train/device cuda without CUDA" and torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
     proc, needles = script_results[case]
     assert_clear_failure(proc, *needles)
