@@ -1,4 +1,4 @@
-"""The public ops inside torch.compile'd code (CPU) and under CUDA-graph capture (CUDA only).
+"""The public ops inside torch.compile'd code (on the test device) and under CUDA-graph capture (CUDA only).
 
 Each op must trace into one graph (``fullgraph=True``) as its custom op, not as the Python around
 its Warp launches, and the compiled forward and backward must equal eager ones. Most cases use the
@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import assert_close
+from conftest import DEVICE, assert_close
 
 import kernels
+from bench._common import capture
 from bench.bench_cspn import make_inputs as make_cspn
 from bench.bench_ssim import make_inputs as make_pair
 from bench.bench_warping import make_inputs as make_warp
@@ -26,10 +27,10 @@ B, H, W = 2, 6, 7
 WARP_OPS = kernels.ops("warp")
 
 
-def _case(op: str, device="cpu", seed=0):
+def _case(op: str, device=DEVICE, seed=0):
     """(function, inputs, indices of the inputs that get gradients) for one public op."""
     dev = torch.device(device)
-    torch.manual_seed(seed)  # the factories that draw from the global generator
+    torch.manual_seed(seed)  # the factories draw on the CPU, some from its global generator
     if op == "bilinear_warp":
         fn = lambda im, fl: WARP_OPS.bilinear_warp(im, fl, "zeros")  # noqa: E731
         return fn, make_warp(B, 3, H, W, F32, dev, 1.5, seed=seed), (0, 1)
@@ -37,7 +38,7 @@ def _case(op: str, device="cpu", seed=0):
         return getattr(WARP_OPS, op), make_pair(B, 3, H, W, F32, dev, seed=seed), (0, 1)
     if op == "berhu":
         pred, target = make_regression(B, 2, H, W, F32, dev)
-        mask = (torch.rand(B, 1, H, W, device=dev) > 0.3).to(F32)
+        mask = (torch.rand(B, 1, H, W) > 0.3).to(dev, F32)
         return lambda p, t, m: WARP_OPS.berhu(p, t, m, 0.2), (pred, target, mask), (0, 1)
     if op == "edge_aware_smoothness":
         return WARP_OPS.edge_aware_smoothness, make_smoothness(B, 2, H, W, F32, dev), (0,)
@@ -117,8 +118,8 @@ def test_ops_with_dynamic_shapes():
     backend = _RecordingBackend()
     compiled = torch.compile(loss, backend=backend, fullgraph=True, dynamic=True)
     for h, w in ((5, 6), (7, 9)):
-        image, flow = make_warp(1, 3, h, w, F32, "cpu", 1.5)
-        target = torch.rand(1, 3, h, w)
+        image, flow = make_warp(1, 3, h, w, F32, DEVICE, 1.5)
+        target = torch.rand(1, 3, h, w).to(DEVICE)
         out = compiled(image, flow, target)
         ref = loss(image, flow, target)
         assert_close(out.detach(), ref.detach(), name=f"{h}x{w}")
@@ -133,7 +134,7 @@ def test_float_default_arguments_with_dynamic_shapes(op):
     fn = getattr(WARP_OPS, op)
     compiled = torch.compile(lambda a, b: fn(a, b).mean(), backend="aot_eager", fullgraph=True, dynamic=True)
     for h, w in ((5, 6), (7, 9)):
-        a, b = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+        a, b = torch.rand(1, 3, h, w).to(DEVICE), torch.rand(1, 3, h, w).to(DEVICE)
         assert_close(compiled(a, b), fn(a, b).mean(), name=f"{op} {h}x{w}")
 
 
@@ -151,7 +152,7 @@ def test_inductor_build_matches_eager_and_reference(device):
     torch._dynamo.reset()
     warp_ops, torch_ops = kernels.ops("warp"), kernels.ops("torch")
     compiled = torch.compile(lambda *a: _view_synthesis_loss(warp_ops, *a), fullgraph=True)  # inductor
-    tgt = torch.rand(B, 3, H, W, device=device)
+    tgt = torch.rand(B, 3, H, W).to(device)
     src, flow = make_warp(B, 3, H, W, F32, device, 1.5)
     results = {}
     for name, fn in (("compiled", compiled), ("eager", lambda *a: _view_synthesis_loss(warp_ops, *a)),
@@ -182,9 +183,10 @@ def test_op_under_cuda_graph_capture(op):
         for _ in range(2):
             step()
     torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, stream=side):
-        outs, grads = step()
+    captured = []
+    # bench's capture: a failed capture cleans up, so it cannot break the tests after this one.
+    graph = capture(lambda: captured.extend(step()), side)
+    outs, grads = captured
 
     new_inputs = [t.detach() for t in _case(op, "cuda", seed=1)[1]]  # new values, same factory
     assert not torch.equal(new_inputs[0], static[0].detach())

@@ -1,4 +1,4 @@
-"""kernels.cspn.cspn_propagate against the plain-torch reference, on the CPU backend.
+"""kernels.cspn.cspn_propagate against the plain-torch reference, on the test device.
 
 Both implementations run here: ``step`` (the CPU default) and ``tiled`` (the CUDA default), whose
 320-lane blocks Warp runs on the CPU as cooperative fibers once ``wp.config.enable_cpu_blocks`` is
@@ -10,10 +10,10 @@ import math
 
 import pytest
 import torch
-from conftest import assert_close, noncontig
+from conftest import DEVICE, ON_CUDA, assert_close, cpu_only, noncontig
 
 import kernels.cspn as cspn
-from bench.bench_cspn import make_inputs
+from bench.bench_cspn import make_inputs as _make_inputs
 from kernels._warp import wp
 from kernels.cspn import cspn_propagate
 from kernels.reference import cspn_propagate_ref
@@ -22,6 +22,11 @@ DTYPES = (torch.float32, torch.float64)
 VARIANTS = ("step", "tiled")
 # (H, W) spanning several tiles, with partial tiles at the bottom and right (tiles are 24 x 32).
 MULTI_TILE = (53, 70)
+
+
+def make_inputs(*args, **kwargs):
+    """bench_cspn's factory (drawn on the CPU), on the test device."""
+    return _make_inputs(*args, device=DEVICE, **kwargs)
 
 
 def _select(monkeypatch, variant: str) -> None:
@@ -99,7 +104,7 @@ def test_zero_affinity_floor(dtype, variant):
 def test_fractional_mask(dtype, variant):
     """A seed mask in (0, 1) (CSPN's is binary): seeds and field are blended at every step."""
     flow0, affinity, seeds, _ = make_inputs(1, 2, 30, 37, dtype=dtype)
-    seed_mask = torch.rand(1, 1, 30, 37, dtype=dtype)
+    seed_mask = torch.rand(1, 1, 30, 37, dtype=dtype).to(DEVICE)
     _check_against_reference((flow0, affinity, seeds, seed_mask), 6, dtype)
 
 
@@ -113,7 +118,10 @@ def test_fused_forward_matches_single_steps(steps, dtype, monkeypatch):
     fused = cspn_propagate(*inputs, steps)
     monkeypatch.setattr(cspn, "STEPS_PER_LAUNCH", 1)
     single = cspn_propagate(*inputs, steps)
-    assert torch.equal(fused, single)  # bitwise on the CPU backend (a GPU compiler may contract differently)
+    if ON_CUDA:  # the GPU compiler may contract the two kernels' arithmetic differently
+        assert_close(fused, single, name="fused vs single steps")
+    else:
+        assert torch.equal(fused, single)  # bitwise on the CPU backend
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -125,7 +133,10 @@ def test_tiled_forward_matches_steps_bitwise(dtype, monkeypatch):
         _select(monkeypatch, variant)
         results[variant] = torch.ops.movingindoor.cspn_propagate(*inputs, 16)
     for name, a, b in zip(("output", "checkpoints"), results["step"], results["tiled"]):
-        assert torch.equal(a, b), name  # bitwise on the CPU backend (a GPU compiler may contract differently)
+        if ON_CUDA:  # the GPU compiler may contract the two kernels' arithmetic differently
+            assert_close(a, b, name=f"tiled vs step {name}")
+        else:
+            assert torch.equal(a, b), name  # bitwise on the CPU backend
 
 
 @pytest.mark.parametrize("steps", [1, 5, 16, 25])
@@ -159,7 +170,7 @@ def test_output_equals_seeds_on_mask(dtype, variant):
 
 def test_backward_bitwise_reproducible(variant):
     inputs = make_inputs(2, 2, *MULTI_TILE, dtype=torch.float32)
-    grad_out = torch.randn(2, 2, *MULTI_TILE)
+    grad_out = torch.randn(2, 2, *MULTI_TILE).to(DEVICE)
     _, first = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
     _, second = _fwd_bwd(cspn_propagate, inputs, 16, grad_out)
     # The same graph backpropagated twice (saved checkpoints must not be consumed).
@@ -187,6 +198,7 @@ def test_custom_op_registration(variant):
     )
 
 
+@cpu_only("the variant choice on a CPU tensor under wp.config.enable_cpu_blocks")
 def test_variant_selection(monkeypatch):
     """"auto" takes the tiled kernels where they can run: on the CPU only with cooperative blocks."""
     t = torch.zeros(1)
@@ -205,6 +217,7 @@ def test_variant_selection(monkeypatch):
         cspn.use_tiled(t)
 
 
+@cpu_only("only on the CPU can the tiled backward be made unable to run (enable_cpu_blocks off)")
 def test_backward_follows_forward_variant(monkeypatch):
     """The backward runs the variant its forward ran, whatever the settings are by then."""
     inputs = make_inputs(1, 2, 9, 10, dtype=torch.float64)
@@ -223,8 +236,9 @@ def test_backward_follows_forward_variant(monkeypatch):
         torch.autograd.grad(out, inputs[:2], grad_out)
 
 
-def _bad(**changes):
-    flow0, affinity, seeds, seed_mask = make_inputs(1, 2, 4, 5, dtype=torch.float32, requires_grad=False)
+def _bad(device=DEVICE, **changes):
+    inputs = _make_inputs(1, 2, 4, 5, dtype=torch.float32, device=device, requires_grad=False)
+    flow0, affinity, seeds, seed_mask = inputs
     kwargs = dict(flow0=flow0, affinity=affinity, seeds=seeds, seed_mask=seed_mask, steps=3)
     kwargs.update({k: (v(kwargs[k]) if callable(v) else v) for k, v in changes.items()})
     return kwargs
@@ -258,7 +272,7 @@ def test_bad_inputs_raise(changes, error, match):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_device_mismatch_raises():
     with pytest.raises(ValueError, match="seeds is on"):
-        cspn_propagate(**_bad(seeds=lambda t: t.cuda()))
+        cspn_propagate(**_bad(device="cpu", seeds=lambda t: t.cuda()))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

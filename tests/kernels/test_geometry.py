@@ -8,43 +8,47 @@ import torch
 
 from kernels.geometry import backproject, depth_normals, rigid_flow
 from kernels.reference import MIN_DEPTH_Z, backproject_ref, depth_normals_ref, rigid_flow_ref
-from tests.conftest import assert_close, noncontig
+from tests.conftest import DEVICE, assert_close, noncontig
 
 DTYPES = [torch.float32, torch.float64]
 B, H, W = 2, 13, 17
 
 
 # ----------------------------------------------------------------------------------------------
-# input factories (shared with bench/bench_geometry.py)
+# input factories (shared with bench/bench_geometry.py). Each draws from torch's global CPU
+# generator (seeded per test) and moves the result to ``device``: the same values on every device,
+# and no dependence on the CUDA generator's state.
 
 
-def make_camera(B: int, H: int, W: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+def make_camera(B: int, H: int, W: int, dtype=torch.float64, device=DEVICE) -> torch.Tensor:
     """(B, 3, 3) pinhole intrinsics: fx, fy in [100, 500], principal point within 5% of the centre."""
-    f = 100 + 400 * torch.rand(B, 2, dtype=dtype, device=device)
-    size = torch.tensor([W, H], dtype=dtype, device=device)
-    c = (size - 1) / 2 + (torch.rand(B, 2, dtype=dtype, device=device) - 0.5) * 0.1 * size
-    K = torch.zeros(B, 3, 3, dtype=dtype, device=device)
+    cpu = dict(dtype=dtype, device="cpu")
+    f = 100 + 400 * torch.rand(B, 2, **cpu)
+    size = torch.tensor([W, H], **cpu)
+    c = (size - 1) / 2 + (torch.rand(B, 2, **cpu) - 0.5) * 0.1 * size
+    K = torch.zeros(B, 3, 3, **cpu)
     K[:, 0, 0], K[:, 1, 1] = f[:, 0], f[:, 1]
     K[:, :2, 2] = c
     K[:, 2, 2] = 1
-    return K
+    return K.to(device)
 
 
-def make_depth(B: int, H: int, W: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+def make_depth(B: int, H: int, W: int, dtype=torch.float64, device=DEVICE) -> torch.Tensor:
     """(B, 1, H, W) depths uniform in [0.1, 10]."""
-    return 0.1 + 9.9 * torch.rand(B, 1, H, W, dtype=dtype, device=device)
+    return (0.1 + 9.9 * torch.rand(B, 1, H, W, dtype=dtype, device="cpu")).to(device)
 
 
-def make_pose(B: int, dtype=torch.float64, device="cpu", max_deg: float = 3.0, max_m: float = 0.05) -> torch.Tensor:
+def make_pose(B: int, dtype=torch.float64, device=DEVICE, max_deg: float = 3.0, max_m: float = 0.05) -> torch.Tensor:
     """(B, 4, 4) rigid motions: rotation by up to max_deg about a random axis, translation up to max_m."""
-    axis = torch.nn.functional.normalize(torch.randn(B, 3, dtype=torch.float64), dim=1)
-    w = axis * math.radians(max_deg) * torch.rand(B, 1, dtype=torch.float64)
-    skew = torch.zeros(B, 3, 3, dtype=torch.float64)
+    f64 = dict(dtype=torch.float64, device="cpu")
+    axis = torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1)
+    w = axis * math.radians(max_deg) * torch.rand(B, 1, **f64)
+    skew = torch.zeros(B, 3, 3, **f64)
     skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
     skew = skew - skew.transpose(1, 2)
-    T = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    T = torch.eye(4, **f64).repeat(B, 1, 1)
     T[:, :3, :3] = torch.linalg.matrix_exp(skew)
-    T[:, :3, 3] = (2 * torch.rand(B, 3, dtype=torch.float64) - 1) * max_m
+    T[:, :3, 3] = (2 * torch.rand(B, 3, **f64) - 1) * max_m
     return T.to(dtype=dtype, device=device)
 
 
@@ -84,7 +88,7 @@ def test_backproject_reprojects_to_pixel_grid():
     X = backproject(make_depth(B, H, W), torch.linalg.inv(K))
     p = torch.einsum("bij,bjhw->bihw", K, X)
     y, x = torch.meshgrid(torch.arange(H, dtype=X.dtype), torch.arange(W, dtype=X.dtype), indexing="ij")
-    _close(p[:, :2] / p[:, 2:], torch.stack([x, y]).expand(B, 2, H, W))
+    _close(p[:, :2] / p[:, 2:], torch.stack([x, y]).expand(B, 2, H, W).to(DEVICE))
 
 
 def test_backproject_gradcheck():
@@ -123,14 +127,15 @@ def test_rigid_flow_matches_reference(dtype, behind, size):
 
 def test_rigid_flow_gradient_at_the_clamp_follows_torch_clamp():
     # Depth 1e-3 under the identity pose gives z_s == 1e-3 exactly: valid is 0 but, as with
-    # torch.clamp(min=...), the gradient still flows through z_s.
-    K = make_camera(1, 4, 5)
-    K_inv = torch.linalg.inv(K)
-    assert torch.equal(K_inv[0, 2], torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype))
+    # torch.clamp(min=...), the gradient still flows through z_s. (K^-1's last row, checked on the
+    # CPU, is exactly (0, 0, 1).)
+    K = make_camera(1, 4, 5, device="cpu")
+    assert torch.equal(torch.linalg.inv(K)[0, 2], torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype))
+    K = K.to(DEVICE)
     depth = make_depth(1, 4, 5)
     depth[0, 0, 1, 2] = MIN_DEPTH_Z
     depth.requires_grad_()
-    T = torch.eye(4, dtype=K.dtype)[None].requires_grad_()
+    T = torch.eye(4, dtype=K.dtype, device=DEVICE)[None].requires_grad_()
     (flow, valid), (flow_r, valid_r) = rigid_flow(depth, K, T), rigid_flow_ref(depth, K, T)
     assert valid[0, 0, 1, 2] == 0 and torch.equal(valid, valid_r)
     g = torch.randn_like(flow)
@@ -140,7 +145,7 @@ def test_rigid_flow_gradient_at_the_clamp_follows_torch_clamp():
 
 def test_rigid_flow_identity_pose_is_zero():
     K = make_camera(B, H, W)
-    flow, valid = rigid_flow(make_depth(B, H, W), K, torch.eye(4, dtype=K.dtype).repeat(B, 1, 1))
+    flow, valid = rigid_flow(make_depth(B, H, W), K, torch.eye(4, dtype=K.dtype, device=DEVICE).repeat(B, 1, 1))
     assert flow.abs().max() < 1e-9
     assert bool((valid == 1).all())
 
@@ -149,8 +154,8 @@ def test_rigid_flow_sideways_translation_is_disparity():
     # X_s = X + (t_x, 0, 0) moves every pixel by fx t_x / depth along x only.
     K = make_camera(B, H, W)
     depth = make_depth(B, H, W)
-    T = torch.eye(4, dtype=K.dtype).repeat(B, 1, 1)
-    T[:, 0, 3] = torch.tensor([0.03, -0.07], dtype=K.dtype)
+    T = torch.eye(4, dtype=K.dtype, device=DEVICE).repeat(B, 1, 1)
+    T[:, 0, 3] = torch.tensor([0.03, -0.07], dtype=K.dtype, device=DEVICE)
     flow, _ = rigid_flow(depth, K, T)
     expected_x = K[:, 0, 0].reshape(B, 1, 1, 1) * T[:, 0, 3].reshape(B, 1, 1, 1) / depth
     _close(flow, torch.cat([expected_x, torch.zeros_like(depth)], 1))
@@ -192,11 +197,12 @@ def test_depth_normals_matches_reference(dtype, size):
 def test_depth_normals_of_planes():
     K = make_camera(B, H, W)
     K_inv = torch.linalg.inv(K)
-    fronto = depth_normals(torch.full((B, 1, H, W), 3.0, dtype=K.dtype), K_inv)
-    _close(fronto, torch.tensor([0.0, 0.0, -1.0], dtype=K.dtype).reshape(1, 3, 1, 1).expand(B, 3, H, W))
+    like = dict(dtype=K.dtype, device=DEVICE)
+    fronto = depth_normals(torch.full((B, 1, H, W), 3.0, **like), K_inv)
+    _close(fronto, torch.tensor([0.0, 0.0, -1.0], **like).reshape(1, 3, 1, 1).expand(B, 3, H, W))
     # The plane n0 . X = -2 seen through the camera: depth = -2 / (n0 . K_inv [x, y, 1]).
-    n0 = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0], dtype=K.dtype), dim=0)
-    rays = backproject(torch.ones(B, 1, H, W, dtype=K.dtype), K_inv)
+    n0 = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0], **like), dim=0)
+    rays = backproject(torch.ones(B, 1, H, W, **like), K_inv)
     depth = -2.0 / torch.einsum("i,bihw->bhw", n0, rays).unsqueeze(1)
     _close(depth_normals(depth, K_inv), n0.reshape(1, 3, 1, 1).expand(B, 3, H, W))
 
@@ -218,7 +224,7 @@ def test_depth_normals_degenerate_tangents_match_reference():
 def test_depth_normals_gradcheck(size):
     # A plane plus noise: far from degenerate (parallel) tangents.
     K_inv = torch.linalg.inv(make_camera(2, *size))
-    depth = (2.0 + 0.3 * torch.rand(2, 1, *size, dtype=torch.float64)).requires_grad_()
+    depth = (2.0 + 0.3 * torch.rand(2, 1, *size, dtype=torch.float64)).to(DEVICE).requires_grad_()
     assert torch.autograd.gradcheck(lambda d: depth_normals(d, K_inv), (depth,))
 
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+import kernels.losses as losses
+from kernels._warp import launch
 from kernels.losses import berhu, edge_aware_smoothness
 from kernels.reference import berhu_ref, edge_aware_smoothness_ref
-from tests.conftest import assert_close, noncontig
+from tests.conftest import DEVICE, ON_CUDA, assert_close, noncontig
 
 DTYPES = [torch.float32, torch.float64]
 B, C, H, W = 2, 3, 13, 17
@@ -16,16 +18,22 @@ B, C, H, W = 2, 3, 13, 17
 # input factories (shared with bench/bench_losses.py)
 
 
-def make_regression(B: int, C: int, H: int, W: int, dtype=torch.float64, device="cpu"):
+# Both draw from torch's global CPU generator (seeded per test) and move the result to ``device``:
+# the same values on every device, and no dependence on the CUDA generator's state.
+
+
+def make_regression(B: int, C: int, H: int, W: int, dtype=torch.float64, device=DEVICE):
     """pred, target (B, C, H, W): depth-like values in [0.1, 10], pred a noisy copy of target."""
-    target = 0.1 + 9.9 * torch.rand(B, C, H, W, dtype=dtype, device=device)
-    return target + torch.randn_like(target), target
+    target = 0.1 + 9.9 * torch.rand(B, C, H, W, dtype=dtype, device="cpu")
+    pred = target + torch.randn_like(target)
+    return pred.to(device), target.to(device)
 
 
-def make_smoothness(B: int, C: int, H: int, W: int, dtype=torch.float64, device="cpu"):
+def make_smoothness(B: int, C: int, H: int, W: int, dtype=torch.float64, device=DEVICE):
     """field (B, C, H, W) ~ N(0, 1) and an RGB image (B, 3, H, W) in [0, 1]."""
-    return (torch.randn(B, C, H, W, dtype=dtype, device=device),
-            torch.rand(B, 3, H, W, dtype=dtype, device=device))  # fmt: skip
+    field = torch.randn(B, C, H, W, dtype=dtype, device="cpu")
+    image = torch.rand(B, 3, H, W, dtype=dtype, device="cpu")
+    return field.to(device), image.to(device)
 
 
 def _close(actual, expected, name=""):
@@ -41,12 +49,12 @@ def _grads(out, inputs, grad_out):
 
 
 def _masks(dtype):
-    return {
-        "none": None,
+    masks = {
         "one_channel": torch.rand(B, 1, H, W, dtype=dtype),
         "per_channel_bool": torch.rand(B, C, H, W) > 0.3,
         "float32_mask": torch.rand(B, 1, H, W, dtype=torch.float32),
     }
+    return {"none": None, **{k: m.to(DEVICE) for k, m in masks.items()}}
 
 
 @pytest.mark.parametrize("mask_kind", list(_masks(torch.float64)))
@@ -58,40 +66,42 @@ def test_berhu_matches_reference(dtype, mask_kind):
     for threshold in (0.2, 0.7):
         out, ref = berhu(pred, target, mask, threshold), berhu_ref(pred, target, mask, threshold)
         _close(out, ref, name="loss")
-        g = torch.randn((), dtype=dtype)
+        g = torch.randn((), dtype=dtype).to(DEVICE)
         for a, e, name in zip(_grads(out, (pred, target), g), _grads(ref, (pred, target), g), ("pred", "target")):
             _close(a, e, name=f"grad {name}")
 
 
 def test_berhu_hand_computed():
-    pred = torch.tensor([0.0, 1.0, -2.0, 5.0], dtype=torch.float64).reshape(1, 1, 2, 2).requires_grad_()
+    f64 = dict(dtype=torch.float64, device=DEVICE)
+    pred = torch.tensor([0.0, 1.0, -2.0, 5.0], **f64).reshape(1, 1, 2, 2).requires_grad_()
     target = torch.zeros_like(pred)
     # c = 0.2 * 5 = 1: per-element 0, 1, (4 + 1) / 2, (25 + 1) / 2; d/dpred sign(e) * (1 or d / c) / 4.
     loss = berhu(pred, target)
     loss.backward()
     assert loss.item() == pytest.approx((0 + 1 + 2.5 + 13) / 4, rel=1e-12)
-    torch.testing.assert_close(pred.grad.flatten(), torch.tensor([0, 1, -2, 5], dtype=torch.float64) / 4)
+    torch.testing.assert_close(pred.grad.flatten(), torch.tensor([0, 1, -2, 5], **f64) / 4)
     # Masking out the 5 makes c = 0.2 * 2 = 0.4: 0, (1 + 0.16) / 0.8, (4 + 0.16) / 0.8 over 3 elements.
-    mask = torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64).reshape(1, 1, 2, 2)
+    mask = torch.tensor([1.0, 1.0, 1.0, 0.0], **f64).reshape(1, 1, 2, 2)
     assert berhu(pred, target, mask).item() == pytest.approx((1.45 + 5.2) / 3, rel=1e-12)
     # A single masked element is always on the L2 branch: (d^2 + (0.2 d)^2) / (0.4 d) = 2.6 d.
-    mask = torch.tensor([0.0, 0.0, 1.0, 0.0], dtype=torch.float64).reshape(1, 1, 2, 2)
+    mask = torch.tensor([0.0, 0.0, 1.0, 0.0], **f64).reshape(1, 1, 2, 2)
     assert berhu(pred, target, mask).item() == pytest.approx(2.6 * 2, rel=1e-12)
 
 
 def test_berhu_gradcheck():
     # c is a constant of the backward, so the element holding the max stays fixed (not an input)
     # and the others keep clear of d = c and of the max.
-    base_pred = torch.tensor([3.0], dtype=torch.float64)
-    base_target = torch.zeros(1, dtype=torch.float64)
+    base_pred = torch.tensor([3.0], dtype=torch.float64, device=DEVICE)
+    base_target = torch.zeros(1, dtype=torch.float64, device=DEVICE)
     c = 0.5 * 3.0
     d = torch.cat([torch.linspace(-2.8, -0.1, 9), torch.linspace(0.1, 2.8, 9)]).to(torch.float64)
     d = d[(d.abs() - c).abs() > 0.05]
     target = torch.rand(d.numel(), dtype=torch.float64)
-    pred = (target + d).requires_grad_()
-    target.requires_grad_()
+    pred = (target + d).to(DEVICE).requires_grad_()
+    target = target.to(DEVICE).requires_grad_()
     mask = (torch.rand(1, 1, 1, d.numel() + 1) > 0.2).to(torch.float64)
     mask[..., -1] = 1
+    mask = mask.to(DEVICE)
 
     def loss(p, t):
         p = torch.cat([p, base_pred]).reshape(1, 1, 1, -1)
@@ -105,7 +115,7 @@ def test_berhu_gradcheck():
 def test_berhu_is_exactly_zero_when_nothing_counts(dtype):
     pred, target = (t.requires_grad_() for t in make_regression(B, C, H, W, dtype))
     cases = {
-        "empty mask": (pred, target, torch.zeros(B, 1, H, W, dtype=dtype)),
+        "empty mask": (pred, target, torch.zeros(B, 1, H, W, dtype=dtype, device=DEVICE)),
         "pred == target": (pred, pred.detach().clone().requires_grad_(), None),
     }
     for name, (p, t, m) in cases.items():
@@ -117,7 +127,7 @@ def test_berhu_is_exactly_zero_when_nothing_counts(dtype):
 
 def test_berhu_propagates_nan():
     pred, target = make_regression(1, 2, 4, 5)
-    mask = torch.ones(1, 1, 4, 5, dtype=pred.dtype)
+    mask = torch.ones(1, 1, 4, 5, dtype=pred.dtype, device=DEVICE)
     pred[0, 1, 2, 3] = float("nan")
     assert torch.isnan(berhu(pred, target, mask)) and torch.isnan(berhu_ref(pred, target, mask))
     mask[0, 0, 2, 3] = 0  # masked out, the NaN is ignored
@@ -129,7 +139,7 @@ def test_berhu_propagates_nan():
 def test_berhu_compiles_without_graph_breaks():
     # No host synchronisation (.item(), data-dependent branches) in the op: dynamo traces it whole.
     pred, target = (t.requires_grad_() for t in make_regression(1, 1, 4, 5))
-    mask = torch.rand(1, 1, 4, 5, dtype=pred.dtype)
+    mask = torch.rand(1, 1, 4, 5, dtype=pred.dtype).to(DEVICE)
     compiled = torch.compile(berhu, backend="aot_eager", fullgraph=True)
     out, ref = compiled(pred, target, mask), berhu_ref(pred, target, mask)
     _close(out, ref)
@@ -174,7 +184,7 @@ def test_smoothness_matches_reference(dtype, size):
         image = noncontig(image[:, :image_channels])
         out, ref = edge_aware_smoothness(field, image), edge_aware_smoothness_ref(field, image)
         _close(out, ref, name="loss")
-        g = torch.randn((), dtype=dtype)
+        g = torch.randn((), dtype=dtype).to(DEVICE)
         _close(*_grads(out, field, g), *_grads(ref, field, g), name="grad field")
 
 
@@ -185,10 +195,11 @@ def test_smoothness_gradcheck():
 
 
 def test_smoothness_analytic():
-    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    f64 = dict(dtype=torch.float64, device=DEVICE)
+    y, x = torch.meshgrid(torch.arange(H, **f64), torch.arange(W, **f64), indexing="ij")
     # A plane a x + b y under a flat image: every |d_x F| is |a|, every |d_y F| is |b|, weights 1.
     plane = (0.7 * x - 0.4 * y).expand(B, 1, H, W)
-    flat = torch.full((B, 3, H, W), 0.5, dtype=torch.float64)
+    flat = torch.full((B, 3, H, W), 0.5, **f64)
     assert edge_aware_smoothness(plane, flat).item() == pytest.approx(0.7 + 0.4, rel=1e-12)
     # A vertical image edge of height 0.6 in every channel between columns 4 and 5 scales the x
     # differences across it by exp(-0.6).
@@ -210,7 +221,7 @@ def _smoothness_bad_cases():
     return {
         "field rank": ((field[0], image), ValueError, "field must be 4-D"),
         "field dtype": ((field.to(torch.int32), image), TypeError, "field must be float32 or float64"),
-        "image type": ((field, image.numpy()), TypeError, "image must be a torch.Tensor"),
+        "image type": ((field, image.cpu().numpy()), TypeError, "image must be a torch.Tensor"),
         "image dtype": ((field, image.float()), TypeError, "image has dtype torch.float32"),
         "image batch": ((field, image[:1]), ValueError, "image batch size"),
         "image height": ((field, image[:, :, :3]), ValueError, "image height"),
@@ -233,10 +244,26 @@ def test_smoothness_rejects_bad_input(case):
 @pytest.mark.parametrize("mask", [False, True], ids=["no_mask", "mask"])
 def test_berhu_opcheck(mask):
     pred, target = (t.requires_grad_() for t in make_regression(2, 2, 4, 5))
-    m = torch.rand(2, 1, 4, 5, dtype=pred.dtype) if mask else None
+    m = torch.rand(2, 1, 4, 5, dtype=pred.dtype).to(DEVICE) if mask else None
     torch.library.opcheck(torch.ops.movingindoor.berhu.default, (pred, target, m, 0.2))
 
 
 def test_smoothness_opcheck():
     field, image = make_smoothness(2, 2, 4, 5)
     torch.library.opcheck(torch.ops.movingindoor.edge_aware_smoothness.default, (field.requires_grad_(), image))
+
+
+def test_launch_rejects_a_tensor_on_another_device():
+    """The custom op called directly (as opcheck does) bypasses the public checks: a mask on another
+    device must be a clear error naming it, never a kernel reading another device's pointer (which
+    segfaulted). On the CPU the other device is "meta" (the dispatcher would send the op itself to
+    its fake implementation, so the launch is called directly)."""
+    pred, target = make_regression(1, 1, 4, 5)
+    other = "cpu" if ON_CUDA else "meta"
+    mask = torch.ones(1, 1, 4, 5, dtype=pred.dtype, device=other)
+    match = rf"berhu_abs_diff launches on {pred.device.type}.* argument mask has .*device {other}"
+    with pytest.raises(ValueError, match=match):
+        launch(losses.berhu_abs_diff, (1, 1, 4, 5), [pred, target, mask, 1, torch.empty_like(pred)], pred.device)
+    if ON_CUDA:
+        with pytest.raises(ValueError, match=match):
+            torch.ops.movingindoor.berhu.default(pred, target, mask, 0.2)

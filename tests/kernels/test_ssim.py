@@ -1,4 +1,4 @@
-"""kernels.photometric (ssim, photometric_error) against the plain-torch references, on the CPU backend."""
+"""kernels.photometric (ssim, photometric_error) against the plain-torch references, on the test device."""
 from __future__ import annotations
 
 import functools
@@ -6,9 +6,9 @@ import functools
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import assert_close, noncontig
+from conftest import DEVICE, ON_CUDA, assert_close, cpu_only, noncontig
 
-from bench.bench_ssim import make_inputs
+from bench.bench_ssim import make_inputs as _make_inputs
 from kernels.reference import SSIM_C1, SSIM_C2, photometric_error_ref, ssim_ref
 from kernels.photometric import (
     _photometric_error,
@@ -21,6 +21,11 @@ from kernels.photometric import (
 
 DTYPES = (torch.float32, torch.float64)
 OPS = {"ssim": (ssim, ssim_ref), "photometric_error": (photometric_error, photometric_error_ref)}
+
+
+def make_inputs(*args, **kwargs):
+    """bench_ssim's factory (drawn on the CPU), on the test device."""
+    return _make_inputs(*args, device=DEVICE, **kwargs)
 
 
 def _fwd_bwd(fn, a, b, grad_out):
@@ -70,7 +75,7 @@ def test_photometric_alpha(alpha):
     a, b = make_inputs(2, 3, 7, 9, dtype=torch.float64)
     fn = functools.partial(photometric_error, alpha=alpha)
     fn_ref = functools.partial(photometric_error_ref, alpha=alpha)
-    grad_out = torch.randn(2, 1, 7, 9, dtype=torch.float64)
+    grad_out = torch.randn(2, 1, 7, 9, dtype=torch.float64).to(DEVICE)
     out_ref, grads_ref = _fwd_bwd(fn_ref, a, b, grad_out)
     out, grads = _fwd_bwd(fn, a, b, grad_out)
     assert_close(out, out_ref, name="output")
@@ -87,17 +92,27 @@ def test_identical_regions(op, dtype):
     with torch.no_grad():
         b[..., 3:9, 4:12] = a[..., 3:9, 4:12]
     if dtype == torch.float32:
+        if ON_CUDA:
+            pytest.skip(
+                "CPU-only check: at float32 the clamp's decisions here are round-off of the variances, "
+                "which the CUDA compiler (FMA contraction) and torch's CUDA pooling round differently "
+                "from each other; float64 runs"
+            )
         assert (_unclamped_dissimilarity(a, b) < 0).any(), "the clamp should act somewhere"
     _check_against_reference(op, a, b, dtype)
 
 
+@cpu_only(
+    "the float32 variances are pure round-off here, and which windows leave [0, 1] depends on how each "
+    "backend rounds; only the CPU backend rounds the op's statistics like the reference's"
+)
 @pytest.mark.parametrize("op", OPS)
 def test_clamp_blocks_gradient(op):
     """Far from [0, 1] the float32 variances E[x^2] - mu^2 are round-off, and (1 - SSIM) / 2 leaves
     [0, 1] by a margin; there the clamp must pass no gradient to the window statistics."""
     g = torch.Generator().manual_seed(0)
-    a = (100 + 0.05 * torch.rand(2, 3, 13, 17, generator=g)).requires_grad_()
-    b = (100 + 0.05 * torch.rand(2, 3, 13, 17, generator=g)).requires_grad_()
+    a = (100 + 0.05 * torch.rand(2, 3, 13, 17, generator=g, device="cpu")).requires_grad_()
+    b = (100 + 0.05 * torch.rand(2, 3, 13, 17, generator=g, device="cpu")).requires_grad_()
     v = _unclamped_dissimilarity(a.detach(), b.detach())
     assert (v < -1e-3).any() and (v > 1 + 1e-3).any()
     clamped = (v < -1e-3) | (v > 1 + 1e-3)
@@ -141,15 +156,16 @@ def test_custom_op_registration():
     torch.library.opcheck(_photometric_error, (a, b, 0.85))
     a, b = a.detach(), b.detach()
     torch.library.opcheck(_ssim_backward, (torch.randn_like(a), a, b))
-    torch.library.opcheck(_photometric_error_backward, (torch.randn(2, 1, 4, 5, dtype=a.dtype), a, b, 0.85))
+    grad = torch.randn(2, 1, 4, 5, dtype=a.dtype).to(DEVICE)
+    torch.library.opcheck(_photometric_error_backward, (grad, a, b, 0.85))
 
 
 def _bad_inputs():
-    x = torch.rand(2, 3, 6, 7)
-    y = torch.rand(2, 3, 6, 7)
+    x = torch.rand(2, 3, 6, 7).to(DEVICE)
+    y = torch.rand(2, 3, 6, 7).to(DEVICE)
     for op, (na, nb) in (("ssim", ("x", "y")), ("photometric_error", ("target", "warped"))):
         yield f"{op}-a_3d", op, (x[0], y), {}, ValueError, rf"^{na} must be 4-D"
-        yield f"{op}-a_not_tensor", op, (x.numpy(), y), {}, TypeError, rf"^{na} must be a torch.Tensor"
+        yield f"{op}-a_not_tensor", op, (x.cpu().numpy(), y), {}, TypeError, rf"^{na} must be a torch.Tensor"
         yield f"{op}-b_int", op, (x, y.to(torch.int64)), {}, TypeError, rf"^{nb} must be float32 or float64"
         yield f"{op}-b_dtype", op, (x, y.double()), {}, TypeError, rf"^{nb} has dtype torch.float64"
         yield f"{op}-b_device", op, (x, y.to("meta")), {}, ValueError, rf"^{nb} must be on a CPU or CUDA device"

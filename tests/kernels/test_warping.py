@@ -1,17 +1,28 @@
-"""kernels.warping.bilinear_warp against the plain-torch reference and grid_sample, on the CPU backend."""
+"""kernels.warping.bilinear_warp against the plain-torch reference and grid_sample, on the test device.
+
+grid_sample, the independent check of the conventions, always runs on the CPU in float64: on CUDA,
+``F.grid_sample(padding_mode="zeros", align_corners=True)`` dispatches to cuDNN's sampler, whose flow
+gradient is another implementation's: in the H100 benchmark run (8x192x256) it differed from the op's
+by 26 % (max relative) where the op and the reference agreed to 2e-7.
+"""
 from __future__ import annotations
 
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import assert_close, noncontig
+from conftest import DEVICE, assert_close, noncontig
 
-from bench.bench_warping import make_inputs
+from bench.bench_warping import make_inputs as _make_inputs
 from kernels.reference import bilinear_warp_ref
 from kernels.warping import _bilinear_warp, _bilinear_warp_backward, bilinear_warp
 
 DTYPES = (torch.float32, torch.float64)
 PADDINGS = ("zeros", "border")
+
+
+def make_inputs(*args, **kwargs):
+    """bench_warping's factory (drawn on the CPU), on the test device."""
+    return _make_inputs(*args, device=DEVICE, **kwargs)
 
 
 def _fwd_bwd(fn, image, flow, padding, grad_out):
@@ -32,16 +43,18 @@ def _check_against(fn_ref, image, flow, padding, dtype):
 
 
 def _grid_sample_warp(image, flow, padding):
-    """The same warp through grid_sample, the grid normalised for align_corners=True (H, W > 1)."""
+    """The same warp through grid_sample on the CPU (differentiably moved there and back), the grid
+    normalised for align_corners=True (H, W > 1)."""
     B, C, H, W = image.shape
+    cpu_image, cpu_flow = image.cpu(), flow.cpu()
     y, x = torch.meshgrid(
         torch.arange(H, dtype=image.dtype), torch.arange(W, dtype=image.dtype), indexing="ij"
     )
-    gx = 2 * (x + flow[:, 0]) / (W - 1) - 1
-    gy = 2 * (y + flow[:, 1]) / (H - 1) - 1
+    gx = 2 * (x + cpu_flow[:, 0]) / (W - 1) - 1
+    gy = 2 * (y + cpu_flow[:, 1]) / (H - 1) - 1
     grid = torch.stack([gx, gy], -1)
-    warped = F.grid_sample(image, grid, mode="bilinear", padding_mode=padding, align_corners=True)
-    return warped, bilinear_warp_ref(image, flow.detach(), padding)[1]
+    warped = F.grid_sample(cpu_image, grid, mode="bilinear", padding_mode=padding, align_corners=True)
+    return warped.to(image.device), bilinear_warp_ref(image, flow.detach(), padding)[1]
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -80,12 +93,12 @@ def test_exact_border_gradient_convention(padding):
     W - 1 are exactly -1 and 1, so grid_sample sees the same points.
     """
     B, C, H, W = 1, 2, 5, 6
-    image = torch.rand(B, C, H, W, dtype=torch.float64, requires_grad=True)
+    image = torch.rand(B, C, H, W, dtype=torch.float64).to(DEVICE).requires_grad_()
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
     # Rows alternate targets: left edge, right edge, past the right edge; y on the top, bottom edge.
     tx = torch.tensor([0.0, W - 1.0, W + 0.5], dtype=torch.float64)[torch.arange(W) % 3].expand(H, W)
     ty = torch.tensor([0.0, H - 1.0, 0.3, -0.7, 2.5], dtype=torch.float64)[:, None].expand(H, W)
-    flow = torch.stack([tx - x, ty - y])[None].requires_grad_()
+    flow = torch.stack([tx - x, ty - y])[None].to(DEVICE).requires_grad_()
     _check_against(_grid_sample_warp, image, flow, padding, torch.float64)
 
 
@@ -93,12 +106,12 @@ def test_exact_border_gradient_convention(padding):
 def test_gradcheck_float64(padding):
     B, C, H, W = 1, 2, 4, 5
     g = torch.Generator().manual_seed(1)
-    image = torch.rand(B, C, H, W, generator=g, dtype=torch.float64, requires_grad=True)
+    image = torch.rand(B, C, H, W, generator=g, dtype=torch.float64, device="cpu").to(DEVICE).requires_grad_()
     # Integer displacements plus fractions in [0.2, 0.8]: no sample point near a floor() jump or
     # the clamp edges, where the function is not differentiable.
-    whole = torch.randint(-3, 4, (B, 2, H, W), generator=g).to(torch.float64)
-    frac = 0.2 + 0.6 * torch.rand(B, 2, H, W, generator=g, dtype=torch.float64)
-    flow = (whole + frac).requires_grad_()
+    whole = torch.randint(-3, 4, (B, 2, H, W), generator=g, device="cpu").to(torch.float64)
+    frac = 0.2 + 0.6 * torch.rand(B, 2, H, W, generator=g, dtype=torch.float64, device="cpu")
+    flow = (whole + frac).to(DEVICE).requires_grad_()
     assert torch.autograd.gradcheck(lambda i, f: bilinear_warp(i, f, padding)[0], (image, flow))
 
 
@@ -131,8 +144,8 @@ def test_custom_op_registration(image_grad):
 
 
 def _bad_inputs():
-    image = torch.rand(2, 3, 6, 7)
-    flow = torch.rand(2, 2, 6, 7)
+    image = torch.rand(2, 3, 6, 7).to(DEVICE)
+    flow = torch.rand(2, 2, 6, 7).to(DEVICE)
     yield "image_3d", (image[0], flow), {}, ValueError, r"^image must be 4-D"
     yield "image_list", (image.tolist(), flow), {}, TypeError, r"^image must be a torch.Tensor"
     yield "image_int", (image.to(torch.int32), flow), {}, TypeError, r"^image must be float32 or float64"
