@@ -55,14 +55,41 @@ def launch(kernel, dim, inputs, device: torch.device | str) -> None:
     """Launch ``kernel`` over ``dim`` on the tensors' device, on torch's current stream.
 
     ``inputs`` may hold torch tensors (converted zero-copy) or plain scalars / Warp values.
+
+    Raises:
+        ValueError: a tensor argument is not on ``device`` (see :func:`check_launch_devices`).
     """
     device = torch.device(device)
+    check_launch_devices(kernel, inputs, device)
     args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
     if device.type == "cuda":
         stream = _warp_stream(device)
         wp.launch(kernel, dim=dim, inputs=args, device=stream.device, stream=stream)
     else:
         wp.launch(kernel, dim=dim, inputs=args, device="cpu")
+
+
+def check_launch_devices(kernel, inputs, device: torch.device) -> None:
+    """Raise ``ValueError`` unless every tensor in ``inputs`` is on ``device``.
+
+    Warp does not check this in its default (RELAXED) launch-array mode, and a CPU kernel handed a
+    CUDA pointer (or the reverse) segfaults. The public functions check their arguments' devices;
+    this guards the custom ops called directly (``torch.library.opcheck``, ``torch.ops...``).
+    """
+    index = device.index
+    if device.type == "cuda" and index is None:
+        index = torch.cuda.current_device()
+    for k, a in enumerate(inputs):
+        if not isinstance(a, torch.Tensor):
+            continue
+        d = a.device
+        if d.type != device.type or (d.type == "cuda" and (d.index if d.index is not None else index) != index):
+            labels = [arg.label for arg in kernel.adj.args]
+            name = labels[k] if k < len(labels) else f"#{k}"
+            raise ValueError(
+                f"Warp kernel {kernel.key} launches on {device} but its argument {name} has {_describe(a)}; "
+                f"put every tensor on one device"
+            )
 
 
 def scalar(value: float, dtype: torch.dtype):
