@@ -198,6 +198,10 @@ def markdown_table(result: dict) -> str:
         lines.append("|" + "---|" * (len(DEPTH_KEYS) + 2))
         vals = " | ".join(f"{d.get(k, float('nan')):.3f}" for k in DEPTH_KEYS)
         lines.append(f"| {result.get('name', '')} | {result.get('collapsed', '')} | {vals} |")
+        c = result.get("depth_constant", {})
+        if c:
+            vals = " | ".join(f"{c.get(k, float('nan')):.3f}" for k in DEPTH_KEYS)
+            lines.append(f"| (a constant depth, for reference) | - | {vals} |")
         lines.append("")
         lines.append(f"protocol: {result.get('protocol', '')}")
     f = result.get("flow", {})
@@ -279,7 +283,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     n_max = ecfg.max_images or len(val)
     from data.progress import progress
 
-    rows, cvs, T_pred, T_true = [], [], [], []
+    rows, const_rows, cvs, T_pred, T_true = [], [], [], [], []
     flow_err = {"sfnet": {"all": [], "textured": [], "textureless": []},
                 "dis": {"all": [], "textured": [], "textureless": []}}
     vis_rows = []
@@ -295,6 +299,9 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
                 depth, gt.shape[-2:], mode="bilinear", align_corners=False)
             rows.append(depth_metrics(pred[0, 0], gt[0, 0], ecfg.min_depth, ecfg.max_depth, ecfg.crop,
                                       ecfg.median_scaling))
+            # What a collapsed model (one constant depth, median-scaled) scores on the same image.
+            const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
+                                            ecfg.crop, True))
         flows = T.sfnet_flows(sfnet, batch) if sfnet is not None else None
         poses = T.source_poses(posenet, batch, flows) if "T_src_tgt" in batch else None
         for s in range(batch["images_src"].shape[1]):
@@ -317,6 +324,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             vis_rows.append((tgt[0].cpu(), depth[0, 0].cpu(), batch.get("depth_tgt")))
     result = {"name": cfg.name, "run": str(run), "images": len(cvs)}
     result["depth"] = mean_metrics(rows)
+    result["depth_constant"] = mean_metrics(const_rows)
     result["depth_cv"] = float(np.mean(cvs)) if cvs else float("nan")
     result["collapsed"] = bool(result["depth_cv"] < ecfg.collapse_cv)
     result["protocol"] = (f"median scaling {'on' if ecfg.median_scaling else 'off'}, depth caps "
