@@ -487,10 +487,12 @@ class Stage:
             # step, and stop if it persists.
             nonlocal nan_run
             nan_run += 1
-            log.warning("%s step %d: non-finite %s (%s); step skipped", self.name, self.step, what, float(value.detach()))
+            log.warning("%s step %d: non-finite %s (%s); step skipped", self.name, self.step, what,
+                        float(value.detach()))
             self.optimizer.zero_grad(set_to_none=True)
             if nan_run >= 20:
-                raise FloatingPointError(f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
+                raise FloatingPointError(
+                    f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
             self.step += 1
 
         for _ in bar:

@@ -220,6 +220,21 @@ def test_killed_writes_leave_no_stale_temporaries(campaign):
     assert not campaign.stale_tmp, campaign.stale_tmp
 
 
+def test_stale_temporaries_removed_are_only_the_checkpoints_own(tmp_path):
+    """A stage start removes ``.<ckpt>.tmp<pid>`` of its own checkpoint and nothing else."""
+    import train
+
+    names = [".stageX.pt.tmp123", ".stageX.pt.tmp9", ".stageX.pt.tmp12x", ".stageY.pt.tmp5", "stageX.pt.tmp7",
+             ".stageX.pt", ".config.yaml.tmp44", "notes.txt"]
+    for n in names:
+        (tmp_path / n).write_bytes(b"x")
+    stage, _model, _loader, _metrics = _stage(tmp_path, steps=1)
+    assert not stage.try_resume()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])
+    train.remove_stale_temporaries(tmp_path / "config.yaml")
+    assert not (tmp_path / ".config.yaml.tmp44").exists() and (tmp_path / ".stageY.pt.tmp5").exists()
+
+
 class _Killed(Exception):
     pass
 
@@ -419,3 +434,21 @@ def test_training_pictures_leave_the_model_alone(tmp_path):
     assert (tmp_path / "vis" / "stage3_000001.png").exists()
     changed = [k for k, v in depthnet.state_dict().items() if not torch.equal(v, before[k])]
     assert not changed, f"drawing a picture changed {changed[:4]}"
+    assert all(m.training for m in depthnet.modules()), "the DepthNet is back in train mode"
+
+
+def test_flow_pictures_leave_the_model_in_train_mode(tmp_path):
+    import train
+    from configs import load_config
+
+    cfg = load_config(ROOT / "configs" / "tiny.yaml", SHORT_RUN)
+    torch.manual_seed(0)
+    sfnet = train.build_sfnet(cfg).train()
+    before = {k: v.clone() for k, v in sfnet.state_dict().items()}
+    B, S, H, W = 2, 2, cfg.data.height, cfg.data.width
+    batch = {"image_tgt": torch.rand(B, 3, H, W), "images_src": torch.rand(B, S, 3, H, W),
+             "seeds": torch.zeros(B, S, 2, H, W), "seed_mask": torch.zeros(B, S, 1, H, W), "key": ["a", "b"]}
+    train._vis_flow(tmp_path, sfnet, batch, 3)
+    assert (tmp_path / "vis" / "stage1_000003.png").exists()
+    assert all(m.training for m in sfnet.modules())
+    assert all(torch.equal(v, before[k]) for k, v in sfnet.state_dict().items())

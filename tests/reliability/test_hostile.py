@@ -145,6 +145,15 @@ def test_rigid_flow_rejects_a_singular_K(K_bad):
         OPS.rigid_flow(depth, K_bad, T)
 
 
+def test_rigid_flow_names_the_singular_batch_item():
+    K_mixed = K.clone()
+    K_mixed[1, 2] = 0.0
+    with pytest.raises(ValueError, match=r"^K must be invertible.* at batch index \[1\] of shape \(2, 3, 3\)"):
+        OPS.rigid_flow(depth, K_mixed, T)
+    flow_ref, _ = R.rigid_flow_ref(depth[:1], K_mixed[:1], T[:1])  # the invertible item alone still runs
+    assert_same(OPS.rigid_flow(depth[:1], K_mixed[:1], T[:1])[0], flow_ref, torch.float32, "flow")
+
+
 def test_kernels_ssim_attribute_stays_the_op():
     """Regression: the op module was once named kernels.ssim, and importing it rebound the package
     attribute ``kernels.ssim`` from the function to the module."""
@@ -316,8 +325,8 @@ def test_warp_reference_nan_flow_follows_the_op(padding):
     (warped_ref, valid_ref), grads_ref = _run(R.bilinear_warp_ref, (image, flow, padding), (0, 1))
     bad = torch.isnan(flow).any(1, keepdim=True)
     assert torch.equal(torch.isnan(warped_ref), bad.expand_as(warped_ref)) and torch.isfinite(grads_ref[0]).all()
-    for what, a, e in (("warped", warped, warped_ref), ("valid", valid, valid_ref), ("image gradient", grads[0], grads_ref[0]),
-                       ("flow gradient", grads[1], grads_ref[1])):
+    for what, a, e in (("warped", warped, warped_ref), ("valid", valid, valid_ref),
+                       ("image gradient", grads[0], grads_ref[0]), ("flow gradient", grads[1], grads_ref[1])):
         assert_same(a, e, torch.float64, what)
 
 
@@ -541,6 +550,54 @@ def test_png_reader_accepts_a_valid_file_and_checks_every_chunk(tmp_path):
 
 # ----------------------------------------------------------------------------------------------
 # train.py and eval.py
+
+
+def _bound_cases():
+    """(key, bound, inclusive, float field) of every configs.BOUNDS entry, in every section."""
+    import typing
+
+    import configs
+
+    sections = {configs.StageConfig: ("stage1", "stage3"), configs.DataConfig: ("data",)}
+    return [(f"{section}.{name}", lo, inclusive, typing.get_type_hints(cls)[name] is float)
+            for cls, fields in configs.BOUNDS.items() for name, (lo, inclusive) in fields.items()
+            for section in sections[cls]]
+
+
+BOUND_CASES = _bound_cases()
+
+
+@pytest.mark.parametrize("key, lo, inclusive, is_float", BOUND_CASES, ids=[c[0] for c in BOUND_CASES])
+def test_config_rejects_values_out_of_range(key, lo, inclusive, is_float):
+    import re
+
+    from configs import ConfigError, load_config
+
+    kind = float if is_float else int
+    refused = [kind(lo - 1 if inclusive else lo)] + ([float("nan"), float("inf")] if is_float else [])
+    for bad in refused:
+        pattern = rf"^{re.escape(key)}: must be {'>=' if inclusive else '>'} {lo}, got {re.escape(repr(bad))}$"
+        with pytest.raises(ConfigError, match=pattern):
+            load_config(None, [f"{key}={bad!r}"])
+    accepted = kind(lo if inclusive else lo + 0.5)
+    section, name = key.split(".")
+    assert getattr(getattr(load_config(None, [f"{key}={accepted!r}"]), section), name) == accepted
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("name: x\nstage1: [1, 2\n", r"bad\.yaml: YAML error at line 3, column 1: while parsing a flow sequence"),
+    ("name: !!python/object/apply:os.getcwd []\n", r"bad\.yaml: YAML error at line 1, column 7: .*python/object/apply"),
+    ("\tname: x\n", r"bad\.yaml: YAML error at line 1, column 1: .*'\\t'"),
+], ids=["unclosed list", "python tag", "tab"])
+def test_config_names_the_file_of_a_yaml_error(tmp_path, text, needle):
+    from configs import ConfigError, load_config
+
+    (tmp_path / "bad.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=needle) as info:
+        load_config(tmp_path / "bad.yaml")
+    assert "\n" not in str(info.value), "one line: the script prints it as its last stderr line"
+    with pytest.raises(ConfigError, match=r"^--set name=\{a: YAML error in the value at line 1, column 3"):
+        load_config(None, ["name={a"])
 
 
 SCRIPT_CASES = (
