@@ -13,12 +13,20 @@ Time: the compiles dominate (Warp's, once per module, and Inductor's, once per r
 and gradient pattern). Parts whose previous size took longer than what is left of ``--budget-s``
 are skipped and listed with the command that runs them.
 
+A part that fails is a row with an ``error``, and the run goes on. After every part on CUDA the run
+checks that the device still runs random ops, kernels and a synchronisation (``_common.cuda_usable``;
+failed CUDA-graph captures clean up after themselves, see ``_common.capture``). Should the CUDA
+state be broken anyway (a sticky error: an illegal address, a kernel that faulted), every later part
+runs in a process of its own, ``bench_all.py --only <part> --sizes <size>``, whose JSON is merged
+here; ``--isolate`` runs every part so from the start (a few seconds of start-up per part).
+
     PYTHONPATH=. python bench/bench_all.py --out bench/results/             # GPU, everything
     PYTHONPATH=. python bench/bench_all.py --tiny --out /tmp/b              # CPU smoke test, seconds
     PYTHONPATH=. python bench/bench_all.py --only cspn,berhu --sizes 8x192x256
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import importlib
@@ -26,7 +34,9 @@ import json
 import logging
 import os
 import re
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -132,6 +142,32 @@ def _add_arguments(p):
     p.add_argument("--budget-s", type=float, default=360.0,
                    help="skip parts whose previous size took longer than what is left of this many seconds "
                         "(0: no limit)")  # fmt: skip
+    p.add_argument("--isolate", action="store_true",
+                   help="run every part in a process of its own (by default only the parts after one that "
+                        "left the CUDA state broken)")  # fmt: skip
+
+
+def run_in_child(only: str, size: str, args, reps_given: bool, timeout_s: float | None) -> list[dict]:
+    """The rows of ``bench_all.py --only <only> --sizes <size>`` run in a new process."""
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (env.get("PYTHONPATH"), str(root)) if p)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "part.json"
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--only", only, "--sizes", size, "--out", str(out),
+               "--budget-s", "0", "--device", str(args.device), "--warmup", str(args.warmup)]  # fmt: skip
+        cmd += (["--reps", str(args.reps)] if reps_given else []) + (["--tiny"] if args.tiny else [])
+        log.info("running in a new process: %s", " ".join(cmd[1:]))
+        proc = subprocess.run(cmd, cwd=root, env=env, timeout=timeout_s)
+        if not out.exists():
+            raise RuntimeError(f"the process running {only} at {size} exited with code {proc.returncode} "
+                               "before writing its results")  # fmt: skip
+        record = json.loads(out.read_text())
+    rows = record["results"]
+    if proc.returncode != 0 or not record.get("complete"):
+        rows.append({"impl": "-", "mode": "-", "size": size,
+                     "error": f"the process running {only} at {size} exited with code {proc.returncode}"})  # fmt: skip
+    return rows
 
 
 def results_path(out: str, env: dict, tiny: bool) -> Path:
@@ -154,11 +190,12 @@ def main(argv=None) -> dict:
     # Tables to stdout; the per-op scripts' own basicConfig calls then do nothing.
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     from bench import floor, summarize
-    from bench._common import environment, parse_args, print_table
+    from bench._common import cuda_usable, environment, parse_args, print_table, reset_rng_capture_flag
 
     t_start = time.perf_counter()
     args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
     given = " ".join(sys.argv[1:] if argv is None else argv)
+    reps_given = "--reps" in given
     if args.tiny:
         # A smoke test on shared CI cores: with more threads than free cores, OpenMP's spin-waits
         # make the CPU convolutions 10-20x slower.
@@ -202,8 +239,31 @@ def main(argv=None) -> dict:
             write_record(path, record)
 
     last_duration: dict[str, float] = {}
+    isolate = args.isolate
 
-    def run_part(name: str, size: str, fn) -> None:
+    def check_cuda(name: str, size: str) -> None:
+        """After a part: is the CUDA state still usable here? If not, isolate the later parts."""
+        nonlocal isolate
+        if device.type != "cuda" or isolate:
+            return
+        with contextlib.suppress(Exception):  # in case a part left a side stream current
+            torch.cuda.set_stream(torch.cuda.default_stream(device))
+        problem = cuda_usable(device)
+        if problem:
+            log.error("after %s at %s the device fails (%s); resetting the CUDA RNG's capture flag",
+                      name, size, problem)  # fmt: skip
+            try:
+                reset_rng_capture_flag(device)
+            except Exception as e:
+                log.error("the reset failed: %s: %s", type(e).__name__, e)
+            problem = cuda_usable(device)
+        if problem:
+            log.error("the CUDA state stays broken (%s): every later part runs in a process of its own", problem)
+            record["isolated_after"] = {"part": name, "size": size, "problem": problem}
+            isolate = True
+
+    def run_part(name: str, size: str, fn, only: str, child_size: str) -> None:
+        """Run ``fn`` (here, or as ``--only <only> --sizes <child_size>`` in a new process)."""
         estimate = last_duration.get(name, 0.0)
         if args.budget_s and elapsed() + estimate > args.budget_s:
             log.warning("skipping %s at %s: %.0f s used, the last size took %.0f s, budget %.0f s",
@@ -213,10 +273,14 @@ def main(argv=None) -> dict:
         log.info("== %s at %s (%.0f s elapsed)", name, size, elapsed())
         t0 = time.perf_counter()
         try:
-            rows = fn()
+            if isolate:
+                timeout = None if not args.budget_s else max(120.0, args.budget_s - elapsed() + 120.0)
+                rows = run_in_child(only, child_size, args, reps_given, timeout)
+            else:
+                rows = fn()
         except Exception as e:  # one broken part must not lose the others
             log.exception("%s at %s failed", name, size)
-            rows = [{"op": name, "part": name, "impl": "-", "mode": "-", "error": f"{type(e).__name__}: {e}"}]
+            rows = [{"impl": "-", "mode": "-", "size": size, "error": f"{type(e).__name__}: {e}"}]
         for r in rows:
             r.setdefault("op", SINGLE_OP.get(name, name))
             r["part"] = name
@@ -225,7 +289,8 @@ def main(argv=None) -> dict:
         last_duration[name] = time.perf_counter() - t0
         record["part_seconds"].append({"part": name, "size": size, "seconds": last_duration[name]})
         torch._dynamo.reset()
-        if device.type == "cuda":
+        check_cuda(name, size)
+        if device.type == "cuda" and not isolate:
             torch.cuda.empty_cache()
         save()
 
@@ -238,10 +303,12 @@ def main(argv=None) -> dict:
                 from bench import bench_train_step
 
                 train_argv = ["--device", str(device)] + (["--tiny"] if args.tiny else [])
-                run_part(TRAIN_STEP, "config", lambda: bench_train_step.main(train_argv))
+                run_part(TRAIN_STEP, "config", lambda: bench_train_step.main(train_argv), TRAIN_STEP, size_name(size))
                 run_train = False
             if part is not None:
-                run_part(part.name, size_name(size), lambda: _with_size(part, size, lambda: part.run(sub_argv, ops)))
+                only = part.name if ops == set(part.ops) else ",".join(sorted(ops))
+                run_part(part.name, size_name(size), lambda: _with_size(part, size, lambda: part.run(sub_argv, ops)),
+                         only, size_name(size))  # fmt: skip
 
     record["complete"] = True
     record["seconds"] = elapsed()
@@ -249,6 +316,8 @@ def main(argv=None) -> dict:
     # What failed or was skipped first, the tables last (a console keeps the last lines).
     for line in summarize.failures(record["results"]):
         log.warning("failed: %s", line[:200])
+    for line in summarize.not_run(record["results"]):
+        log.info("not run: %s", line)
     if record["skipped"]:
         todo = sorted({s["part"] for s in record["skipped"]})
         todo_sizes = sorted({s["size"] for s in record["skipped"] if s["part"] != TRAIN_STEP})

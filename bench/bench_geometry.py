@@ -6,13 +6,16 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * ``warp``           the Warp op, eager;
 * ``torch``          its plain-torch reference in ``kernels.reference``, eager;
 * on CUDA also ``warp+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
-  replayed) and ``torch.compile`` (the reference compiled by inductor).
+  replayed) and ``torch.compile`` (the reference compiled by inductor). ``rigid_flow_ref`` inverts K
+  with ``torch.linalg.inv``, which checks its result on the host: its ``torch+graph`` ``fwd`` and
+  ``fwd+bwd`` are not captured, and their rows say so (``not_run``); its ``bwd`` is.
 
 Gradients go where training sends them: depth and K_inv for backproject, depth and T_src_tgt for
 rigid_flow, depth for depth_normals. Inputs come from the tests' factories (cameras with fx, fy in
 [100, 500], depths in [0.1, 10], poses of a few degrees and cm). Each case first checks the Warp op
 against the reference (max relative error of the output and gradients), so a first run on a new
-device doubles as a smoke test. This file also holds the benchmark loop that bench_losses.py uses.
+device doubles as a smoke test. Every op's input sets of a size are made before any of them is
+captured. This file also holds the benchmark loop that bench_losses.py uses.
 
     PYTHONPATH=. python bench/bench_geometry.py --tiny       # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_geometry.py --out        # GPU, JSON into bench/results/
@@ -31,7 +34,14 @@ log = logging.getLogger("bench_geometry")
 CASES = [(8, 192, 256), (32, 192, 256), (4, 480, 640)]
 TINY_CASES = [(2, 12, 16)]
 MODES = ("fwd", "bwd", "fwd+bwd")
-COLUMNS = ["op", "B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "speedup_vs_best_torch", "error"]
+COLUMNS = [
+    "op", "B", "H", "W", "impl", "mode", "median_ms", "min_ms", "speedup_vs_torch", "speedup_vs_best_torch",
+    "error", "not_run",
+]  # fmt: skip
+# Why a reference's forward cannot be captured in a CUDA graph (the modes that run it in the capture
+# are then not run for ``torch+graph``; ``bwd`` captures only the backward, and runs).
+NOT_CAPTURABLE = "reference syncs with the host, not capturable"
+FORWARD_MODES = ("fwd", "fwd+bwd")
 
 
 @dataclasses.dataclass
@@ -43,6 +53,7 @@ class OpBench:
     ref: Callable[..., torch.Tensor]
     make: Callable[[int, int, int, torch.device], tuple]
     wrt: tuple[int, ...]  # indices of the inputs that get gradients
+    ref_syncs: str = ""  # what in the reference's forward synchronises with the host, if anything
 
 
 def geometry_ops() -> list[OpBench]:
@@ -60,7 +71,14 @@ def geometry_ops() -> list[OpBench]:
 
     return [
         OpBench("backproject", backproject, ref.backproject_ref, depth_kinv, (0, 1)),
-        OpBench("rigid_flow", lambda *a: rigid_flow(*a)[0], lambda *a: ref.rigid_flow_ref(*a)[0], depth_K_T, (0, 2)),
+        OpBench(
+            "rigid_flow",
+            lambda *a: rigid_flow(*a)[0],
+            lambda *a: ref.rigid_flow_ref(*a)[0],
+            depth_K_T,
+            (0, 2),
+            ref_syncs="torch.linalg.inv checks its result on the host",
+        ),
         OpBench("depth_normals", depth_normals, ref.depth_normals_ref, depth_kinv, (0,)),
     ]
 
@@ -94,16 +112,24 @@ def _runner(fn, sets, wrt, grads, mode):
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
-def bench_op(op: OpBench, shape, args) -> list[dict]:
-    """Rows (one per implementation and mode) for ``op`` at ``shape`` = (B, H, W)."""
-    from bench._common import cuda_graph, n_sets_for, tensor_bytes, time_ms
+def prepare(op: OpBench, shape, device: torch.device) -> tuple[list, list, int]:
+    """``op``'s input sets at ``shape`` = (B, H, W), an upstream gradient per set, and their number."""
+    from bench._common import n_sets_for, tensor_bytes
 
-    device = args.device
     probe = _make_sets(op, shape, device, 1)[0]
     out = op.ref(*probe)
     n_sets = n_sets_for(2 * tensor_bytes(*probe, out), device)  # inputs, outputs and their gradients
     sets = _make_sets(op, shape, device, n_sets)
-    grads = [torch.randn_like(out) for _ in sets]
+    return sets, [torch.randn_like(out) for _ in sets], n_sets
+
+
+def bench_op(op: OpBench, shape, args, prepared=None) -> list[dict]:
+    """Rows (one per implementation and mode) for ``op`` at ``shape`` = (B, H, W), on the input sets
+    ``prepared`` by :func:`prepare` (made here if not given)."""
+    from bench._common import cuda_graph, time_ms
+
+    device = args.device
+    sets, grads, n_sets = prepared or prepare(op, shape, device)
 
     wrt0 = [sets[0][k] for k in op.wrt]
     out_w, out_r = op.warp(*sets[0]), op.ref(*sets[0])
@@ -124,6 +150,10 @@ def bench_op(op: OpBench, shape, args) -> list[dict]:
     for name, (fn, graphed) in impls.items():
         for mode in MODES:
             row = {"op": op.name, "B": B, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets, "impl": name, "mode": mode}
+            if name == "torch+graph" and op.ref_syncs and mode in FORWARD_MODES:
+                row["not_run"] = f"{NOT_CAPTURABLE} ({op.ref_syncs})"
+                rows.append(row)
+                continue
             run = None
             try:
                 if graphed:
@@ -149,6 +179,11 @@ def bench_op(op: OpBench, shape, args) -> list[dict]:
     return rows
 
 
+def _failed_row(op: OpBench, shape, e: Exception) -> dict:
+    B, H, W = shape
+    return {"op": op.name, "B": B, "H": H, "W": W, "impl": "-", "mode": "-", "error": f"{type(e).__name__}: {e}"}
+
+
 def _add_speedups(rows: list[dict]) -> None:
     eager = {r["mode"]: r.get("median_ms") for r in rows if r["impl"] == "torch"}
     best = {}
@@ -171,9 +206,23 @@ def run_benchmark(name: str, ops: list[OpBench], argv=None) -> list[dict]:
 
     args = parse_args(f"Benchmark of kernels.{name} against the plain-torch references", argv)
     rows = []
-    for op in ops:
-        for shape in TINY_CASES if args.tiny else CASES:
-            rows += bench_op(op, shape, args)
+    for shape in TINY_CASES if args.tiny else CASES:
+        # Every op's inputs before any capture: a capture that fails cannot reach them.
+        prepared = {}
+        for op in ops:
+            try:
+                prepared[op.name] = prepare(op, shape, args.device)
+            except Exception as e:  # one op's failure must not lose the others
+                log.exception("%s %s: making the inputs failed", op.name, shape)
+                rows.append(_failed_row(op, shape, e))
+        for op in ops:
+            if op.name not in prepared:
+                continue
+            try:
+                rows += bench_op(op, shape, args, prepared.pop(op.name))
+            except Exception as e:
+                log.exception("%s %s failed", op.name, shape)
+                rows.append(_failed_row(op, shape, e))
             if args.device.type == "cuda":
                 torch.cuda.empty_cache()
     print_table(rows, COLUMNS)

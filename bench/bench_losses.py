@@ -8,8 +8,10 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * ``edge_aware_smoothness``: a (B, 2, H, W) flow guided by an RGB image, gradient to the flow;
 
 each as ``warp`` / ``torch`` (eager) and, on CUDA, ``warp+graph`` / ``torch+graph`` (CUDA-graph
-replay; the berhu reference synchronises with the host, so its capture is expected to fail and is
-reported as such) and ``torch.compile`` of the reference. The loop is bench_geometry.py's.
+replay) and ``torch.compile`` of the reference. The berhu reference reads the element count and the
+threshold on the host (``int(n)``, ``float(c)``), so its forward cannot be captured: its
+``torch+graph`` ``fwd`` and ``fwd+bwd`` rows are not run and say why (``not_run``); its ``bwd``
+(the backward alone) is captured. The loop is bench_geometry.py's.
 
     PYTHONPATH=. python bench/bench_losses.py --tiny         # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_losses.py --out          # GPU, JSON into bench/results/
@@ -30,10 +32,10 @@ def loss_ops() -> list[OpBench]:
 
     def flows_and_mask(B, H, W, device):
         pred, target = make_regression(B, 2, H, W, f32, device)
-        return pred, target, (torch.rand(B, 1, H, W, device=device) > 0.2).to(f32)
+        return pred, target, (torch.rand(B, 1, H, W) > 0.2).to(device, f32)  # drawn on the CPU, as the factories
 
     return [
-        OpBench("berhu", berhu, ref.berhu_ref, flows_and_mask, (0,)),
+        OpBench("berhu", berhu, ref.berhu_ref, flows_and_mask, (0,), ref_syncs="int(n) and float(c) on the host"),
         OpBench(
             "edge_aware_smoothness",
             edge_aware_smoothness,

@@ -10,7 +10,8 @@ at 8x192x256, 32x192x256 and 4x480x640, C = 3, float32, for each op and
   replayed) and ``torch.compile`` (the reference compiled by inductor).
 
 Each case first checks the Warp ops against the references (max relative error of the output and of
-both gradients), so a first run on a new device doubles as a smoke test.
+both gradients), so a first run on a new device doubles as a smoke test. Both ops' input sets of a
+size are made before either is captured.
 
     PYTHONPATH=. python bench/bench_ssim.py --tiny           # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_ssim.py --out            # GPU, JSON into bench/results/
@@ -79,17 +80,25 @@ def implementations(op: str, device: torch.device) -> dict:
     return impls
 
 
-def bench_case(op, shape, args, impls) -> list[dict]:
+def prepare(shape, device: torch.device, impls) -> tuple[list, list, int]:
+    """Input sets at ``shape``, an upstream gradient per set (shaped like ``impls``' output), their number."""
     # bench._common is imported here, not at the top: the tests import make_inputs from this file.
-    from bench._common import cuda_graph, n_sets_for, tensor_bytes, time_ms
+    from bench._common import n_sets_for, tensor_bytes
 
-    device = args.device
     B, C, H, W = shape
     probe = make_inputs(B, C, H, W, device=device)
     n_sets = n_sets_for(2 * tensor_bytes(*probe), device)  # inputs + gradients
     sets = [probe] + [make_inputs(B, C, H, W, device=device, seed=i) for i in range(1, n_sets)]
     out_shape = impls["torch"][0](*probe).shape
-    grads = [torch.randn(out_shape, device=device) for _ in sets]
+    return sets, [torch.randn(out_shape, device=device) for _ in sets], n_sets
+
+
+def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
+    from bench._common import cuda_graph, time_ms
+
+    device = args.device
+    B, C, H, W = shape
+    sets, grads, n_sets = prepared or prepare(shape, device, impls)
     base = {"op": op, "B": B, "C": C, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets}
     errs = check_case(impls["warp"][0], impls["torch"][0], sets[0])
     log.info("%s %s: warp vs reference max rel. error %s", op, shape, {k: f"{v:.1e}" for k, v in errs.items()})
@@ -137,11 +146,19 @@ def main(argv=None):
 
     args = parse_args(__doc__.splitlines()[0], argv)
     cases = TINY_CASES if args.tiny else CASES
+    impls = {op: implementations(op, args.device) for op in OPS}
     rows = []
-    for op in OPS:
-        impls = implementations(op, args.device)
-        for shape in cases:
-            rows += bench_case(op, shape, args, impls)
+    for shape in cases:
+        # Both ops' inputs before any capture: a capture that fails cannot reach them.
+        prepared = {op: prepare(shape, args.device, impls[op]) for op in OPS}
+        for op in OPS:
+            try:
+                rows += bench_case(op, shape, args, impls[op], prepared.pop(op))
+            except Exception as e:  # one op's failure must not lose the other's rows
+                log.exception("%s %s failed", op, shape)
+                B, C, H, W = shape
+                rows.append({"op": op, "B": B, "C": C, "H": H, "W": W, "impl": "-", "mode": "-",
+                             "error": f"{type(e).__name__}: {e}"})  # fmt: skip
             if args.device.type == "cuda":
                 torch.cuda.empty_cache()
     cols = [

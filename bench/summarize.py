@@ -5,7 +5,8 @@ fastest Warp variant over each kind of PyTorch variant, and the memory floor's s
 fastest Warp time. Kinds: ``warp`` (eager), ``warp+graph`` (the best captured Warp variant),
 ``torch`` (the fastest eager PyTorch version: for bilinear_warp the faster of grid_sample and the
 explicit-gather reference), ``torch+graph`` and ``torch.compile``. Then the training step, then
-what failed or was skipped.
+what failed, what was not run by design (``not_run``: say, the CUDA-graph capture of a reference
+that synchronises with the host) and what was skipped for time.
 
     PYTHONPATH=. python bench/summarize.py bench/results/<card>_<date>.json [more.json ...]
 
@@ -45,7 +46,7 @@ def summary_rows(rows: list[dict]) -> list[dict]:
     """One dict per (op, size, mode) of the per-op rows, with the columns of ``SUMMARY_COLUMNS``."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        if r.get("op") in (None, "train_step") or "B" not in r:
+        if r.get("op") in (None, "train_step") or "B" not in r or r.get("mode") == "-":  # "-": a whole op failed
             continue
         groups.setdefault((r["op"], _size(r), r["mode"]), []).append(r)
     out = []
@@ -76,9 +77,24 @@ def train_rows(rows: list[dict]) -> list[dict]:
 
 def failures(rows: list[dict]) -> list[str]:
     return [
-        f"{r.get('op')} {_size(r) if 'B' in r else ''} {r.get('impl')} {r.get('mode')}: {r['error']}"
+        f"{r.get('op')} {_size(r) if 'B' in r else r.get('size', '')} {r.get('impl')} {r.get('mode')}: {r['error']}"
         for r in rows
         if r.get("error")
+    ]
+
+
+def not_run(rows: list[dict]) -> list[str]:
+    """The variants left out by design, one line per op, implementation and reason (modes and sizes merged)."""
+    groups: dict[tuple, dict[str, list]] = {}
+    for r in rows:
+        if r.get("not_run"):
+            g = groups.setdefault((r.get("op"), r.get("impl"), r["not_run"]), {"modes": [], "sizes": []})
+            for key, value in (("modes", r.get("mode")), ("sizes", _size(r) if "B" in r else None)):
+                if value and value not in g[key]:
+                    g[key].append(value)
+    return [
+        f"{op} {impl} {'/'.join(g['modes'])}" + (f" at {', '.join(g['sizes'])}" if g["sizes"] else "") + f": {why}"
+        for (op, impl, why), g in groups.items()
     ]
 
 
@@ -163,8 +179,9 @@ def markdown(record: dict) -> str:
     env = record["environment"]
     bws = [b["gb_per_s"] for b in record.get("copy_bandwidth", []) if b]
     parts = [
-        f"Card: **{env.get('card')}** ({env.get('card_memory_gib', '?')} GiB), driver {env.get('driver')}, "
-        f"CUDA runtime {env.get('cuda_runtime')}, torch {env.get('torch')}, warp {env.get('warp')}, "
+        f"Card: **{env.get('card')}** ({env.get('card_memory_gib', '?')} GiB), driver {env.get('driver')}"
+        + (f" (CUDA driver API {env['cuda_driver_api']})" if env.get("cuda_driver_api") else "")
+        + f", CUDA runtime {env.get('cuda_runtime')}, torch {env.get('torch')}, warp {env.get('warp')}, "
         f"{env.get('date')}. Copy bandwidth (read + write): "
         + (", ".join(f"{b:.0f} GB/s" for b in bws) or "not measured")
         + ". Times are medians in ms (CUDA events); × columns are speed-ups of the fastest Warp variant; "
@@ -178,6 +195,9 @@ def markdown(record: dict) -> str:
     fails = failures(record["results"])
     if fails:
         parts.append("Failed variants:\n\n" + "\n".join(f"- {f}" for f in fails))
+    left_out = not_run(record["results"])
+    if left_out:
+        parts.append("Not run (by design):\n\n" + "\n".join(f"- {f}" for f in left_out))
     if record.get("skipped"):
         parts.append("Skipped (time budget): " + ", ".join(f"{s['part']} {s['size']}" for s in record["skipped"]))
     return "\n\n".join(parts)
