@@ -46,10 +46,11 @@ STEPS = {"stage1": 3, "stage3": 3}  # FULL_SHORT
 KILL_SEED = 20240613
 # What each attempt waits for before its SIGKILL: ("write", stage, n), the n-th checkpoint write of
 # that stage in this attempt, spotted by its temporary file (the kill lands inside the write), or
-# ("delay", seconds after the start, drawn from KILL_SEED: start-up, seeds, a step, the filter...).
+# ("delay", seconds after the start, drawn from KILL_SEED: start-up, seeds, a step, the filter...;
+# at most 3 s, so that a delay lands before the resumed run is over even on an idle machine).
 _rng = random.Random(KILL_SEED)
-KILL_PLAN = [("write", "stage1", 2), ("delay", _rng.uniform(0.5, 6)), ("write", "stage3", 1),
-             ("delay", _rng.uniform(0.5, 6)), ("write", "stage3", 2), ("delay", _rng.uniform(0.5, 6)),
+KILL_PLAN = [("write", "stage1", 2), ("delay", _rng.uniform(0.5, 3)), ("write", "stage3", 1),
+             ("delay", _rng.uniform(0.5, 3)), ("write", "stage3", 2), ("delay", _rng.uniform(0.5, 3)),
              ("write", "stage3", 1)]
 
 
