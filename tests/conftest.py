@@ -24,11 +24,6 @@ def cpu_only(reason: str):
     return pytest.mark.skipif(ON_CUDA, reason=f"CPU-only check: {reason}")
 
 
-@pytest.fixture
-def device() -> torch.device:
-    """The op tests' device (``DEVICE``)."""
-    return DEVICE
-
 # Acceptance tolerances of the ops against their references.
 TOL = {torch.float32: 1e-4, torch.float64: 1e-9}
 
