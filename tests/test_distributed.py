@@ -46,10 +46,14 @@ def test_two_ranks_match_one_process(tiny_set, tmp_path):
         a, b = json.loads(a), json.loads(b)
         assert (a["stage"], a["step"]) == (b["stage"], b["step"])
         assert a["sums"] == b["sums"], f"ranks differ after {a['stage']} step {a['step']}"
-    # the same global batches give the same losses (BatchNorm sees half the batch per rank in
-    # stage 3, so the match is to a tolerance there; SF-Net has no batch statistics)
+    # The same global batches give the same losses. SF-Net has no batch statistics: stage 1 matches
+    # tightly. Stage 3 has two: BatchNorm sees half the batch per rank, and berHu's threshold
+    # c = 0.2 max|d| is taken over each rank's half; so stage 3 is compared on its photometric and
+    # smoothness terms (rank-averaged), to a tolerance.
     assert [(r["stage"], r["step"]) for r in single] == [(r["stage"], r["step"]) for r in double]
     for s, d in zip(single, double):
+        keys = ["train/loss"] if s["stage"] == "stage1" else ["train/photo", "train/depth_smooth"]
         tol = 1e-4 if s["stage"] == "stage1" else 0.05
-        assert d["train/loss"] == pytest.approx(s["train/loss"], rel=tol), (s["stage"], s["step"])
+        for k in keys:
+            assert d[k] == pytest.approx(s[k], rel=tol), (s["stage"], s["step"], k)
     assert json.loads((tmp_path / "ddp" / "meta.json").read_text())["world_size"] == 2
