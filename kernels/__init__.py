@@ -19,14 +19,15 @@ Ops (module, determinism):
 =========================  =====================  ==========================================
 op                         module                 backward
 =========================  =====================  ==========================================
-``bilinear_warp``          ``kernels.warping``    see its docstring
+``bilinear_warp``          ``kernels.warping``    flow: per pixel; image: atomics (not bit-
+                                                  reproducible on the GPU in float32)
 ``ssim``                   ``kernels.photometric`` gather form, bit-reproducible
 ``photometric_error``      ``kernels.photometric`` gather form, bit-reproducible
-``berhu``                  ``kernels.losses``     see its docstring
-``edge_aware_smoothness``  ``kernels.losses``     see its docstring
+``berhu``                  ``kernels.losses``     per element + torch reductions, reproducible
+``edge_aware_smoothness``  ``kernels.losses``     gather form, bit-reproducible
 ``backproject``            ``kernels.geometry``   per pixel + a matmul reduction, reproducible
 ``rigid_flow``             ``kernels.geometry``   per pixel + a matmul reduction, reproducible
-``depth_normals``          ``kernels.geometry``   see its docstring
+``depth_normals``          ``kernels.geometry``   gather form, bit-reproducible
 ``cspn_propagate``         ``kernels.cspn``       gather form, bit-reproducible
 =========================  =====================  ==========================================
 
