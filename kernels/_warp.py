@@ -152,8 +152,15 @@ def check_like(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor, dim
             )
 
 
-def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor) -> torch.Tensor:
-    """Check a (B, n, n) matrix argument (intrinsics, poses): shape, dtype, device, finiteness."""
+def host_checks_allowed(t: torch.Tensor) -> bool:
+    """Whether a check that reads values on the host (a sync) may run: not while torch.compile
+    traces, nor while a CUDA graph is being captured."""
+    return not (torch.compiler.is_compiling() or (t.is_cuda and torch.cuda.is_current_stream_capturing()))
+
+
+def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor, finite: bool = True) -> torch.Tensor:
+    """Check a (B, n, n) matrix argument (intrinsics, poses): shape, dtype, device and, unless
+    ``finite=False`` (the caller folds it into one host check of its own), finiteness."""
     t = check_tensor(name, t, ndim=3, layout=f"(B, {n}, {n})")
     if tuple(t.shape[1:]) != (n, n):
         raise ValueError(f"{name} must be (B, {n}, {n}), got {_describe(t)}")
@@ -162,8 +169,7 @@ def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor) -> torch
         raise ValueError(f"{name} batch size is {t.shape[0]} but the image argument's is {batch}")
     # A host check costs a sync, and is illegal while a CUDA graph is being captured or a graph is
     # being traced by torch.compile: skip it there.
-    tracing = torch.compiler.is_compiling() or (t.is_cuda and torch.cuda.is_current_stream_capturing())
-    if not tracing and not bool(torch.isfinite(t).all()):
+    if finite and host_checks_allowed(t) and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} must be finite, got NaN or Inf in {_describe(t)}")
     return t
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ._warp import check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
+from ._warp import host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import MIN_DEPTH_Z, NORMAL_EPS
 
 # ----------------------------------------------------------------------------------------------
@@ -277,13 +277,18 @@ def _rigid_flow_grad(ctx, grad_flow, grad_valid):
 _rigid_flow.register_autograd(_rigid_flow_grad, setup_context=_rigid_flow_setup)
 
 
+def _det3(M: torch.Tensor) -> torch.Tensor:
+    """Determinants of (B, 3, 3) matrices, elementwise (no linalg solver)."""
+    return (M[:, 0] * torch.linalg.cross(M[:, 1], M[:, 2])).sum(-1)
+
+
 def _check_invertible(name: str, M: torch.Tensor) -> None:
     """Refuse a singular (B, 3, 3) matrix, where the kernel's ``wp.inverse`` would silently give
     zeros. A host check like check_matrices' finiteness one, skipped where a sync is illegal."""
-    if torch.compiler.is_compiling() or (M.is_cuda and torch.cuda.is_current_stream_capturing()):
+    if not host_checks_allowed(M):
         return
-    det = (M[:, 0] * torch.linalg.cross(M[:, 1], M[:, 2])).sum(-1)  # elementwise: no linalg solver
-    if not bool((det != 0).all()):
+    if not bool((_det3(M) != 0).all()):
+        det = _det3(M)
         bad = (det == 0).nonzero().flatten().tolist()
         raise ValueError(f"{name} must be invertible, got a singular matrix (determinant 0) at batch index "
                          f"{bad} of shape {tuple(M.shape)}, dtype {M.dtype}, device {M.device}")
@@ -314,9 +319,16 @@ def rigid_flow(
         differentiable). Gradients flow to ``depth`` and ``T_src_tgt``; ``K`` gets none.
     """
     depth = check_tensor("depth", depth, channels=1)
-    K = check_matrices("K", K, 3, depth.shape[0], depth)
-    _check_invertible("K", K)
-    T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
+    K = check_matrices("K", K, 3, depth.shape[0], depth, finite=False)
+    T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth, finite=False)
+    # One host sync for all value checks (this op runs per scale and source in every training step);
+    # only when it fails do the per-argument checks run to say which argument is wrong.
+    if host_checks_allowed(K) and not bool(
+        torch.isfinite(K).all() & torch.isfinite(T_src_tgt).all() & (_det3(K) != 0).all()
+    ):
+        check_matrices("K", K, 3, depth.shape[0], depth)
+        _check_invertible("K", K)
+        check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
     return _rigid_flow(depth, K, T_src_tgt)
 
 
