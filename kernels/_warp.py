@@ -32,9 +32,12 @@ def wp_device(t: torch.Tensor) -> str:
     return f"cuda:{index}"
 
 
-def to_wp(t: torch.Tensor, dtype=None) -> wp.array:
-    """Zero-copy Warp view of a contiguous tensor; Warp allocates no gradient for it."""
-    return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
+def to_wp(t: torch.Tensor, dtype=None):
+    """Zero-copy Warp array descriptor (``array_t``) of a tensor, the cheapest conversion Warp has.
+
+    The descriptor holds only the pointer: the caller keeps ``t`` alive until the launch is queued.
+    """
+    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
 
 
 _STREAMS: dict[tuple[int, int], "wp.Stream"] = {}
@@ -51,45 +54,60 @@ def _warp_stream(device: torch.device) -> "wp.Stream":
     return stream
 
 
-def launch(kernel, dim, inputs, device: torch.device | str) -> None:
-    """Launch ``kernel`` over ``dim`` on the tensors' device, on torch's current stream.
+# (generic kernel, torch dtype) -> its concrete overload (filled by declare_float_overloads)
+_OVERLOADS: dict[tuple[object, torch.dtype], object] = {}
 
-    ``inputs`` may hold torch tensors (converted zero-copy) or plain scalars / Warp values.
+
+def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None = None, block_dim: int | None = None) -> None:
+    """Launch ``kernel`` over ``dim`` on ``device``, on torch's current stream.
+
+    ``inputs`` may hold torch tensors (passed zero-copy as array descriptors), descriptors made by
+    :func:`to_wp`, or plain scalars / Warp values. A generic (``wp.Float``) kernel runs its
+    overload for ``dtype`` (default: the first tensor's). ``block_dim`` set: a tiled launch
+    (``wp.launch_tiled``) with that many threads per block.
+
+    This is the hot path of every op (one call per kernel launch), so it does the least Python
+    work that keeps it safe: one pass over the arguments, device and dtype compared per tensor.
 
     Raises:
-        ValueError: a tensor argument is not on ``device`` (see :func:`check_launch_devices`).
+        ValueError: a tensor argument is not on ``device`` or not in ``dtype`` (a kernel handed a
+            pointer to another device's memory would crash, one of another dtype read garbage).
     """
-    device = torch.device(device)
-    check_launch_devices(kernel, inputs, device)
-    args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    if not isinstance(device, torch.device):
+        device = torch.device(device)
+    args = []
+    for k, a in enumerate(inputs):
+        if isinstance(a, torch.Tensor):
+            if dtype is None:
+                dtype = a.dtype
+            if a.device != device or (a.dtype != dtype and a.dtype in FLOAT_DTYPES):
+                _bad_argument(kernel, k, a, device, dtype)
+            a = wp.from_torch(a, requires_grad=False, return_ctype=True)
+        args.append(a)
+    k_ = _OVERLOADS.get((kernel, dtype), kernel)
     if device.type == "cuda":
         stream = _warp_stream(device)
-        wp.launch(kernel, dim=dim, inputs=args, device=stream.device, stream=stream)
+        dev = stream.device
     else:
-        wp.launch(kernel, dim=dim, inputs=args, device="cpu")
+        stream, dev = None, "cpu"
+    if block_dim is None:
+        wp.launch(k_, dim=dim, inputs=args, device=dev, stream=stream)
+    else:
+        wp.launch_tiled(k_, dim=dim, inputs=args, block_dim=block_dim, device=dev, stream=stream)
 
 
-def check_launch_devices(kernel, inputs, device: torch.device) -> None:
-    """Raise ``ValueError`` unless every tensor in ``inputs`` is on ``device``.
-
-    Warp does not check this in its default (RELAXED) launch-array mode, and a CPU kernel handed a
-    CUDA pointer (or the reverse) segfaults. The public functions check their arguments' devices;
-    this guards the custom ops called directly (``torch.library.opcheck``, ``torch.ops...``).
-    """
-    index = device.index
-    if device.type == "cuda" and index is None:
-        index = torch.cuda.current_device()
-    for k, a in enumerate(inputs):
-        if not isinstance(a, torch.Tensor):
-            continue
-        d = a.device
-        if d.type != device.type or (d.type == "cuda" and (d.index if d.index is not None else index) != index):
-            labels = [arg.label for arg in kernel.adj.args]
-            name = labels[k] if k < len(labels) else f"#{k}"
-            raise ValueError(
-                f"Warp kernel {kernel.key} launches on {device} but its argument {name} has {_describe(a)}; "
-                f"put every tensor on one device"
-            )
+def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: torch.dtype) -> None:
+    labels = [arg.label for arg in kernel.adj.args]
+    name = labels[k] if k < len(labels) else f"#{k}"
+    if a.device != device:
+        raise ValueError(
+            f"Warp kernel {kernel.key} launches on {device} but its argument {name} has {_describe(a)}; "
+            f"put every tensor on one device"
+        )
+    raise ValueError(
+        f"Warp kernel {kernel.key} runs in {dtype} but its argument {name} has {_describe(a)}; "
+        f"use one floating dtype for every tensor"
+    )
 
 
 def scalar(value: float, dtype: torch.dtype):
@@ -192,4 +210,4 @@ def declare_float_overloads(*kernels) -> None:
                 elif t is wp.Float:
                     types[a.label] = T
             if types:
-                wp.overload(kernel, types)
+                _OVERLOADS[(kernel, torch.float32 if T is wp.float32 else torch.float64)] = wp.overload(kernel, types)

@@ -91,7 +91,7 @@ import numbers
 
 import torch
 
-from ._warp import _warp_stream, check_like, check_tensor, declare_float_overloads, launch, to_wp, wp, wp_device
+from ._warp import check_like, check_tensor, declare_float_overloads, launch, to_wp, wp, wp_device
 
 CSPN_EPS = 1e-8  # the floor of the normaliser sum_m |a_m|, as in kernels.reference
 
@@ -655,17 +655,11 @@ def use_tiled(t: torch.Tensor) -> bool:
     return ok
 
 
-def _launch_tiled(kernel, shape, inputs, device: torch.device) -> None:
+def _launch_tiled(kernel, shape, inputs, device: torch.device, dtype: torch.dtype) -> None:
     """Launch a tiled kernel over the tiles of a (B, C, H, W) ``shape`` on torch's current stream
     (``kernels._warp.launch`` with TILE_BLOCK threads per block)."""
     B, _, H, W = shape
-    dim = (B, -(-H // INNER_H), -(-W // INNER_W))
-    args = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
-    if device.type == "cuda":
-        stream = _warp_stream(device)
-        wp.launch_tiled(kernel, dim=dim, inputs=args, block_dim=TILE_BLOCK, device=stream.device, stream=stream)
-    else:
-        wp.launch_tiled(kernel, dim=dim, inputs=args, block_dim=TILE_BLOCK, device="cpu")
+    launch(kernel, (B, -(-H // INNER_H), -(-W // INNER_W)), inputs, device, dtype=dtype, block_dim=TILE_BLOCK)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -703,7 +697,7 @@ def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
         src, src_b0 = (to_wp(flow0), 0) if j == 0 else (states, j * B)
         dst, dst_b0 = (to_wp(out), 0) if j == len(segments) - 1 else (states, (j + 1) * B)
         inputs = [src, *shared, src_b0, n, int(j == 0), dst_b0, states, dst]
-        _launch_tiled(cspn_fwd_tiled, flow0.shape, inputs, flow0.device)
+        _launch_tiled(cspn_fwd_tiled, flow0.shape, inputs, flow0.device, flow0.dtype)
 
 
 def _forward_steps(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
@@ -759,7 +753,9 @@ def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow
     # segment the (only) launch finishes straight into grad_affinity and never touches it.
     grad_w = grad_out.new_empty((B, 9, H, W) if n_seg > 1 else (1, 9, 1, 1))
     # The adjoints between segments ping-pong between the two halves of one (2B, C, H, W) buffer.
-    u_pair = to_wp(grad_out.new_empty((2 * B if n_seg > 2 else B, C, H, W))) if n_seg > 1 else None
+    # (to_wp's descriptors do not own memory: u_pair_t keeps the buffer alive through the launches)
+    u_pair_t = grad_out.new_empty((2 * B if n_seg > 2 else B, C, H, W)) if n_seg > 1 else None
+    u_pair = to_wp(u_pair_t) if n_seg > 1 else None
     states = to_wp(ckpt.view(-1, C, H, W))
     shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
     outputs = [to_wp(grad_w), to_wp(grad_affinity)]
@@ -768,7 +764,7 @@ def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow
         u_out, u_out_b0 = (to_wp(grad_flow0), 0) if j == 0 else (u_pair, (i % 2) * B)
         flags = [int(i == 0), int(i > 0), int(j == 0)]  # top_is_grad, accumulate, finish
         inputs = [states, j * B, u_top, u_top_b0, *shared, segments[j][1], *flags, u_out_b0, u_out, *outputs]
-        _launch_tiled(cspn_bwd_tiled, grad_out.shape, inputs, grad_out.device)
+        _launch_tiled(cspn_bwd_tiled, grad_out.shape, inputs, grad_out.device, grad_out.dtype)
         u_top, u_top_b0 = u_out, u_out_b0
 
 
