@@ -20,10 +20,12 @@ Per op set it reports
   part also holds a little torch glue: concatenations, minima, means, one 3x3 inverse);
 * ``peak_mib``: peak CUDA memory of a step.
 
-Not captured in a CUDA graph: the step synchronises with the host (``torch.linalg.inv`` of K in
-``depth_pose_loss`` checks its result on the host; SF-Net and PoseNet build small constant tensors
-from Python lists, host-to-device copies), so capture would need changes in models/. ``Stage.train``'s
-``isfinite(loss)`` check (one host sync) is left out of the step.
+On CUDA each op set is also timed with the whole step (teacher, nets, losses, backward, clipping,
+Adam) captured in one CUDA graph per batch set and replayed (rows ``warp+graph``, ``torch+graph``):
+what removes the launch and dispatch costs that dominate eager steps at this size. Graph rows use
+Adam with ``capturable=True`` and leave out the LR scheduler's Python-side step; their segments and
+ops parts are not measured. ``Stage.train``'s ``isfinite(loss)`` check (one host sync) is left out
+of every step.
 
     PYTHONPATH=. python bench/bench_train_step.py --tiny     # CPU, tiny models and size, seconds
     PYTHONPATH=. python bench/bench_train_step.py --out      # GPU, JSON into bench/results/
@@ -45,7 +47,7 @@ SEED_RATIO = 0.005  # SIFT seeds: a few hundred matches in 192 x 256
 COLUMNS = [
     "impl", "B", "H", "W", "median_ms", "host_ms", "examples_per_s", "seg_teacher_ms", "seg_nets_ms",
     "seg_loss_ms", "seg_backward_ms", "seg_optimizer_ms", "cspn_ms", "loss_ms", "ops_share",
-    "speedup_vs_torch", "peak_mib", "error",
+    "speedup_vs_torch", "speedup_vs_best_torch", "peak_mib", "error",
 ]  # fmt: skip
 SEGMENTS = ("teacher", "nets", "loss", "backward", "optimizer")
 
@@ -102,7 +104,7 @@ class _Marks:
 class TrainStep:
     """The models, optimizer and step of one op set."""
 
-    def __init__(self, cfg, device: torch.device):
+    def __init__(self, cfg, device: torch.device, capturable: bool = False):
         import kernels
         import train
 
@@ -118,8 +120,13 @@ class TrainStep:
         self.depthnet, self.posenet = depthnet.to(device).train(), posenet.to(device).train()
         self.params = [p for m in (self.depthnet, self.posenet) for p in m.parameters()]
         scfg = cfg.stage3
-        self.optimizer = torch.optim.Adam(self.params, lr=scfg.lr, weight_decay=scfg.weight_decay)
-        self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=scfg.lr, weight_decay=scfg.weight_decay, capturable=capturable
+        )
+        # (a captured step cannot run the scheduler's Python-side update)
+        self.sched = None if capturable else torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, [int(scfg.steps * 0.75)], 0.5
+        )
         self.use_flow = cfg.supervision != "photometric"
 
     def __call__(self, batch: dict, mark=lambda: None) -> dict:
@@ -148,7 +155,8 @@ class TrainStep:
         mark()
         torch.nn.utils.clip_grad_norm_(self.params, cfg.stage3.grad_clip)
         self.optimizer.step()
-        self.sched.step()
+        if self.sched is not None:
+            self.sched.step()
         mark()
         return losses
 
@@ -237,19 +245,57 @@ def bench_ops(ops: str, args, overrides=()) -> dict:
     return row
 
 
+def bench_ops_graph(ops: str, args, overrides=()) -> dict:
+    """One row: the whole step of op set ``ops`` captured in CUDA graphs (one per batch set) and replayed."""
+    from bench._common import cuda_graph, time_ms
+
+    device = args.device
+    cfg = load_cfg(ops, args.tiny, overrides)
+    row = {"op": "train_step", "impl": f"{ops}+graph", "mode": "step", "B": cfg.data.batch_size,
+           "H": cfg.data.height, "W": cfg.data.width, "sources": len(cfg.data.offsets),
+           "cspn_steps": cfg.sfnet.cspn_steps, "supervision": cfg.supervision, "pose_input": cfg.pose.input,
+           "dtype": "float32"}  # fmt: skip
+    n_sets = 3
+    batches = [make_batch(cfg, device, seed) for seed in range(n_sets)]
+    step = TrainStep(cfg, device, capturable=True)
+    out = {}
+
+    def one(i):
+        out[i] = step(batches[i])
+
+    replay = cuda_graph(one, n_sets, device, warmup=max(args.warmup, 3))
+    t = time_ms(replay, n_sets, device, max(args.reps, 3), 2)
+    row.update(median_ms=t["median_ms"], reps=max(args.reps, 3))
+    row["examples_per_s"] = cfg.data.batch_size / (row["median_ms"] * 1e-3)
+    torch.cuda.synchronize(device)
+    row["loss_value"] = float(out[n_sets - 1]["loss"].detach())
+    del step, batches, out, replay
+    torch.cuda.empty_cache()
+    return row
+
+
 def run(args, overrides=()) -> list[dict]:
-    """Rows for ops = warp and torch (an op set that fails is reported in its row's ``error``)."""
+    """Rows for ops = warp and torch, eager and (on CUDA) graph-replayed; an op set that fails is
+    reported in its row's ``error``."""
     rows = []
-    for ops in ("warp", "torch"):
+    variants = [(ops, False) for ops in ("warp", "torch")]
+    if args.device.type == "cuda":
+        variants += [(ops, True) for ops in ("warp", "torch")]
+    for ops, graph in variants:
+        impl = f"{ops}+graph" if graph else ops
         try:
-            rows.append(bench_ops(ops, args, overrides))
+            rows.append((bench_ops_graph if graph else bench_ops)(ops, args, overrides))
         except Exception as e:  # keep the other op set's figures
-            log.exception("train step with ops=%s failed", ops)
-            rows.append({"op": "train_step", "impl": ops, "mode": "step", "error": f"{type(e).__name__}: {e}"})
-    ref = next((r.get("median_ms") for r in rows if r["impl"] == "torch"), None)
+            log.exception("train step %s failed", impl)
+            rows.append({"op": "train_step", "impl": impl, "mode": "step", "error": f"{type(e).__name__}: {e}"})
+    times = {r["impl"]: r.get("median_ms") for r in rows}
     for r in rows:
-        if ref and r.get("median_ms"):
-            r["speedup_vs_torch"] = ref / r["median_ms"]
+        if r.get("median_ms"):
+            if times.get("torch"):
+                r["speedup_vs_torch"] = times["torch"] / r["median_ms"]
+            best = min((t for k, t in times.items() if k.startswith("torch") and t), default=None)
+            if best:
+                r["speedup_vs_best_torch"] = best / r["median_ms"]
     return rows
 
 

@@ -37,7 +37,16 @@ def to_wp(t: torch.Tensor, dtype=None):
 
     The descriptor holds only the pointer: the caller keeps ``t`` alive until the launch is queued.
     """
-    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    if dtype is not None:
+        return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+    size = t.element_size()
+    return _array_t(t.data_ptr(), 0, t.dim(), t.shape, tuple(s * size for s in t.stride()))
+
+
+try:  # what from_torch(return_ctype=True) builds, without its generality
+    from warp.types import array_t as _array_t
+except ImportError:  # warp >= 1.10 keeps it in the private module
+    from warp._src.types import array_t as _array_t
 
 
 _STREAMS: dict[tuple[int, int], "wp.Stream"] = {}
@@ -82,7 +91,7 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
                 dtype = a.dtype
             if a.device != device or (a.dtype != dtype and a.dtype in FLOAT_DTYPES):
                 _bad_argument(kernel, k, a, device, dtype)
-            a = wp.from_torch(a, requires_grad=False, return_ctype=True)
+            a = to_wp(a)
         args.append(a)
     k_ = _OVERLOADS.get((kernel, dtype), kernel)
     if device.type == "cuda":
@@ -211,3 +220,73 @@ def declare_float_overloads(*kernels) -> None:
                     types[a.label] = T
             if types:
                 _OVERLOADS[(kernel, torch.float32 if T is wp.float32 else torch.float64)] = wp.overload(kernel, types)
+
+
+# ----------------------------------------------------------------------------------------------
+# ops: a torch.library custom op for the compiler, a direct path for eager calls
+
+
+_PLAIN = (torch.Tensor, torch.nn.Parameter)
+
+
+class WarpOp:
+    """A ``torch.library.custom_op`` (``movingindoor::<name>``) with a direct eager path.
+
+    Under ``torch.compile`` / ``torch.export``, or given a tensor subclass (the fake and functional
+    tensors of tracing), a call goes through the custom op, so the compiler sees an opaque op with a
+    fake implementation and a registered backward. Any other call skips the dispatcher: it runs
+    ``fn`` directly, inside a ``torch.autograd.Function`` once a backward is registered. The
+    dispatcher round trip is the largest host cost of a call (measured on an H100 host: a few
+    hundred microseconds per op call, against tens for the launches), and eager training calls
+    the ops hundreds of times per step. Both paths run the same ``fn``, setup and backward.
+    """
+
+    def __init__(self, name: str, fn):
+        self.name = name
+        self.fn = fn
+        self.op = torch.library.custom_op(f"movingindoor::{name}", fn, mutates_args=())
+        self._apply = None
+
+    def register_fake(self, fake):
+        """Decorator: the fake (meta) implementation, as ``CustomOpDef.register_fake``."""
+        return self.op.register_fake(fake)
+
+    def register_autograd(self, backward, setup_context) -> None:
+        """``backward(ctx, *grads)`` and ``setup_context(ctx, inputs, output)`` as for
+        ``torch.library.register_autograd``; they serve both paths."""
+        self.op.register_autograd(backward, setup_context=setup_context)
+        fn = self.fn
+
+        def forward(ctx, *args):
+            output = fn(*args)
+            setup_context(ctx, args, output)
+            return output
+
+        # (forward with ctx, not a separate setup_context: that form goes through functorch's
+        # slower custom_function_call)
+        function = type(
+            f"{self.name}_function",
+            (torch.autograd.Function,),
+            {
+                "forward": staticmethod(forward),
+                # like the custom op's backward, not differentiable again (an error, not zeros)
+                "backward": staticmethod(torch.autograd.function.once_differentiable(backward)),
+            },
+        )
+        self._apply = function.apply
+
+    def __call__(self, *args):
+        if torch.compiler.is_compiling() or any(
+            isinstance(a, torch.Tensor) and type(a) not in _PLAIN for a in args
+        ):
+            return self.op(*args)
+        if self._apply is not None and torch.is_grad_enabled() and any(
+            isinstance(a, torch.Tensor) and a.requires_grad for a in args
+        ):
+            return self._apply(*args)
+        return self.fn(*args)
+
+
+def warp_op(name: str):
+    """Decorator: ``@warp_op("name")`` makes a :class:`WarpOp` of the decorated function."""
+    return lambda fn: WarpOp(name, fn)

@@ -88,10 +88,11 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 
 import torch
 
-from ._warp import check_like, check_tensor, declare_float_overloads, launch, to_wp, wp, wp_device
+from ._warp import warp_op, check_like, check_tensor, declare_float_overloads, launch, to_wp, wp, wp_device
 
 CSPN_EPS = 1e-8  # the floor of the normaliser sum_m |a_m|, as in kernels.reference
 
@@ -117,9 +118,12 @@ OUT_ROWS = TILE_ROWS - 1
 assert 2 * FUSE == TILE_STRIPS and INNER_H == OUT_ROWS * TILE_STRIPS, "tile geometry"
 BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (ping-pong)
 _TILED_OPTIONS = {"block_dim": TILE_BLOCK}
-# CUDA launch bounds of the forward: 2 blocks per SM caps it at 96 registers (float32: no spills
-# in the step loop, checked in the sm_90 SASS); the backward needs its 168 (one block per SM).
-FWD_BLOCKS_PER_SM = 2
+# CUDA launch bounds (blocks per SM the compiler must fit in registers): the forward's 2 cap it at
+# 96 registers (float32: no spills in the step loop, checked in the sm_90 SASS); the backward uses
+# 168 at 1. Compile-time constants; the environment overrides them (read at import) so that a
+# benchmark can compare settings in separate processes: MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS.
+FWD_BLOCKS_PER_SM = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_BLOCKS", "2"))
+BWD_BLOCKS_PER_SM = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_BLOCKS", "1"))
 
 # ----------------------------------------------------------------------------------------------
 # per-pixel pieces shared by both variants
@@ -464,7 +468,12 @@ def cspn_fwd_tiled(
                 f_out[out_b0 + b, c, oy + ty, ox + tx] = v[r]
 
 
-@wp.kernel(enable_backward=False, module="unique", module_options=_TILED_OPTIONS, launch_bounds=TILE_BLOCK)
+@wp.kernel(
+    enable_backward=False,
+    module="unique",
+    module_options=_TILED_OPTIONS,
+    launch_bounds=(TILE_BLOCK, BWD_BLOCKS_PER_SM),
+)
 def cspn_bwd_tiled(
     f_start: wp.array4d(dtype=wp.Float),
     f_b0: int,
@@ -726,7 +735,7 @@ def _forward_steps(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
             t += n
 
 
-@torch.library.custom_op("movingindoor::cspn_propagate", mutates_args=())
+@warp_op("cspn_propagate")
 def _cspn(
     flow0: torch.Tensor, affinity: torch.Tensor, seeds: torch.Tensor, seed_mask: torch.Tensor, steps: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -798,7 +807,7 @@ def _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow
     launch(cspn_weights_bwd, (B, H, W), [affinity, w, grad_w, grad_affinity], dev)
 
 
-@torch.library.custom_op("movingindoor::cspn_propagate_bwd", mutates_args=())
+@warp_op("cspn_propagate_bwd")
 def _cspn_backward(
     grad_out: torch.Tensor,
     affinity: torch.Tensor,

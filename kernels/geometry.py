@@ -6,9 +6,11 @@ atomics, bit-reproducible.
 """
 from __future__ import annotations
 
+import weakref
+
 import torch
 
-from ._warp import host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
+from ._warp import warp_op, host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import MIN_DEPTH_Z, NORMAL_EPS
 
 # ----------------------------------------------------------------------------------------------
@@ -56,7 +58,7 @@ def _homogeneous_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
     return torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(H * W, dtype=like.dtype, device=like.device)])
 
 
-@torch.library.custom_op("movingindoor::backproject", mutates_args=())
+@warp_op("backproject")
 def _backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     B, _, H, W = depth.shape
     points = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
@@ -70,7 +72,7 @@ def _(depth, K_inv):
     return depth.new_empty((B, 3, H, W))
 
 
-@torch.library.custom_op("movingindoor::backproject_bwd", mutates_args=())
+@warp_op("backproject_bwd")
 def _backproject_backward(
     grad_points: torch.Tensor, depth: torch.Tensor, K_inv: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,7 +228,7 @@ def rigid_flow_bwd(
     grad_depth[b, 0, y, x] = wp.dot(wp.transpose(load_mat33(T_src_tgt, b)) @ g, ray)
 
 
-@torch.library.custom_op("movingindoor::rigid_flow", mutates_args=())
+@warp_op("rigid_flow")
 def _rigid_flow(depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     B, _, H, W = depth.shape
     flow = torch.empty((B, 2, H, W), dtype=depth.dtype, device=depth.device)
@@ -242,7 +244,7 @@ def _(depth, K, T_src_tgt):
     return depth.new_empty((B, 2, H, W)), depth.new_empty((B, 1, H, W))
 
 
-@torch.library.custom_op("movingindoor::rigid_flow_bwd", mutates_args=())
+@warp_op("rigid_flow_bwd")
 def _rigid_flow_backward(
     grad_flow: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T_src_tgt: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -319,17 +321,36 @@ def rigid_flow(
         differentiable). Gradients flow to ``depth`` and ``T_src_tgt``; ``K`` gets none.
     """
     depth = check_tensor("depth", depth, channels=1)
+    given = (K, T_src_tgt)  # (before .contiguous(), which can make new tensors every call)
     K = check_matrices("K", K, 3, depth.shape[0], depth, finite=False)
     T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth, finite=False)
-    # One host sync for all value checks (this op runs per scale and source in every training step);
-    # only when it fails do the per-argument checks run to say which argument is wrong.
-    if host_checks_allowed(K) and not bool(
-        torch.isfinite(K).all() & torch.isfinite(T_src_tgt).all() & (_det3(K) != 0).all()
-    ):
-        check_matrices("K", K, 3, depth.shape[0], depth)
-        _check_invertible("K", K)
-        check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
+    # One host sync for all value checks (this op runs per scale and source in every training step),
+    # and none for the pair of tensors checked last if neither changed since (the scales of a step
+    # share K and the pose); only when it fails do the per-argument checks say which is wrong.
+    if host_checks_allowed(K) and not _checked_before(*given):
+        if not bool(torch.isfinite(K).all() & torch.isfinite(T_src_tgt).all() & (_det3(K) != 0).all()):
+            check_matrices("K", K, 3, depth.shape[0], depth)
+            _check_invertible("K", K)
+            check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
+        _remember_checked(*given)
     return _rigid_flow(depth, K, T_src_tgt)
+
+
+_last_checked: tuple = ()
+
+
+def _checked_before(K: torch.Tensor, T: torch.Tensor) -> bool:
+    """Whether (K, T) are the very tensors whose values passed the last check, unmodified since
+    (the same live objects, by weak reference, at the same in-place version counters)."""
+    if not _last_checked:
+        return False
+    k_ref, k_version, t_ref, t_version = _last_checked
+    return k_ref() is K and t_ref() is T and K._version == k_version and T._version == t_version
+
+
+def _remember_checked(K: torch.Tensor, T: torch.Tensor) -> None:
+    global _last_checked
+    _last_checked = (weakref.ref(K), K._version, weakref.ref(T), T._version)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -418,7 +439,7 @@ def depth_normals_bwd(
     grad_depth[b, 0, y, x] = wp.dot(gX, pixel_ray(K_inv, b, y, x))
 
 
-@torch.library.custom_op("movingindoor::depth_normals", mutates_args=())
+@warp_op("depth_normals")
 def _depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     B, _, H, W = depth.shape
     normals = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
@@ -433,7 +454,7 @@ def _(depth, K_inv):
     return depth.new_empty((B, 3, H, W))
 
 
-@torch.library.custom_op("movingindoor::depth_normals_bwd", mutates_args=())
+@warp_op("depth_normals_bwd")
 def _depth_normals_backward(grad_normals: torch.Tensor, depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     B, _, H, W = depth.shape
     grad_depth = torch.empty_like(depth)

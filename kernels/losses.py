@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from ._warp import _describe, check_like, check_tensor, launch, scalar, wp, declare_float_overloads
+from ._warp import warp_op, _describe, check_like, check_tensor, launch, scalar, wp, declare_float_overloads
 
 
 @wp.func
@@ -94,7 +94,7 @@ def _mask_arg(mask: torch.Tensor | None, pred: torch.Tensor) -> tuple[torch.Tens
     return (pred, 0) if mask is None else (mask, 1)
 
 
-@torch.library.custom_op("movingindoor::berhu", mutates_args=())
+@warp_op("berhu")
 def _berhu(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None, threshold: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -117,7 +117,7 @@ def _(pred, target, mask, threshold):
     return pred.new_empty(()), pred.new_empty((1,)), pred.new_empty((1,))
 
 
-@torch.library.custom_op("movingindoor::berhu_bwd", mutates_args=())
+@warp_op("berhu_bwd")
 def _berhu_backward(
     grad_loss: torch.Tensor,
     pred: torch.Tensor,
@@ -287,7 +287,7 @@ def _inverse_counts(field: torch.Tensor) -> tuple[float, float]:
     return (1.0 / nx if nx else 0.0), (1.0 / ny if ny else 0.0)
 
 
-@torch.library.custom_op("movingindoor::edge_aware_smoothness", mutates_args=())
+@warp_op("edge_aware_smoothness")
 def _edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     B, _, H, W = field.shape
     inv_nx, inv_ny = _inverse_counts(field)
@@ -302,7 +302,7 @@ def _(field, image):
     return field.new_empty(())
 
 
-@torch.library.custom_op("movingindoor::edge_aware_smoothness_bwd", mutates_args=())
+@warp_op("edge_aware_smoothness_bwd")
 def _edge_aware_smoothness_backward(grad_loss: torch.Tensor, field: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     B, _, H, W = field.shape
     inv_nx, inv_ny = _inverse_counts(field)

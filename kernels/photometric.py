@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from ._warp import check_like, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
+from ._warp import warp_op, check_like, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import SSIM_C1, SSIM_C2
 
 
@@ -245,7 +245,7 @@ def _backward(
 # ssim
 
 
-@torch.library.custom_op("movingindoor::ssim", mutates_args=())
+@warp_op("ssim")
 def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     out = torch.empty_like(x)
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
@@ -258,7 +258,7 @@ def _(x, y):
     return torch.empty_like(x)
 
 
-@torch.library.custom_op("movingindoor::ssim_bwd", mutates_args=())
+@warp_op("ssim_bwd")
 def _ssim_backward(grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return _backward(grad, x, y, 1.0, 0.0)
 
@@ -311,7 +311,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 # photometric error
 
 
-@torch.library.custom_op("movingindoor::photometric_error", mutates_args=())
+@warp_op("photometric_error")
 def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float) -> torch.Tensor:
     B, C, H, W = target.shape
     out = target.new_empty((B, 1, H, W))
@@ -327,7 +327,7 @@ def _(target, warped, alpha):
     return target.new_empty((B, 1, H, W))
 
 
-@torch.library.custom_op("movingindoor::photometric_error_bwd", mutates_args=())
+@warp_op("photometric_error_bwd")
 def _photometric_error_backward(
     grad: torch.Tensor, target: torch.Tensor, warped: torch.Tensor, alpha: float
 ) -> tuple[torch.Tensor, torch.Tensor]:

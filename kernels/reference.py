@@ -131,15 +131,15 @@ def berhu_ref(
         sel = torch.ones_like(d, dtype=torch.bool)
     else:
         sel = (mask > 0.5).expand_as(d)
+    # Written without host syncs (no int(n) == 0 / float(c) == 0 branches), so that it can be
+    # captured in a CUDA graph: nothing masked gives 0 / 1, and c = 0 (every masked d is 0) takes
+    # the d branch everywhere it counts; c_safe keeps the unused branch (and its gradient) finite.
     n = sel.sum()
-    if int(n) == 0:
-        return (pred * 0).sum()
     c = (threshold * d.masked_fill(~sel, 0).max()).detach()
-    if float(c) == 0:
-        return (pred * 0).sum()
-    l2 = (d * d + c * c) / (2 * c)
+    c_safe = torch.where(c == 0, torch.ones_like(c), c)  # (a NaN c stays NaN, as before)
+    l2 = (d * d + c * c) / (2 * c_safe)
     per = torch.where(d <= c, d, l2)
-    return per.masked_fill(~sel, 0).sum() / n
+    return per.masked_fill(~sel, 0).sum() / n.clamp_min(1)
 
 
 def backproject_ref(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
@@ -160,7 +160,7 @@ def rigid_flow_ref(
     valid = z_s > 1e-3. Returns flow (B, 2, H, W) and valid (B, 1, H, W).
     """
     B, _, H, W = depth.shape
-    X = backproject_ref(depth, torch.linalg.inv(K)).reshape(B, 3, H * W)
+    X = backproject_ref(depth, torch.linalg.inv_ex(K).inverse).reshape(B, 3, H * W)  # inv_ex: no host sync
     R = T_src_tgt[:, :3, :3]
     t = T_src_tgt[:, :3, 3:]
     Xs = R @ X + t

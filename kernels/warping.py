@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from ._warp import check_like, check_tensor, launch, wp, declare_float_overloads
+from ._warp import warp_op, check_like, check_tensor, launch, wp, declare_float_overloads
 
 PADDINGS = ("zeros", "border")
 
@@ -170,7 +170,7 @@ def warp_bilinear_bwd(
     grad_flow[b, 1, y, x] = gy * dcy
 
 
-@torch.library.custom_op("movingindoor::bilinear_warp", mutates_args=())
+@warp_op("bilinear_warp")
 def _bilinear_warp(image: torch.Tensor, flow: torch.Tensor, border: bool) -> tuple[torch.Tensor, torch.Tensor]:
     B, C, H, W = image.shape
     warped = torch.empty_like(image)
@@ -185,7 +185,7 @@ def _(image, flow, border):
     return torch.empty_like(image), image.new_empty((B, 1, H, W))
 
 
-@torch.library.custom_op("movingindoor::bilinear_warp_bwd", mutates_args=())
+@warp_op("bilinear_warp_bwd")
 def _bilinear_warp_backward(
     grad_warped: torch.Tensor, image: torch.Tensor, flow: torch.Tensor, border: bool, image_grad: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:

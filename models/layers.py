@@ -55,6 +55,16 @@ def check_image(name: str, t, channels: int, like: torch.Tensor | None = None) -
         raise ValueError(f"{name} must be {want}, got {_describe(t)}")
 
 
+def xy_constant(x: float, y: float, like: torch.Tensor, repeat: int = 1) -> torch.Tensor:
+    """(1, 2 * repeat, 1, 1) tensor [x, y, x, y, ...] in ``like``'s dtype and device.
+
+    Made by fill kernels, not copied from the host (``torch.tensor([...], device=...)`` is a
+    host-to-device copy, which a CUDA-graph capture of a training step cannot contain).
+    """
+    xy = torch.cat([like.new_full((1,), float(x)), like.new_full((1,), float(y))])
+    return xy.repeat(repeat).view(1, 2 * repeat, 1, 1)
+
+
 def pixel_coords(B: int, H: int, W: int, like: torch.Tensor) -> torch.Tensor:
     """Pixel centres normalised to [-1, 1] (x = 2 col / (W - 1) - 1, y alike), (B, 2, H, W)."""
     y = torch.linspace(-1, 1, H, dtype=like.dtype, device=like.device) if H > 1 else like.new_zeros(1)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import torch
+from .layers import xy_constant
 
 
 def photometric_min(
@@ -35,7 +36,7 @@ def sfnet_loss(
     H, W = image_tgt.shape[-2:]
     warped = [ops.bilinear_warp(src, flow, "border")[0] for src, flow in zip(images_src, flows)]
     photo = photometric_min(ops, image_tgt, warped, ssim_alpha).mean()
-    scale = torch.tensor([W, H], dtype=image_tgt.dtype, device=image_tgt.device).view(1, 2, 1, 1)
+    scale = xy_constant(W, H, image_tgt)
     smooth = sum(ops.edge_aware_smoothness(f / scale, image_tgt) for f in flows) / len(flows)
     total = photo + smooth_weight * smooth
     return {"loss": total, "photo": photo.detach(), "smooth": smooth.detach()}

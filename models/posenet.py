@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .layers import ConvAct, check_image, pixel_coords
+from .layers import ConvAct, check_image, pixel_coords, xy_constant
 from .transforms import pose_vec_to_mat
 
 __all__ = ["PoseNet"]
@@ -96,8 +96,8 @@ class PoseNet(nn.Module):
                 raise ValueError("PoseNet(input='flow') needs flow (SF-Net's flow_tgt_src)")
             f = _stack("flow", flow, 2, self.num_sources, None)
             B, _, H, W = f.shape
-            unit = f.new_tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)]).repeat(self.num_sources)
-            x = torch.cat([f * unit.view(1, -1, 1, 1), pixel_coords(B, H, W, f)], 1)
+            unit = xy_constant(2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1), f, self.num_sources)
+            x = torch.cat([f * unit, pixel_coords(B, H, W, f)], 1)
         vec = self.pose_scale * self.head(self.encoder(x)).mean(dim=(2, 3))
         vec = vec.view(-1, self.num_sources, 6)
         T = pose_vec_to_mat(vec[..., :3], vec[..., 3:])

@@ -7,7 +7,7 @@ import torch.nn as nn
 
 import kernels
 
-from .layers import ConvAct, check_image, upsample_to
+from .layers import ConvAct, check_image, upsample_to, xy_constant
 
 __all__ = ["SFNet"]
 
@@ -126,7 +126,7 @@ class SFNet(nn.Module):
         check_image("image_tgt", image_tgt, 3)
         check_image("image_src", image_src, 3, like=image_tgt)
         B, _, H, W = image_tgt.shape
-        size = image_tgt.new_tensor([W, H]).view(1, 2, 1, 1)
+        size = xy_constant(W, H, image_tgt)
         x = (torch.cat([image_tgt, image_src], 1) - 0.45) / 0.225
         if self.propagation:
             if seeds is None or seed_mask is None:

@@ -152,12 +152,12 @@ def test_backward_bitwise_reproducible(op):
 def test_custom_op_registration():
     """Schema, fake (meta) kernels, autograd registration and AOT dispatch of the four custom ops."""
     a, b = make_inputs(2, 3, 4, 5, dtype=torch.float64)
-    torch.library.opcheck(_ssim, (a, b))
-    torch.library.opcheck(_photometric_error, (a, b, 0.85))
+    torch.library.opcheck(_ssim.op, (a, b))
+    torch.library.opcheck(_photometric_error.op, (a, b, 0.85))
     a, b = a.detach(), b.detach()
-    torch.library.opcheck(_ssim_backward, (torch.randn_like(a), a, b))
+    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b))
     grad = torch.randn(2, 1, 4, 5, dtype=a.dtype).to(DEVICE)
-    torch.library.opcheck(_photometric_error_backward, (grad, a, b, 0.85))
+    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85))
 
 
 def _bad_inputs():

@@ -138,9 +138,9 @@ def test_custom_op_registration(image_grad):
     """Schema, fake (meta) kernels, autograd registration and AOT dispatch of both custom ops."""
     image, flow = make_inputs(2, 3, 5, 6, dtype=torch.float64, flow_scale=2.0)
     image.requires_grad_(image_grad)
-    torch.library.opcheck(_bilinear_warp, (image, flow, True))
+    torch.library.opcheck(_bilinear_warp.op, (image, flow, True))
     grad_out = torch.randn_like(image.detach())
-    torch.library.opcheck(_bilinear_warp_backward, (grad_out, image.detach(), flow.detach(), False, image_grad))
+    torch.library.opcheck(_bilinear_warp_backward.op, (grad_out, image.detach(), flow.detach(), False, image_grad))
 
 
 def _bad_inputs():

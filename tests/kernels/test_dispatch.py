@@ -1,0 +1,126 @@
+"""The two call paths of every op (kernels._warp.WarpOp): the direct eager path and the custom op.
+
+Eager calls skip torch's dispatcher (an autograd.Function around the same implementation); the
+compiler, tensor subclasses and opcheck see the custom op. Both must give the same values and
+gradients, bit for bit on the CPU, and neither may be silently differentiable twice.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch._subclasses.fake_tensor import FakeTensorMode
+
+import kernels
+from kernels import _warp
+
+g = torch.Generator().manual_seed(3)
+
+
+def _r(*shape, lo=0.0, hi=1.0):
+    return torch.rand(*shape, generator=g, dtype=torch.float64) * (hi - lo) + lo
+
+
+def _cases():
+    B, H, W = 2, 7, 9
+    K = torch.tensor([[5.0, 0, 4.0], [0, 5.0, 3.0], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3).contiguous()
+    T = torch.eye(4, dtype=torch.float64).expand(B, 4, 4).clone()
+    T[:, :3, 3] = torch.tensor([0.1, -0.05, 0.02], dtype=torch.float64)
+    return {
+        "bilinear_warp": (lambda a: kernels.bilinear_warp(*a)[0], [_r(B, 3, H, W), _r(B, 2, H, W, lo=-2, hi=2)]),
+        "ssim": (lambda a: kernels.ssim(*a), [_r(B, 3, H, W), _r(B, 3, H, W)]),
+        "photometric_error": (lambda a: kernels.photometric_error(*a), [_r(B, 3, H, W), _r(B, 3, H, W)]),
+        "berhu": (lambda a: kernels.berhu(*a), [_r(B, 2, H, W), _r(B, 2, H, W)]),
+        "edge_aware_smoothness": (lambda a: kernels.edge_aware_smoothness(*a), [_r(B, 1, H, W), _r(B, 3, H, W)]),
+        "backproject": (lambda a: kernels.backproject(a[0], torch.linalg.inv(K)), [_r(B, 1, H, W, lo=1, hi=3)]),
+        "rigid_flow": (lambda a: kernels.rigid_flow(a[0], K, T)[0], [_r(B, 1, H, W, lo=1, hi=3)]),
+        "depth_normals": (lambda a: kernels.depth_normals(a[0], torch.linalg.inv(K)), [_r(B, 1, H, W, lo=1, hi=3)]),
+        "cspn_propagate": (
+            lambda a: kernels.cspn_propagate(a[0], a[1], a[2], (a[3] > 0.8).double(), 5),
+            [_r(B, 2, H, W), _r(B, 8, H, W, lo=-1, hi=1), _r(B, 2, H, W), _r(B, 1, H, W)],
+        ),
+    }
+
+
+def _run(fn, inputs):
+    leaves = [t.clone().requires_grad_() for t in inputs]
+    out = fn(leaves)
+    grad_out = torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)
+    grads = torch.autograd.grad(out, leaves, grad_out, allow_unused=True)
+    return out.detach(), grads
+
+
+@pytest.fixture
+def op_path(monkeypatch):
+    """Every WarpOp call through the custom op (as under the compiler)."""
+    monkeypatch.setattr(_warp.WarpOp, "__call__", lambda self, *args: self.op(*args))
+
+
+@pytest.mark.parametrize("name", sorted(_cases()))
+def test_paths_agree_bitwise(name, monkeypatch):
+    fn, inputs = _cases()[name]
+    out_eager, grads_eager = _run(fn, inputs)
+    monkeypatch.setattr(_warp.WarpOp, "__call__", lambda self, *args: self.op(*args))
+    out_op, grads_op = _run(fn, inputs)
+    assert torch.equal(out_eager, out_op)
+    for a, b in zip(grads_eager, grads_op):
+        assert (a is None and b is None) or torch.equal(a, b)
+
+
+def test_eager_path_skips_the_dispatcher(monkeypatch):
+    """An eager call must not reach the custom op (that is the point of the eager path)."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("the custom op was called")
+
+    op = kernels.warping._bilinear_warp
+    monkeypatch.setattr(op, "op", refuse)
+    image, flow = _r(1, 3, 5, 6).requires_grad_(), _r(1, 2, 5, 6)
+    kernels.bilinear_warp(image, flow)[0].sum().backward()
+    kernels.bilinear_warp(image.detach(), flow)
+    image0 = image.detach()
+    with pytest.raises(AssertionError, match="custom op was called"):
+        with FakeTensorMode() as mode:
+            kernels.bilinear_warp(mode.from_tensor(image0), mode.from_tensor(flow))
+
+
+def test_fake_tensors_take_the_custom_op():
+    """Tracing (fake tensors) goes through the op's fake implementation: shapes, no kernel."""
+    with FakeTensorMode() as mode:
+        image = mode.from_tensor(_r(2, 3, 5, 6))
+        flow = mode.from_tensor(_r(2, 2, 5, 6))
+        warped, valid = kernels.bilinear_warp(image, flow)
+    assert warped.shape == (2, 3, 5, 6) and valid.shape == (2, 1, 5, 6)
+
+
+@pytest.mark.parametrize("path", ["eager", "op"])
+def test_double_backward_is_an_error(path, request):
+    """Second derivatives are not implemented: both paths must refuse, never return zeros."""
+    if path == "op":
+        request.getfixturevalue("op_path")
+    x, y = _r(1, 3, 5, 6).requires_grad_(), _r(1, 3, 5, 6)
+    (gx,) = torch.autograd.grad(kernels.ssim(x, y).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(gx.sum(), x)
+
+
+def test_rigid_flow_checks_values_once_per_unchanged_pair(monkeypatch):
+    """The value check (a host sync) runs once for a (K, T) pair reused unchanged across calls,
+    again after an in-place change, and still catches bad values in a new pair."""
+    from kernels import geometry
+
+    calls = []
+    real = geometry._det3
+    monkeypatch.setattr(geometry, "_det3", lambda M: calls.append(1) or real(M))
+    monkeypatch.setattr(geometry, "_last_checked", ())
+    depth = _r(2, 1, 5, 6, lo=1, hi=2)
+    K = torch.tensor([[5.0, 0, 2.5], [0, 5.0, 2.0], [0, 0, 1]], dtype=torch.float64).repeat(2, 1, 1)
+    T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    for _ in range(3):
+        kernels.rigid_flow(depth, K, T)
+    assert len(calls) == 1
+    T[0, 0, 3] = float("nan")  # in place: the version counter moves, the check runs again
+    with pytest.raises(ValueError, match="T_src_tgt"):
+        kernels.rigid_flow(depth, K, T)
+    K2 = K.clone()
+    K2[1] = 0.0
+    with pytest.raises(ValueError, match="K"):
+        kernels.rigid_flow(depth, K2, torch.eye(4, dtype=torch.float64).repeat(2, 1, 1))
