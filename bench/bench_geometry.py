@@ -6,9 +6,9 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * ``warp``           the Warp op, eager;
 * ``torch``          its plain-torch reference in ``kernels.reference``, eager;
 * on CUDA also ``warp+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
-  replayed) and ``torch.compile`` (the reference compiled by inductor). ``rigid_flow_ref`` inverts K
-  with ``torch.linalg.inv``, which checks its result on the host: its ``torch+graph`` ``fwd`` and
-  ``fwd+bwd`` are not captured, and their rows say so (``not_run``); its ``bwd`` is.
+  replayed) and ``torch.compile`` (the reference compiled by inductor). A reference that
+  synchronises with the host (``OpBench.ref_syncs``) is not captured, and its rows say so
+  (``not_run``); none does at present (``rigid_flow_ref`` inverts K with ``torch.linalg.inv_ex``).
 
 Gradients go where training sends them: depth and K_inv for backproject, depth and T_src_tgt for
 rigid_flow, depth for depth_normals. Inputs come from the tests' factories (cameras with fx, fy in
@@ -77,7 +77,6 @@ def geometry_ops() -> list[OpBench]:
             lambda *a: ref.rigid_flow_ref(*a)[0],
             depth_K_T,
             (0, 2),
-            ref_syncs="torch.linalg.inv checks its result on the host",
         ),
         OpBench("depth_normals", depth_normals, ref.depth_normals_ref, depth_kinv, (0,)),
     ]
@@ -145,6 +144,8 @@ def bench_op(op: OpBench, shape, args, prepared=None) -> list[dict]:
         impls["warp+graph"] = (op.warp, True)
         impls["torch+graph"] = (op.ref, True)
         impls["torch.compile"] = (torch.compile(op.ref, dynamic=False), False)
+    if getattr(args, "impls", None):
+        impls = {k: v for k, v in impls.items() if k in set(args.impls.split(","))}
     B, H, W = shape
     rows = []
     for name, (fn, graphed) in impls.items():
@@ -204,7 +205,13 @@ def run_benchmark(name: str, ops: list[OpBench], argv=None) -> list[dict]:
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     from bench._common import parse_args, print_table, write_json
 
-    args = parse_args(f"Benchmark of kernels.{name} against the plain-torch references", argv)
+    def add_arguments(p):
+        p.add_argument("--impls", default=None, help="comma-separated subset of the implementations (default all)")
+        p.add_argument("--ops", default=None, help="comma-separated subset of the ops (default all)")
+
+    args = parse_args(f"Benchmark of kernels.{name} against the plain-torch references", argv, add_arguments)
+    if args.ops:
+        ops = [op for op in ops if op.name in set(args.ops.split(","))]
     rows = []
     for shape in TINY_CASES if args.tiny else CASES:
         # Every op's inputs before any capture: a capture that fails cannot reach them.

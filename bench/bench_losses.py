@@ -35,7 +35,7 @@ def loss_ops() -> list[OpBench]:
         return pred, target, (torch.rand(B, 1, H, W) > 0.2).to(device, f32)  # drawn on the CPU, as the factories
 
     return [
-        OpBench("berhu", berhu, ref.berhu_ref, flows_and_mask, (0,), ref_syncs="int(n) and float(c) on the host"),
+        OpBench("berhu", berhu, ref.berhu_ref, flows_and_mask, (0,)),
         OpBench(
             "edge_aware_smoothness",
             edge_aware_smoothness,

@@ -221,10 +221,11 @@ def rigid_flow_bwd(
     gz = wp.where(z >= min_z, -(g0 * num[0] + g1 * num[1]) / (zc * zc), zero)
     g = g + wp.vector(zero, zero, gz)
     X = depth[b, 0, y, x] * ray
+    # Row-major per image row (grad_Xs (B, H, 3, W), points_h (B, H, W, 4)) for the reduction.
     for i in range(3):
-        grad_Xs[b, i, y, x] = g[i]
-        points_h[b, i, y, x] = X[i]
-    points_h[b, 3, y, x] = depth.dtype(1.0)
+        grad_Xs[b, y, i, x] = g[i]
+        points_h[b, y, x, i] = X[i]
+    points_h[b, y, x, 3] = depth.dtype(1.0)
     grad_depth[b, 0, y, x] = wp.dot(wp.transpose(load_mat33(T_src_tgt, b)) @ g, ray)
 
 
@@ -250,13 +251,15 @@ def _rigid_flow_backward(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     B, _, H, W = depth.shape
     grad_depth = torch.empty_like(depth)
-    grad_Xs = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
-    points_h = torch.empty((B, 4, H, W), dtype=depth.dtype, device=depth.device)
+    grad_Xs = torch.empty((B, H, 3, W), dtype=depth.dtype, device=depth.device)
+    points_h = torch.empty((B, H, W, 4), dtype=depth.dtype, device=depth.device)
     min_z = scalar(MIN_DEPTH_Z, depth.dtype)
     args = [grad_flow, depth, K, T_src_tgt, min_z, grad_depth, grad_Xs, points_h]
     launch(rigid_flow_bwd, (B, H, W), args, depth.device)
-    # X_s = R X + t: [dL/dR | dL/dt] = sum_p g(p) [X(p); 1]^T, one batched matmul, deterministic.
-    grad_Rt = grad_Xs.reshape(B, 3, H * W) @ points_h.reshape(B, 4, H * W).transpose(1, 2)
+    # X_s = R X + t: [dL/dR | dL/dt] = sum_p g(p) [X(p); 1]^T: one (3 x W) @ (W x 4) product per
+    # image row, batched, then a sum over rows; deterministic. (One product per image, reducing
+    # over all H * W pixels at once, is a shape cuBLAS runs slowly: 3 ms at 4 x 480 x 640 on an H100.)
+    grad_Rt = torch.matmul(grad_Xs, points_h).sum(1)
     return grad_depth, torch.nn.functional.pad(grad_Rt, (0, 0, 0, 1))
 
 
