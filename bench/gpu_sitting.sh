@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# The measuring of one GPU sitting, in two calls of at most 10 minutes each (results under $OUT):
-#   part a : the op tests on the GPU (incl. CUDA-graph capture), the CSPN launch-bounds settings
-#            compared (bench_cspn, Warp variants only), per-op kernel/host profiles
-#   part b : bench_all (every op, three sizes, the training step eager and graph-replayed), with the
-#            CSPN setting part a found fastest
+# The measuring of one GPU sitting, in two calls of at most 10 minutes each (results under $OUT).
+# On the lent machine, after the three .wpc transfers (see README):
+#   bash bench/gpu_sitting.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
+#        CUDA-graph capture tests), the CSPN launch-bounds settings compared (bench_cspn, Warp
+#        variants), per-op kernel/host profiles (bench/profile_ops.py)
+#   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
+#        graph-replayed); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
@@ -12,8 +14,7 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/card.txt"
 case ${1:?part: a | b} in
 a)
-  MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-170} python3 -m pytest -q -p no:cacheprovider \
-    tests/kernels/test_compile.py tests/kernels/test_cspn.py tests/kernels/test_losses.py tests/kernels/test_dispatch.py \
+  MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-260} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
   for fb in 2:1 2:2 3:1; do
     MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \

@@ -4,7 +4,8 @@ A standalone library: it depends on torch, warp-lang and numpy only, and never i
 the project. Every op takes and returns torch tensors, runs its Warp kernels on the tensors' own
 memory (zero-copy, on torch's current CUDA stream), works on CPU and CUDA in float32 and float64,
 is differentiable through ``torch.autograd``, usable inside ``torch.compile`` (each op is a
-``torch.library.custom_op``), and has a plain-torch twin ``<op>_ref`` in :mod:`kernels.reference`.
+``torch.library.custom_op``; eager calls skip the dispatcher, see ``kernels._warp.WarpOp``), capturable
+in CUDA graphs, and has a plain-torch twin ``<op>_ref`` in :mod:`kernels.reference`.
 
 Conventions, obeyed by every op:
 

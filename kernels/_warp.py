@@ -7,9 +7,10 @@ How an op is built (see ``kernels/geometry.py`` ``backproject`` for the pattern)
 
 * Warp kernels at module scope, generic over ``wp.Float`` so float32 and float64 run the same source,
   ``enable_backward=False`` (backwards are written by hand, as gather-form kernels where possible).
-* A ``torch.library.custom_op`` for the forward and one for the backward, each with ``register_fake``,
-  tied together with ``register_autograd``. This makes the op differentiable, usable inside
-  ``torch.compile`` and capturable in CUDA graphs.
+* A :func:`warp_op` (a ``torch.library.custom_op`` with a direct eager path, :class:`WarpOp`) for the
+  forward and one for the backward, each with ``register_fake``, tied together with
+  ``register_autograd``. This makes the op differentiable, usable inside ``torch.compile``,
+  capturable in CUDA graphs, and cheap to call eagerly.
 * A public typed function that checks its inputs with the helpers below (clear ``TypeError`` /
   ``ValueError`` naming the argument), makes them contiguous, and calls the forward op.
 """
