@@ -277,6 +277,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     val = T.build_dataset(cfg, root, "val")
     val.with_source_depth = True  # for the ground-truth flow's occlusion test
     depthnet, posenet, sfnet = _load_models(cfg, run, rt.device)
+    ops = T.kernels.ops(cfg.ops)
     uses_seeds = sfnet is not None and cfg.supervision != "flow_noprop"
     val = T.WithSeeds(val, T.compute_seeds(cfg, val, root, rt) if uses_seeds else None)
     ecfg = cfg.eval
@@ -302,7 +303,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             # What a collapsed model (one constant depth, median-scaled) scores on the same image.
             const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
                                             ecfg.crop, True))
-        flows = T.sfnet_flows(sfnet, batch) if sfnet is not None else None
+        flows = T.teacher_flows(cfg, ops, sfnet, batch)
         poses = T.source_poses(posenet, batch, flows) if "T_src_tgt" in batch else None
         for s in range(batch["images_src"].shape[1]):
             src = batch["images_src"][:, s]
@@ -314,7 +315,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
                                               batch["K"][0].cpu(), batch["T_src_tgt"][0, s].cpu())
                 tl = torch.from_numpy(textureless_mask(tgt[0].cpu())).view(1, 1, *tgt.shape[-2:])
                 cands = {"dis": torch.from_numpy(dis_flow(tgt[0], src[0]))[None]}
-                if flows is not None:
+                if flows is not None and cfg.supervision != "flow_gt":
                     cands["sfnet"] = flows[s].double().cpu()
                 for name, f in cands.items():
                     flow_err[name]["all"].append(flow_epe(f, gt_flow, valid))

@@ -398,6 +398,24 @@ def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
     return list(flow.chunk(S))
 
 
+def teacher_flows(cfg, ops, sfnet, batch: dict) -> list[torch.Tensor] | None:
+    """The flow_tgt_src per source that supervises stage 3 and feeds F-PoseNet: SF-Net's (no
+    gradient), or with ``supervision: flow_gt`` (a diagnostic) the rigid flow of the ground-truth
+    depth and pose; None when there is neither."""
+    if cfg.supervision == "flow_gt":
+        missing = [k for k in ("depth_tgt", "T_src_tgt") if k not in batch]
+        if missing:
+            raise ValueError(f"supervision: flow_gt needs a dataset with ground-truth depth and poses; the "
+                             f"batch has no {', '.join(missing)}")
+        S = batch["images_src"].shape[1]
+        return [ops.rigid_flow(batch["depth_tgt"], batch["K"], batch["T_src_tgt"][:, s])[0].detach()
+                for s in range(S)]
+    if sfnet is None:
+        return None
+    with torch.no_grad():
+        return [f.detach() for f in sfnet_flows(sfnet, batch)]
+
+
 def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
     """PoseNet's T_src_tgt (B, 4, 4) for each source, from one forward over all sources."""
     S = batch["images_src"].shape[1]
@@ -619,10 +637,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     def step(batch):
         tgt = batch["image_tgt"]
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
-        flows = None
-        if sfnet is not None:
-            with torch.no_grad():
-                flows = [f.detach() for f in sfnet_flows(sfnet, batch)]
+        flows = teacher_flows(cfg, ops, sfnet, batch)
         out = depthnet(tgt)
         depths = full_res_depths(out, tgt.shape[-2:])
         poses = source_poses(posenet, batch, flows)

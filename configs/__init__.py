@@ -9,7 +9,11 @@ need, never the whole thing.
 
 The paper's ablation (Table 2) is spanned by three switches:
 ``supervision`` (photometric | flow_noprop | flow_prop), ``pose.input`` (rgb | flow) and
-``filter.enabled``; each row has a file ``configs/ablation/*.yaml``.
+``filter.enabled``; each row has a file ``configs/ablation/*.yaml``. A fourth supervision,
+``flow_gt``, is a diagnostic and not a method: the teacher flow (berHu target and F-PoseNet input)
+is the rigid flow of the ground-truth depth and pose, so a run shows what DepthNet and PoseNet learn
+from a perfect teacher (``configs/diagnostic/oracle_gtflow_fposenet.yaml``; needs a dataset with
+depth and poses).
 """
 from __future__ import annotations
 
@@ -123,7 +127,7 @@ class Config:
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     ops: str = "warp"  # warp | torch: the Warp kernels or their plain-torch references
     deterministic: bool = False
-    supervision: str = "flow_prop"  # photometric | flow_noprop | flow_prop
+    supervision: str = "flow_prop"  # photometric | flow_noprop | flow_prop | flow_gt (diagnostic oracle)
     data: DataConfig = field(default_factory=DataConfig)
     seeds: SeedConfig = field(default_factory=SeedConfig)
     sfnet: SFNetConfig = field(default_factory=SFNetConfig)
@@ -138,13 +142,15 @@ class Config:
     @property
     def needs_sfnet(self) -> bool:
         """SF-Net is trained when it supervises, feeds F-PoseNet, or drives the rotation filter."""
+        if self.supervision == "flow_gt":  # the ground truth teaches and feeds F-PoseNet
+            return self.filter.enabled
         return self.supervision != "photometric" or self.pose.input == "flow" or self.filter.enabled
 
 
 CHOICES = {
     "device": None,
     "ops": ("warp", "torch"),
-    "supervision": ("photometric", "flow_noprop", "flow_prop"),
+    "supervision": ("photometric", "flow_noprop", "flow_prop", "flow_gt"),
     "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum"),
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),

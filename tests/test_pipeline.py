@@ -84,3 +84,28 @@ def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch):
     assert ck["step"] == 6 and ck["done"]
     assert all(int(s["step"]) == 6 for s in ck["optimizer"]["state"].values())
     assert torch.load(out / "stage3.pt", weights_only=True)["done"]
+
+
+def test_ground_truth_teacher_diagnostic(tiny_set, tmp_path):
+    """supervision: flow_gt trains stage 3 from the rigid flow of the true depth and pose (no SF-Net,
+    no stage 1), and its teacher is that flow exactly (against the plain-torch reference)."""
+    from configs import load_config
+    from kernels.reference import rigid_flow_ref
+
+    out = tmp_path / "oracle"
+    assert train.main(args(tiny_set, tmp_path, out, "--config", "configs/diagnostic/oracle_gtflow_fposenet.yaml")) == 0
+    assert (out / "stage3.pt").exists() and not (out / "stage1.pt").exists()
+    m = json.loads((out / "metrics.json").read_text())
+    assert 0 < m["depth"]["abs_rel"] < 1 and "sfnet" not in m["flow"] and "rot_deg" in m["pose"]
+
+    cfg = load_config(["configs/tiny.yaml", "configs/diagnostic/oracle_gtflow_fposenet.yaml"], [f"data.root={tiny_set}"])
+    item = train.build_dataset(cfg, tiny_set, "train")[0]
+    batch = {k: v.unsqueeze(0) for k, v in item.items() if torch.is_tensor(v)}
+    flows = train.teacher_flows(cfg, train.kernels.ops("warp"), None, batch)
+    assert len(flows) == batch["images_src"].shape[1]
+    for s, f in enumerate(flows):
+        ref = rigid_flow_ref(batch["depth_tgt"].double(), batch["K"].double(), batch["T_src_tgt"][:, s].double())[0]
+        torch.testing.assert_close(f.double(), ref, rtol=1e-4, atol=1e-3)
+        assert f.abs().max() > 0.05  # the pairs move
+    with pytest.raises(ValueError, match="flow_gt needs a dataset with ground-truth depth and poses"):
+        train.teacher_flows(cfg, train.kernels.ops("warp"), None, {k: v for k, v in batch.items() if k != "depth_tgt"})
