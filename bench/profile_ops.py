@@ -45,6 +45,7 @@ def make_cases(B, H, W, device):
              (r(B, 1, H, W) < 0.1).float()),
             lambda *a: op(*a, 16),
         ),
+        "backproject": lambda op: ((r(B, 1, H, W, scale=4, offset=0.5).requires_grad_(), Kinv), op),
         "rigid_flow": lambda op: ((r(B, 1, H, W, scale=4, offset=0.5).requires_grad_(), K, T), lambda *a: op(*a)[0]),
         "berhu": lambda op: ((r(B, 2, H, W).requires_grad_(), r(B, 2, H, W)), op),
         "edge_aware_smoothness": lambda op: ((r(B, 1, H, W).requires_grad_(), img()), op),
@@ -135,8 +136,11 @@ def main(argv=None):
             if impl == "warp":
                 print("\n".join(row["host_profile"].splitlines()[:40]))
     if a.out:
+        from bench._common import environment
+
         Path(a.out).mkdir(parents=True, exist_ok=True)
-        (Path(a.out) / f"profile_{a.size}.json").write_text(json.dumps(rows, indent=1))
+        record = {"environment": environment(device), "size": a.size, "iters": a.iters, "rows": rows}
+        (Path(a.out) / f"profile_{a.size}.json").write_text(json.dumps(record, indent=1))
 
 
 if __name__ == "__main__":

@@ -106,3 +106,17 @@ def test_summary_takes_the_best_of_each_kind():
     assert s.get("torch.compile") is None and s.get("x_compile") is None
     assert (s["x_torch"], s["x_graph"], s["floor_share"]) == (6.0, 3.0, 0.25)
     assert summarize.failures(rows) == ["ssim 1x2x3 torch.compile fwd: RuntimeError: no"]
+
+
+def test_profile_ops_runs_every_op_on_the_cpu(tmp_path):
+    """bench/profile_ops.py (the per-op kernel and host profile) at a tiny size: every op, both op
+    sets, a row each with a wall time and a host profile, and the environment in the JSON."""
+    from bench import profile_ops
+
+    profile_ops.main(["--size", "1x9x11", "--device", "cpu", "--iters", "2", "--out", str(tmp_path)])
+    record = json.loads((tmp_path / "profile_1x9x11.json").read_text())
+    assert record["environment"]["card"] == "cpu"
+    rows = {(r["op"], r["impl"]) for r in record["rows"]}
+    assert rows == {(op, impl) for op in profile_ops.make_cases(1, 9, 11, torch.device("cpu")) for impl in ("warp", "torch")}
+    assert all(r["wall_ms_per_call"] > 0 and "function calls" in r["host_profile"] for r in record["rows"])
+    assert {op for op, _ in rows} == set(kernels.__all__)
