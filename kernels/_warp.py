@@ -228,13 +228,15 @@ def declare_float_overloads(*kernels) -> None:
 
 
 _PLAIN = (torch.Tensor, torch.nn.Parameter)
+_is_functorch_wrapped = torch._C._functorch.is_functorch_wrapped_tensor  # vmap / grad / jvp levels
 
 
 class WarpOp:
     """A ``torch.library.custom_op`` (``movingindoor::<name>``) with a direct eager path.
 
     Under ``torch.compile`` / ``torch.export``, or given a tensor subclass (the fake and functional
-    tensors of tracing), a call goes through the custom op, so the compiler sees an opaque op with a
+    tensors of tracing) or a tensor of a ``torch.func`` transform (vmap, grad), a call goes through
+    the custom op, so the compiler sees an opaque op with a
     fake implementation and a registered backward. Any other call skips the dispatcher: it runs
     ``fn`` directly, inside a ``torch.autograd.Function`` once a backward is registered. The
     dispatcher round trip is the largest host cost of a call (measured on an H100 host: a few
@@ -278,7 +280,7 @@ class WarpOp:
 
     def __call__(self, *args):
         if torch.compiler.is_compiling() or any(
-            isinstance(a, torch.Tensor) and type(a) not in _PLAIN for a in args
+            isinstance(a, torch.Tensor) and (type(a) not in _PLAIN or _is_functorch_wrapped(a)) for a in args
         ):
             return self.op(*args)
         if self._apply is not None and torch.is_grad_enabled() and any(

@@ -124,3 +124,17 @@ def test_rigid_flow_checks_values_once_per_unchanged_pair(monkeypatch):
     K2[1] = 0.0
     with pytest.raises(ValueError, match="K"):
         kernels.rigid_flow(depth, K2, torch.eye(4, dtype=torch.float64).repeat(2, 1, 1))
+
+
+def test_vmap_takes_the_custom_op():
+    """torch.vmap's batched tensors have no storage of their own: they must reach the custom op
+    (torch's per-sample fallback), not the kernels, and give the reference's values."""
+    import warnings
+
+    from kernels.reference import ssim_ref
+
+    x, y = _r(2, 1, 3, 5, 6), _r(2, 1, 3, 5, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the fallback's performance warning
+        out = torch.vmap(kernels.ssim)(x, y)
+    torch.testing.assert_close(out, torch.vmap(ssim_ref)(x, y), rtol=1e-9, atol=1e-12)
