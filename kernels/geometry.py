@@ -48,16 +48,6 @@ def backproject_bwd(
     grad_depth[b, 0, y, x] = g
 
 
-def _homogeneous_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
-    """(3, H*W) rows x, y, 1 of every pixel centre."""
-    y, x = torch.meshgrid(
-        torch.arange(H, dtype=like.dtype, device=like.device),
-        torch.arange(W, dtype=like.dtype, device=like.device),
-        indexing="ij",
-    )
-    return torch.stack([x.reshape(-1), y.reshape(-1), torch.ones(H * W, dtype=like.dtype, device=like.device)])
-
-
 @warp_op("backproject")
 def _backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
     B, _, H, W = depth.shape
@@ -79,9 +69,13 @@ def _backproject_backward(
     B, _, H, W = depth.shape
     grad_depth = torch.empty_like(depth)
     launch(backproject_bwd, (B, H, W), [grad_points, K_inv, grad_depth], depth.device)
-    # dL/dK_inv[b, i, j] = sum_p g_i(p) d(p) h_j(p): one batched matmul, deterministic.
-    gd = (grad_points * depth).reshape(B, 3, H * W)
-    grad_K_inv = gd @ _homogeneous_grid(H, W, depth).T
+    # dL/dK_inv[b, i, j] = sum_p g_i(p) d(p) h_j(p), h = (x, y, 1): with the column sums of g d
+    # against x, the row sums against y and the total, three short reductions (deterministic; one
+    # (3 x HW)(HW x 3) product per image is a shape cuBLAS runs slowly).
+    gd = grad_points * depth
+    xs = torch.arange(W, dtype=depth.dtype, device=depth.device)
+    ys = torch.arange(H, dtype=depth.dtype, device=depth.device)
+    grad_K_inv = torch.stack([gd.sum(2) @ xs, gd.sum(3) @ ys, gd.sum((2, 3))], dim=-1)
     return grad_depth, grad_K_inv
 
 
