@@ -3,7 +3,7 @@
 # On the lent machine, after the three .wpc transfers (see README):
 #   bash bench/gpu_sitting.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
 #        CUDA-graph capture tests), the CSPN launch-bounds settings compared (bench_cspn, Warp
-#        variants), per-op kernel/host profiles (bench/profile_ops.py)
+#        variants), per-op kernel/host profiles (bench/profile_ops.py), ncu counters of every Warp kernel
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 set -uo pipefail
@@ -22,6 +22,11 @@ a)
       | grep -E "graph|rror" | sed "s/^/[fwd ${fb%:*} bwd ${fb#*:} blocks\/SM] /" | tee -a "$OUT/cspn_blocks.log"
   done
   timeout 60 python3 bench/profile_ops.py --size 8x192x256 --iters 30 --out "$OUT" 2>&1 | grep "^==" | tee "$OUT/profile.log"
+  M=$(python3 -c "from bench.profile_ops import NCU_METRICS; print(NCU_METRICS)")
+  timeout ${NCU_S:-120} ncu --clock-control none --target-processes all -k "regex:cuda_kernel_forward" --launch-count 60 \
+    --metrics "$M" --csv --log-file "$OUT/ncu.csv" python3 bench/profile_ops.py --size 8x192x256 --iters 1 --no-profile \
+    > "$OUT/ncu_run.log" 2>&1
+  python3 bench/profile_ops.py --ncu-summary "$OUT/ncu.csv"
   ;;
 b)
   timeout 570 python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-500} 2>&1 | tee "$OUT/bench.log" | tail -70

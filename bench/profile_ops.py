@@ -6,7 +6,10 @@ that take the most time per call. This is the diagnosis that goes with ``bench/`
 
     PYTHONPATH=. python bench/profile_ops.py --size 8x192x256 --out DIR       # GPU
     PYTHONPATH=. python bench/profile_ops.py --size 2x24x32 --device cpu      # host side only
-    ncu ... python bench/profile_ops.py --only cspn_propagate --iters 2 --no-profile   # for ncu
+    ncu ... python bench/profile_ops.py --iters 1 --no-profile       # the ops alone, for ncu
+    python bench/profile_ops.py --ncu-summary ncu.csv                  # one line per kernel of ncu's CSV
+
+``bench/gpu_sitting.sh a`` runs ncu with the metrics of ``NCU_METRICS`` over every Warp kernel.
 """
 from __future__ import annotations
 
@@ -103,6 +106,43 @@ def profile_op(name, impl, make, device, iters, host_top):
     return row
 
 
+NCU_METRICS = (
+    "gpu__time_duration.sum,launch__registers_per_thread,launch__shared_mem_per_block_static,"
+    "launch__shared_mem_per_block_dynamic,launch__occupancy_limit_registers,launch__occupancy_limit_shared_mem,"
+    "sm__warps_active.avg.pct_of_peak_sustained_active,sm__throughput.avg.pct_of_peak_sustained_elapsed,"
+    "dram__throughput.avg.pct_of_peak_sustained_elapsed,l1tex__throughput.avg.pct_of_peak_sustained_elapsed,"
+    "l1tex__t_sector_hit_rate.pct,lts__t_sector_hit_rate.pct,launch__grid_size,launch__block_size"
+)
+
+
+def _short(metric: str) -> str:
+    for long, short in ((".avg.pct_of_peak_sustained_elapsed", "%"), (".avg.pct_of_peak_sustained_active", "%"),
+                        ("launch__", ""), ("gpu__time_duration.sum", "ns"), ("_per_block", "/blk")):
+        metric = metric.replace(long, short)
+    return metric
+
+
+def ncu_summary(path: str) -> list[str]:
+    """One line per kernel (its first profiled launch) of an ``ncu --csv`` metrics log."""
+    import csv
+
+    with open(path) as f:
+        rows = list(csv.reader(line for line in f if line.startswith('"')))
+    if not rows:
+        return ["no ncu rows"]
+    h = rows[0]
+    k, m, v, i = (h.index(c) for c in ("Kernel Name", "Metric Name", "Metric Value", "ID"))
+    per: dict = {}
+    for r in rows[1:]:
+        per.setdefault((r[i], r[k].split("(")[0][:60]), {})[r[m]] = r[v]
+    lines, seen = [], set()
+    for (_, name), metrics in per.items():
+        if name not in seen:
+            seen.add(name)
+            lines.append(name + " " + " | ".join(f"{_short(a)}={b}" for a, b in metrics.items()))
+    return lines
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--size", default="8x192x256")
@@ -113,7 +153,11 @@ def main(argv=None):
     p.add_argument("--host-top", type=int, default=18)
     p.add_argument("--no-profile", action="store_true", help="only run the ops (for ncu)")
     p.add_argument("--out", default=None)
+    p.add_argument("--ncu-summary", default=None, metavar="CSV", help="summarise an ncu --csv log and exit")
     a = p.parse_args(argv)
+    if a.ncu_summary:
+        print("\n".join(ncu_summary(a.ncu_summary)))
+        return
     B, H, W = (int(v) for v in a.size.split("x"))
     device = torch.device(a.device)
     cases = make_cases(B, H, W, device)

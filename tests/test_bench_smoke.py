@@ -120,3 +120,19 @@ def test_profile_ops_runs_every_op_on_the_cpu(tmp_path):
     assert rows == {(op, impl) for op in profile_ops.make_cases(1, 9, 11, torch.device("cpu")) for impl in ("warp", "torch")}
     assert all(r["wall_ms_per_call"] > 0 and "function calls" in r["host_profile"] for r in record["rows"])
     assert {op for op, _ in rows} == set(kernels.__all__)
+
+
+def test_ncu_summary_one_line_per_kernel(tmp_path):
+    """bench/profile_ops.py --ncu-summary on a hand-written ncu --csv log: the first launch of each
+    kernel, its metrics by short name; ncu's own log lines are ignored."""
+    from bench import profile_ops
+
+    head = '"ID","Process ID","Kernel Name","Metric Name","Metric Unit","Metric Value"\n'
+    body = ("==PROF== Connected to process 1\n" + head
+            + '"0","1","k_a(int)","gpu__time_duration.sum","ns","1,200"\n'
+            + '"0","1","k_a(int)","sm__warps_active.avg.pct_of_peak_sustained_active","%","15.5"\n'
+            + '"1","1","k_b","launch__registers_per_thread","reg","96"\n'
+            + '"2","1","k_a(int)","gpu__time_duration.sum","ns","9,999"\n')  # fmt: skip
+    (tmp_path / "ncu.csv").write_text(body)
+    assert profile_ops.ncu_summary(str(tmp_path / "ncu.csv")) == [
+        "k_a ns=1,200 | sm__warps_active%=15.5", "k_b registers_per_thread=96"]
