@@ -8,7 +8,8 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * on CUDA also ``warp+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
   replayed) and ``torch.compile`` (the reference compiled by inductor). A reference that
   synchronises with the host (``OpBench.ref_syncs``) is not captured, and its rows say so
-  (``not_run``); none does at present (``rigid_flow_ref`` inverts K with ``torch.linalg.inv_ex``).
+  (``not_run``); none does at present (``rigid_flow_ref`` checks K with ``torch.linalg.inv`` in
+  eager calls only, and inverts it with ``torch.linalg.inv_ex`` while a graph is captured).
 
 Gradients go where training sends them: depth and K_inv for backproject, depth and T_src_tgt for
 rigid_flow, depth for depth_normals. Inputs come from the tests' factories (cameras with fx, fy in

@@ -160,7 +160,11 @@ def rigid_flow_ref(
     valid = z_s > 1e-3. Returns flow (B, 2, H, W) and valid (B, 1, H, W).
     """
     B, _, H, W = depth.shape
-    X = backproject_ref(depth, torch.linalg.inv_ex(K).inverse).reshape(B, 3, H * W)  # inv_ex: no host sync
+    # torch.linalg.inv refuses a singular K (LinAlgError) by reading its result on the host, which a
+    # CUDA-graph capture or a compiled graph cannot do: there, inv_ex (no check).
+    tracing = torch.compiler.is_compiling() or (K.is_cuda and torch.cuda.is_current_stream_capturing())
+    K_inv = torch.linalg.inv_ex(K).inverse if tracing else torch.linalg.inv(K)
+    X = backproject_ref(depth, K_inv).reshape(B, 3, H * W)
     R = T_src_tgt[:, :3, :3]
     t = T_src_tgt[:, :3, 3:]
     Xs = R @ X + t
