@@ -16,6 +16,8 @@ How an op is built (see ``kernels/geometry.py`` ``backproject`` for the pattern)
 """
 from __future__ import annotations
 
+import weakref
+
 import torch
 import warp as wp
 
@@ -186,9 +188,31 @@ def host_checks_allowed(t: torch.Tensor) -> bool:
     return not (torch.compiler.is_compiling() or (t.is_cuda and torch.cuda.is_current_stream_capturing()))
 
 
+# Value checks that passed, per tensor: (id, what) -> (weak reference, in-place version counter).
+_CHECKED: dict[tuple[int, str], tuple] = {}
+
+
+def checked_before(t: torch.Tensor, what: str) -> bool:
+    """Whether the value check ``what`` passed on this very tensor (the same live object, by weak
+    reference) and torch has not written to it since (its version counter; writes that bypass torch,
+    through a NumPy or DLPack view of the memory, are not seen): then it need not run again. Ops
+    run per scale and per source in a training step on the same intrinsics and poses, and every
+    value check is a host synchronisation."""
+    entry = _CHECKED.get((id(t), what))
+    return entry is not None and entry[0]() is t and entry[1] == t._version
+
+
+def remember_checked(t: torch.Tensor, what: str) -> None:
+    if len(_CHECKED) > 256:  # dead entries of freed tensors: drop them all now and then
+        _CHECKED.clear()
+    _CHECKED[(id(t), what)] = (weakref.ref(t), t._version)
+
+
 def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor, finite: bool = True) -> torch.Tensor:
     """Check a (B, n, n) matrix argument (intrinsics, poses): shape, dtype, device and, unless
-    ``finite=False`` (the caller folds it into one host check of its own), finiteness."""
+    ``finite=False`` (the caller folds it into one host check of its own), finiteness (once per
+    unchanged tensor, see :func:`checked_before`)."""
+    given = t
     t = check_tensor(name, t, ndim=3, layout=f"(B, {n}, {n})")
     if tuple(t.shape[1:]) != (n, n):
         raise ValueError(f"{name} must be (B, {n}, {n}), got {_describe(t)}")
@@ -197,8 +221,10 @@ def check_matrices(name: str, t, n: int, batch: int, ref: torch.Tensor, finite: 
         raise ValueError(f"{name} batch size is {t.shape[0]} but the image argument's is {batch}")
     # A host check costs a sync, and is illegal while a CUDA graph is being captured or a graph is
     # being traced by torch.compile: skip it there.
-    if finite and host_checks_allowed(t) and not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} must be finite, got NaN or Inf in {_describe(t)}")
+    if finite and host_checks_allowed(t) and not checked_before(given, "finite"):
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be finite, got NaN or Inf in {_describe(t)}")
+        remember_checked(given, "finite")
     return t
 
 

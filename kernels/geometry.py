@@ -6,11 +6,9 @@ atomics, bit-reproducible.
 """
 from __future__ import annotations
 
-import weakref
-
 import torch
 
-from ._warp import warp_op, host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
+from ._warp import warp_op, checked_before, remember_checked, host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import MIN_DEPTH_Z, NORMAL_EPS
 
 # ----------------------------------------------------------------------------------------------
@@ -322,32 +320,17 @@ def rigid_flow(
     K = check_matrices("K", K, 3, depth.shape[0], depth, finite=False)
     T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth, finite=False)
     # One host sync for all value checks (this op runs per scale and source in every training step),
-    # and none for the pair of tensors checked last if neither changed since (the scales of a step
-    # share K and the pose); only when it fails do the per-argument checks say which is wrong.
-    if host_checks_allowed(K) and not _checked_before(*given):
+    # none for tensors checked before and unchanged since (the scales of a step share K and the
+    # pose); only when it fails do the per-argument checks say which is wrong.
+    K0, T0 = given
+    if host_checks_allowed(K) and not (checked_before(K0, "invertible") and checked_before(T0, "finite")):
         if not bool(torch.isfinite(K).all() & torch.isfinite(T_src_tgt).all() & (_det3(K) != 0).all()):
             check_matrices("K", K, 3, depth.shape[0], depth)
             _check_invertible("K", K)
             check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth)
-        _remember_checked(*given)
+        remember_checked(K0, "invertible")
+        remember_checked(T0, "finite")
     return _rigid_flow(depth, K, T_src_tgt)
-
-
-_last_checked: tuple = ()
-
-
-def _checked_before(K: torch.Tensor, T: torch.Tensor) -> bool:
-    """Whether (K, T) are the very tensors whose values passed the last check, unmodified since
-    (the same live objects, by weak reference, at the same in-place version counters)."""
-    if not _last_checked:
-        return False
-    k_ref, k_version, t_ref, t_version = _last_checked
-    return k_ref() is K and t_ref() is T and K._version == k_version and T._version == t_version
-
-
-def _remember_checked(K: torch.Tensor, T: torch.Tensor) -> None:
-    global _last_checked
-    _last_checked = (weakref.ref(K), K._version, weakref.ref(T), T._version)
 
 
 # ----------------------------------------------------------------------------------------------

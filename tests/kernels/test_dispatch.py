@@ -110,7 +110,7 @@ def test_rigid_flow_checks_values_once_per_unchanged_pair(monkeypatch):
     calls = []
     real = geometry._det3
     monkeypatch.setattr(geometry, "_det3", lambda M: calls.append(1) or real(M))
-    monkeypatch.setattr(geometry, "_last_checked", ())
+    monkeypatch.setattr(_warp, "_CHECKED", {})
     depth = _r(2, 1, 5, 6, lo=1, hi=2)
     K = torch.tensor([[5.0, 0, 2.5], [0, 5.0, 2.0], [0, 0, 1]], dtype=torch.float64).repeat(2, 1, 1)
     T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
@@ -138,3 +138,21 @@ def test_vmap_takes_the_custom_op():
         warnings.simplefilter("ignore")  # the fallback's performance warning
         out = torch.vmap(kernels.ssim)(x, y)
     torch.testing.assert_close(out, torch.vmap(ssim_ref)(x, y), rtol=1e-9, atol=1e-12)
+
+
+def test_matrix_finiteness_checked_once_per_unchanged_tensor(monkeypatch):
+    """check_matrices' finiteness check (a host sync) runs once for a K_inv reused unchanged, again
+    after an in-place change, and still refuses a non-finite one."""
+    counted = []
+    real = _warp.remember_checked
+    monkeypatch.setattr(_warp, "remember_checked", lambda t, what: counted.append(what) or real(t, what))
+    monkeypatch.setattr(_warp, "_CHECKED", {})
+    depth = _r(2, 1, 5, 6, lo=1, hi=2)
+    K_inv = torch.linalg.inv(torch.tensor([[5.0, 0, 2.5], [0, 5.0, 2.0], [0, 0, 1]], dtype=torch.float64)).repeat(2, 1, 1)
+    for _ in range(3):
+        kernels.depth_normals(depth, K_inv)
+        kernels.backproject(depth, K_inv)
+    assert counted == ["finite"]
+    K_inv[1, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="K_inv must be finite"):
+        kernels.depth_normals(depth, K_inv)
