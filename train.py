@@ -407,6 +407,11 @@ def teacher_flows(cfg, ops, sfnet, batch: dict) -> list[torch.Tensor] | None:
         if missing:
             raise ValueError(f"supervision: flow_gt needs a dataset with ground-truth depth and poses; the "
                              f"batch has no {', '.join(missing)}")
+        # A hole (depth 0) would backproject to the camera centre and give a large, wrong "flow"
+        # that the loss has no mask for: the diagnostic needs dense depth (the synthetic sets).
+        if not bool((batch["depth_tgt"] > 0).all()):
+            raise ValueError("supervision: flow_gt needs dense ground-truth depth (no holes, depth > 0 "
+                             "everywhere), as the synthetic sets have; this batch's depth_tgt has holes")
         S = batch["images_src"].shape[1]
         return [ops.rigid_flow(batch["depth_tgt"], batch["K"], batch["T_src_tgt"][:, s])[0].detach()
                 for s in range(S)]

@@ -267,6 +267,9 @@ def bench_ops_graph(ops: str, args, overrides=()) -> dict:
     t = time_ms(replay, n_sets, device, max(args.reps, 3), 2)
     row.update(median_ms=t["median_ms"], reps=max(args.reps, 3))
     row["examples_per_s"] = cfg.data.batch_size / (row["median_ms"] * 1e-3)
+    # The graphs share one memory pool: a graph's replay may reuse memory that holds another's
+    # outputs, so the loss is read right after its own graph's replay, none after it.
+    replay(n_sets - 1)
     torch.cuda.synchronize(device)
     row["loss_value"] = float(out[n_sets - 1]["loss"].detach())
     del step, batches, out, replay

@@ -68,6 +68,8 @@ def _warp_stream(device: torch.device) -> "wp.Stream":
 
 # (generic kernel, torch dtype) -> its concrete overload (filled by declare_float_overloads)
 _OVERLOADS: dict[tuple[object, torch.dtype], object] = {}
+# kernel -> the rank of each of its array arguments (None for the others)
+_ARRAY_NDIMS: dict[object, list] = {}
 
 
 def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None = None, block_dim: int | None = None) -> None:
@@ -82,18 +84,24 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
     work that keeps it safe: one pass over the arguments, device and dtype compared per tensor.
 
     Raises:
-        ValueError: a tensor argument is not on ``device`` or not in ``dtype`` (a kernel handed a
-            pointer to another device's memory would crash, one of another dtype read garbage).
+        ValueError: a tensor argument is not on ``device``, not in ``dtype`` or not of its array's
+            rank (a kernel handed a pointer to another device's memory would crash, one of another
+            dtype or rank read garbage or past the end).
     """
     if not isinstance(device, torch.device):
         device = torch.device(device)
+    ndims = _ARRAY_NDIMS.get(kernel)
+    if ndims is None:
+        ndims = _ARRAY_NDIMS[kernel] = [getattr(arg.type, "ndim", None) for arg in kernel.adj.args]
     args = []
     for k, a in enumerate(inputs):
         if isinstance(a, torch.Tensor):
             if dtype is None:
                 dtype = a.dtype
-            if a.device != device or (a.dtype != dtype and a.dtype in FLOAT_DTYPES):
-                _bad_argument(kernel, k, a, device, dtype)
+            # The descriptors carry no dtype and Warp does not check them: a tensor of another dtype
+            # or rank would be read as this kernel's floats (garbage, or past its end).
+            if a.device != device or a.dtype != dtype or (k < len(ndims) and a.dim() != ndims[k]):
+                _bad_argument(kernel, k, a, device, dtype, ndims[k] if k < len(ndims) else None)
             a = to_wp(a)
         args.append(a)
     k_ = _OVERLOADS.get((kernel, dtype), kernel)
@@ -108,7 +116,7 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
         wp.launch_tiled(k_, dim=dim, inputs=args, block_dim=block_dim, device=dev, stream=stream)
 
 
-def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: torch.dtype) -> None:
+def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: torch.dtype, ndim) -> None:
     labels = [arg.label for arg in kernel.adj.args]
     name = labels[k] if k < len(labels) else f"#{k}"
     if a.device != device:
@@ -116,6 +124,8 @@ def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: 
             f"Warp kernel {kernel.key} launches on {device} but its argument {name} has {_describe(a)}; "
             f"put every tensor on one device"
         )
+    if ndim is not None and a.dim() != ndim:
+        raise ValueError(f"Warp kernel {kernel.key} takes a {ndim}-D array for {name}, got {_describe(a)}")
     raise ValueError(
         f"Warp kernel {kernel.key} runs in {dtype} but its argument {name} has {_describe(a)}; "
         f"use one floating dtype for every tensor"
@@ -194,15 +204,20 @@ _CHECKED: dict[tuple[int, str], tuple] = {}
 
 def checked_before(t: torch.Tensor, what: str) -> bool:
     """Whether the value check ``what`` passed on this very tensor (the same live object, by weak
-    reference) and torch has not written to it since (its version counter; writes that bypass torch,
-    through a NumPy or DLPack view of the memory, are not seen): then it need not run again. Ops
+    reference) and torch has not written to it since (its version counter). Writes the counter does
+    not see: through ``.data``, a NumPy or DLPack view of the memory, a CUDA-graph replay or a kernel
+    writing into the tensor. Inference-mode tensors have no counter: they are always checked. Ops
     run per scale and per source in a training step on the same intrinsics and poses, and every
     value check is a host synchronisation."""
+    if t.is_inference():
+        return False
     entry = _CHECKED.get((id(t), what))
     return entry is not None and entry[0]() is t and entry[1] == t._version
 
 
 def remember_checked(t: torch.Tensor, what: str) -> None:
+    if t.is_inference():
+        return
     if len(_CHECKED) > 256:  # dead entries of freed tensors: drop them all now and then
         _CHECKED.clear()
     _CHECKED[(id(t), what)] = (weakref.ref(t), t._version)
@@ -260,9 +275,10 @@ _is_functorch_wrapped = torch._C._functorch.is_functorch_wrapped_tensor  # vmap 
 class WarpOp:
     """A ``torch.library.custom_op`` (``movingindoor::<name>``) with a direct eager path.
 
-    Under ``torch.compile`` / ``torch.export``, or given a tensor subclass (the fake and functional
-    tensors of tracing) or a tensor of a ``torch.func`` transform (vmap, grad), a call goes through
-    the custom op, so the compiler sees an opaque op with a
+    Under ``torch.compile`` / ``torch.export``, ``torch.jit.trace`` or a torch dispatch mode
+    (``make_fx``, ``FlopCounterMode``), or given a tensor subclass (the fake and functional tensors
+    of tracing) or a tensor of a ``torch.func`` transform (vmap, grad), a call goes through the
+    custom op, so the compiler sees an opaque op with a
     fake implementation and a registered backward. Any other call skips the dispatcher: it runs
     ``fn`` directly, inside a ``torch.autograd.Function`` once a backward is registered. The
     dispatcher round trip is the largest host cost of a call (measured on an H100 host: a few
@@ -305,8 +321,11 @@ class WarpOp:
         self._apply = function.apply
 
     def __call__(self, *args):
-        if torch.compiler.is_compiling() or any(
-            isinstance(a, torch.Tensor) and (type(a) not in _PLAIN or _is_functorch_wrapped(a)) for a in args
+        if (
+            torch.compiler.is_compiling()
+            or torch._C._len_torch_dispatch_stack() > 0  # make_fx, FlopCounterMode, other dispatch modes
+            or torch.jit.is_tracing()
+            or any(isinstance(a, torch.Tensor) and (type(a) not in _PLAIN or _is_functorch_wrapped(a)) for a in args)
         ):
             return self.op(*args)
         if self._apply is not None and torch.is_grad_enabled() and any(

@@ -139,7 +139,8 @@ def berhu_ref(
     c_safe = torch.where(c == 0, torch.ones_like(c), c)  # (a NaN c stays NaN, as before)
     l2 = (d * d + c * c) / (2 * c_safe)
     per = torch.where(d <= c, d, l2)
-    return per.masked_fill(~sel, 0).sum() / n.clamp_min(1)
+    loss = per.masked_fill(~sel, 0).sum() / n.clamp_min(1)
+    return torch.where(c == 0, torch.zeros_like(loss), loss)  # c = 0 (threshold 0 too): 0, no gradient
 
 
 def backproject_ref(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:

@@ -109,3 +109,7 @@ def test_ground_truth_teacher_diagnostic(tiny_set, tmp_path):
         assert f.abs().max() > 0.05  # the pairs move
     with pytest.raises(ValueError, match="flow_gt needs a dataset with ground-truth depth and poses"):
         train.teacher_flows(cfg, train.kernels.ops("warp"), None, {k: v for k, v in batch.items() if k != "depth_tgt"})
+    holed = dict(batch, depth_tgt=batch["depth_tgt"].clone())
+    holed["depth_tgt"][0, 0, 2, 3] = 0.0  # a hole would backproject to the camera centre
+    with pytest.raises(ValueError, match="flow_gt needs dense ground-truth depth"):
+        train.teacher_flows(cfg, train.kernels.ops("warp"), None, holed)

@@ -156,3 +156,53 @@ def test_matrix_finiteness_checked_once_per_unchanged_tensor(monkeypatch):
     K_inv[1, 0, 0] = float("inf")
     with pytest.raises(ValueError, match="K_inv must be finite"):
         kernels.depth_normals(depth, K_inv)
+
+
+def test_inference_mode_tensors_are_checked_every_time():
+    """Inference tensors have no version counter: their value checks run on every call (no memo)."""
+    depth = _r(1, 1, 5, 6, lo=1, hi=2)
+    with torch.inference_mode():
+        K_inv = torch.eye(3, dtype=torch.float64).repeat(1, 1, 1)
+        ref = kernels.reference.backproject_ref(depth, K_inv)
+        torch.testing.assert_close(kernels.backproject(depth, K_inv), ref)
+        K_inv[0, 0, 0] = float("nan")
+        with pytest.raises(ValueError, match="K_inv must be finite"):
+            kernels.backproject(depth, K_inv)
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")  # the shape checks, constant in a trace
+def test_dispatch_modes_and_jit_trace_see_the_custom_op():
+    """make_fx (a dispatch mode) and torch.jit.trace record movingindoor::ssim, not a bare empty_like."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    x, y = _r(1, 3, 5, 6), _r(1, 3, 5, 6)
+    gm = make_fx(lambda a, b: kernels.ssim(a, b) * 2)(x, y)
+    assert "movingindoor.ssim" in gm.code
+    torch.testing.assert_close(gm(x, y), kernels.reference.ssim_ref(x, y) * 2)
+    traced = torch.jit.trace(lambda a, b: kernels.ssim(a, b), (x, y), check_trace=False)
+    assert "movingindoor::ssim" in str(traced.graph)
+
+
+@pytest.mark.parametrize("bad", ["bool", "half", "int64", "rank"])
+def test_direct_op_calls_refuse_other_dtypes_and_ranks(bad):
+    """Called directly (as opcheck does), an op's launch refuses a mask of another dtype or rank
+    instead of reading it as floats (the descriptors carry no type)."""
+    p, t = _r(1, 2, 4, 5).float(), _r(1, 2, 4, 5).float()
+    mask = {"bool": torch.ones(1, 1, 4, 5, dtype=torch.bool), "half": torch.ones(1, 1, 4, 5, dtype=torch.half),
+            "int64": torch.ones(1, 1, 4, 5, dtype=torch.int64), "rank": torch.ones(1, 4, 5)}[bad]
+    match = "3-D array|4-D array" if bad == "rank" else "one floating dtype"
+    with pytest.raises(ValueError, match=match):
+        torch.ops.movingindoor.berhu(p, t, mask, 0.2)
+
+
+def test_berhu_ref_is_zero_at_threshold_zero():
+    """c = threshold * max|d| = 0 gives 0 and a zero gradient (the docstring's promise), NaN stays NaN."""
+    from kernels.reference import berhu_ref
+
+    p, t = _r(1, 2, 3, 4).requires_grad_(), _r(1, 2, 3, 4)
+    loss = berhu_ref(p, t, threshold=0.0)
+    (g,) = torch.autograd.grad(loss, p)
+    assert loss.item() == 0.0 and torch.equal(g, torch.zeros_like(g))
+    q = p.detach().clone()
+    q[0, 0, 0, 0] = float("nan")
+    assert torch.isnan(berhu_ref(q, t))
