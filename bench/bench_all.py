@@ -73,10 +73,9 @@ class Part:
         return mod.main(argv)
 
 
-# Order: geometry and losses last, and the training step before them. Their references synchronise
-# with the host (torch.linalg.inv in rigid_flow_ref, int() / float() in berhu_ref), so their
-# torch+graph forwards are not captured (not_run rows); the order still puts the other figures
-# first should something there leave the CUDA state broken.
+# Order: geometry and losses last, and the training step before them: their references' CUDA-graph
+# captures were the ones that failed in the first run (they synchronised with the host then); the
+# order still puts the other figures first should something there leave the CUDA state broken.
 PARTS = [
     Part("warping", "bench.bench_warping", ("bilinear_warp",), "bench.bench_warping"),
     Part("ssim", "bench.bench_ssim", ("ssim", "photometric_error"), "bench.bench_ssim"),

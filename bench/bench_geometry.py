@@ -6,10 +6,9 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * ``warp``           the Warp op, eager;
 * ``torch``          its plain-torch reference in ``kernels.reference``, eager;
 * on CUDA also ``warp+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
-  replayed) and ``torch.compile`` (the reference compiled by inductor). A reference that
-  synchronises with the host (``OpBench.ref_syncs``) is not captured, and its rows say so
-  (``not_run``); none does at present (``rigid_flow_ref`` checks K with ``torch.linalg.inv`` in
-  eager calls only, and inverts it with ``torch.linalg.inv_ex`` while a graph is captured).
+  replayed) and ``torch.compile`` (the reference compiled by inductor). Every reference is
+  capturable (``rigid_flow_ref`` checks K with ``torch.linalg.inv`` in eager calls only, and
+  inverts it with ``torch.linalg.inv_ex`` while a graph is captured).
 
 Gradients go where training sends them: depth and K_inv for backproject, depth and T_src_tgt for
 rigid_flow, depth for depth_normals. Inputs come from the tests' factories (cameras with fx, fy in
@@ -41,8 +40,6 @@ COLUMNS = [
 ]  # fmt: skip
 # Why a reference's forward cannot be captured in a CUDA graph (the modes that run it in the capture
 # are then not run for ``torch+graph``; ``bwd`` captures only the backward, and runs).
-NOT_CAPTURABLE = "reference syncs with the host, not capturable"
-FORWARD_MODES = ("fwd", "fwd+bwd")
 
 
 @dataclasses.dataclass
@@ -54,7 +51,6 @@ class OpBench:
     ref: Callable[..., torch.Tensor]
     make: Callable[[int, int, int, torch.device], tuple]
     wrt: tuple[int, ...]  # indices of the inputs that get gradients
-    ref_syncs: str = ""  # what in the reference's forward synchronises with the host, if anything
 
 
 def geometry_ops() -> list[OpBench]:
@@ -152,10 +148,6 @@ def bench_op(op: OpBench, shape, args, prepared=None) -> list[dict]:
     for name, (fn, graphed) in impls.items():
         for mode in MODES:
             row = {"op": op.name, "B": B, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets, "impl": name, "mode": mode}
-            if name == "torch+graph" and op.ref_syncs and mode in FORWARD_MODES:
-                row["not_run"] = f"{NOT_CAPTURABLE} ({op.ref_syncs})"
-                rows.append(row)
-                continue
             run = None
             try:
                 if graphed:

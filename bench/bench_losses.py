@@ -8,10 +8,8 @@ Times the forward, the backward (of a forward done beforehand) and both, float32
 * ``edge_aware_smoothness``: a (B, 2, H, W) flow guided by an RGB image, gradient to the flow;
 
 each as ``warp`` / ``torch`` (eager) and, on CUDA, ``warp+graph`` / ``torch+graph`` (CUDA-graph
-replay) and ``torch.compile`` of the reference. The berhu reference reads the element count and the
-threshold on the host (``int(n)``, ``float(c)``), so its forward cannot be captured: its
-``torch+graph`` ``fwd`` and ``fwd+bwd`` rows are not run and say why (``not_run``); its ``bwd``
-(the backward alone) is captured. The loop is bench_geometry.py's.
+replay) and ``torch.compile`` of the reference (the berhu reference masks without host syncs, so
+it is captured whole). The loop is bench_geometry.py's.
 
     PYTHONPATH=. python bench/bench_losses.py --tiny         # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_losses.py --out          # GPU, JSON into bench/results/

@@ -35,18 +35,17 @@ def wp_device(t: torch.Tensor) -> str:
     return f"cuda:{index}"
 
 
-def to_wp(t: torch.Tensor, dtype=None):
-    """Zero-copy Warp array descriptor (``array_t``) of a tensor, the cheapest conversion Warp has.
+def to_wp(t: torch.Tensor):
+    """Zero-copy Warp array descriptor (``array_t``) of a tensor, the cheapest conversion Warp has
+    (what ``wp.from_torch(t, return_ctype=True)`` builds, without its generality).
 
     The descriptor holds only the pointer: the caller keeps ``t`` alive until the launch is queued.
     """
-    if dtype is not None:
-        return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
     size = t.element_size()
     return _array_t(t.data_ptr(), 0, t.dim(), t.shape, tuple(s * size for s in t.stride()))
 
 
-try:  # what from_torch(return_ctype=True) builds, without its generality
+try:
     from warp.types import array_t as _array_t
 except ImportError:  # warp >= 1.10 keeps it in the private module
     from warp._src.types import array_t as _array_t

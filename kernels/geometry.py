@@ -316,13 +316,12 @@ def rigid_flow(
         differentiable). Gradients flow to ``depth`` and ``T_src_tgt``; ``K`` gets none.
     """
     depth = check_tensor("depth", depth, channels=1)
-    given = (K, T_src_tgt)  # (before .contiguous(), which can make new tensors every call)
+    K0, T0 = K, T_src_tgt  # as given: .contiguous() can make new tensors every call
     K = check_matrices("K", K, 3, depth.shape[0], depth, finite=False)
     T_src_tgt = check_matrices("T_src_tgt", T_src_tgt, 4, depth.shape[0], depth, finite=False)
     # One host sync for all value checks (this op runs per scale and source in every training step),
     # none for tensors checked before and unchanged since (the scales of a step share K and the
     # pose); only when it fails do the per-argument checks say which is wrong.
-    K0, T0 = given
     if host_checks_allowed(K) and not (checked_before(K0, "invertible") and checked_before(T0, "finite")):
         if not bool(torch.isfinite(K).all() & torch.isfinite(T_src_tgt).all() & (_det3(K) != 0).all()):
             check_matrices("K", K, 3, depth.shape[0], depth)
