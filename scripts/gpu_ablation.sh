@@ -47,6 +47,7 @@ figs)
     --noprop $R/4_noprop_fposenet_filter --runs $(for r in $rows; do echo $R/$r; done) --out "$OUT" 2>&1 | tail -3
   ;;
 esac
-for d in $R/*/; do n=$(basename $d); [ -f $d/metrics.json ] && cp $d/metrics.json "$OUT/metrics_$n.json"; done
+# One file for all rows' metrics (a call brings back at most 8 files).
+python3 -c "import json, pathlib, sys; r = pathlib.Path(sys.argv[1]); json.dump({d.name: json.loads((d / 'metrics.json').read_text()) for d in sorted(r.iterdir()) if (d / 'metrics.json').is_file()}, open(sys.argv[2], 'w'), indent=1)" $R "$OUT/metrics_all.json"
 tar czf "$OUT/logs.tgz" -C $R $(cd $R && ls -d *.log */metrics.jsonl */filter.json */config.yaml 2>/dev/null | grep -v "outlier") 2>/dev/null
 ls -la "$OUT"
