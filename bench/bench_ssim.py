@@ -3,10 +3,12 @@
 Times the forward, the backward (of a forward done beforehand) and both, gradients to both images,
 at 8x192x256, 32x192x256 and 4x480x640, C = 3, float32, for each op and
 
-* ``warp``           the Warp op, eager;
+* ``warp``           the Warp op, eager (its default ``rows`` kernels);
+* ``warp-pixel``     the Warp op with ``kernels.photometric.VARIANT = "pixel"`` (one thread per
+  output, the backward in two kernels through a statistics buffer), eager;
 * ``torch``          ``kernels.reference.ssim_ref`` / ``photometric_error_ref`` (monodepth2's
   avg_pool2d formulation), eager;
-* on CUDA also ``warp+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
+* on CUDA also ``warp+graph`` / ``warp-pixel+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
   replayed) and ``torch.compile`` (the reference compiled by inductor).
 
 Each case first checks the Warp ops against the references (max relative error of the output and of
@@ -66,15 +68,33 @@ def runners(impl, sets, grads, mode):
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
+def _variant(op: str, variant: str):
+    """The Warp op with ``kernels.photometric.VARIANT`` set for the call (its backward runs the
+    variant the forward ran)."""
+    import kernels.photometric as photometric
+
+    def run(a, b):
+        saved = photometric.VARIANT
+        photometric.VARIANT = variant
+        try:
+            return getattr(photometric, op)(a, b)
+        finally:
+            photometric.VARIANT = saved
+
+    return run
+
+
 def implementations(op: str, device: torch.device) -> dict:
     """name -> (function (a, b) -> output, captured in a CUDA graph?) for ``op``."""
     import kernels.reference as reference
     import kernels.photometric as ssim
 
     impl, ref = getattr(ssim, op), getattr(reference, f"{op}_ref")
-    impls = {"warp": (impl, False), "torch": (ref, False)}
+    pixel = _variant(op, "pixel")
+    impls = {"warp": (impl, False), "warp-pixel": (pixel, False), "torch": (ref, False)}
     if device.type == "cuda":
         impls["warp+graph"] = (impl, True)
+        impls["warp-pixel+graph"] = (pixel, True)
         impls["torch+graph"] = (ref, True)
         impls["torch.compile"] = (torch.compile(ref, dynamic=False), False)
     return impls
@@ -102,6 +122,8 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
     base = {"op": op, "B": B, "C": C, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets}
     errs = check_case(impls["warp"][0], impls["torch"][0], sets[0])
     log.info("%s %s: warp vs reference max rel. error %s", op, shape, {k: f"{v:.1e}" for k, v in errs.items()})
+    errs_pixel = check_case(impls["warp-pixel"][0], impls["torch"][0], sets[0])
+    log.info("%s %s: warp-pixel vs reference %s", op, shape, {k: f"{v:.1e}" for k, v in errs_pixel.items()})
     rows = []
     for name, (impl, graphed) in impls.items():
         for mode in MODES:
@@ -135,7 +157,7 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
             if ref_ms.get(r["mode"]):
                 r["speedup_vs_torch"] = ref_ms[r["mode"]] / r["median_ms"]
             r["speedup_vs_best_torch"] = best_torch[r["mode"]] / r["median_ms"]
-        r.update(errs)
+        r.update(errs_pixel if r["impl"].startswith("warp-pixel") else errs)
     return rows
 
 

@@ -148,8 +148,11 @@ def _view_synthesis_loss(ops, tgt, src, flow):
     "device",
     ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))],
 )
-def test_inductor_build_matches_eager_and_reference(device):
+def test_inductor_build_matches_eager_and_reference(device, tmp_path, monkeypatch):
     torch._dynamo.reset()
+    # A fresh Inductor cache: its keys do not cover the custom ops' schemas, so a build cached before
+    # an op's signature changed would be replayed against the new one.
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
     warp_ops, torch_ops = kernels.ops("warp"), kernels.ops("torch")
     compiled = torch.compile(lambda *a: _view_synthesis_loss(warp_ops, *a), fullgraph=True)  # inductor
     tgt = torch.rand(B, 3, H, W).to(device)

@@ -1,4 +1,7 @@
-"""kernels.photometric (ssim, photometric_error) against the plain-torch references, on the test device."""
+"""kernels.photometric (ssim, photometric_error) against the plain-torch references, on the test device.
+
+Every test runs once per implementation (``kernels.photometric.VARIANT``: ``rows``, the default, and
+``pixel``)."""
 from __future__ import annotations
 
 import functools
@@ -9,6 +12,7 @@ import torch.nn.functional as F
 from conftest import DEVICE, ON_CUDA, assert_close, cpu_only, noncontig
 
 from bench.bench_ssim import make_inputs as _make_inputs
+import kernels.photometric as photometric
 from kernels.reference import SSIM_C1, SSIM_C2, photometric_error_ref, ssim_ref
 from kernels.photometric import (
     _photometric_error,
@@ -20,7 +24,15 @@ from kernels.photometric import (
 )
 
 DTYPES = (torch.float32, torch.float64)
+VARIANTS = ("rows", "pixel")
 OPS = {"ssim": (ssim, ssim_ref), "photometric_error": (photometric_error, photometric_error_ref)}
+
+
+@pytest.fixture(params=VARIANTS, autouse=True)
+def variant(request, monkeypatch):
+    """Runs every test once per implementation."""
+    monkeypatch.setattr(photometric, "VARIANT", request.param)
+    return request.param
 
 
 def make_inputs(*args, **kwargs):
@@ -60,6 +72,37 @@ def test_matches_reference(op, C, dtype):
     a, b = make_inputs(2, C, 13, 17, dtype=dtype)
     a, b = (noncontig(t.detach()).requires_grad_() for t in (a, b))
     _check_against_reference(op, a, b, dtype)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("hw", [(8, 5), (9, 4), (16, 3), (23, 6), (41, 7)])
+@pytest.mark.parametrize("op", OPS)
+def test_row_blocks(op, hw, dtype):
+    """Heights around and across the ``rows`` kernels' blocks of ROWS = 8 rows (whole, one row more,
+    two blocks, partial last blocks): each block's first and last rows read the neighbouring blocks'."""
+    a, b = make_inputs(2, 2, *hw, dtype=dtype)
+    _check_against_reference(op, noncontig(a.detach()).requires_grad_(), b, dtype)
+
+
+@cpu_only("bitwise agreement of the two variants holds where no compiler contracts their sums differently")
+@pytest.mark.parametrize("op", OPS)
+def test_variants_bitwise_equal(op, monkeypatch):
+    """Both implementations sum every window and every gather in the same order."""
+    a, b = make_inputs(2, 3, 19, 11)
+    fn = OPS[op][0]
+    grad_out = torch.randn_like(fn(a, b))
+    results = []
+    for v in VARIANTS:
+        monkeypatch.setattr(photometric, "VARIANT", v)
+        out, grads = _fwd_bwd(fn, a, b, grad_out)
+        results.append((out, *grads))
+    assert all(torch.equal(r, p) for r, p in zip(*results))
+
+
+def test_variant_setting_checked(monkeypatch):
+    monkeypatch.setattr(photometric, "VARIANT", "fast")
+    with pytest.raises(ValueError, match="VARIANT must be 'rows' or 'pixel'"):
+        ssim(*make_inputs(1, 1, 4, 4))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -149,15 +192,15 @@ def test_backward_bitwise_reproducible(op):
     assert all(torch.equal(g1, g2) for g1, g2 in zip(first, second))
 
 
-def test_custom_op_registration():
+def test_custom_op_registration(variant):
     """Schema, fake (meta) kernels, autograd registration and AOT dispatch of the four custom ops."""
     a, b = make_inputs(2, 3, 4, 5, dtype=torch.float64)
     torch.library.opcheck(_ssim.op, (a, b))
     torch.library.opcheck(_photometric_error.op, (a, b, 0.85))
     a, b = a.detach(), b.detach()
-    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b))
+    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b, variant == "rows"))
     grad = torch.randn(2, 1, 4, 5, dtype=a.dtype).to(DEVICE)
-    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85))
+    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85, variant == "rows"))
 
 
 def _bad_inputs():
