@@ -67,8 +67,19 @@ def _warp_stream(device: torch.device) -> "wp.Stream":
 
 # (generic kernel, torch dtype) -> its concrete overload (filled by declare_float_overloads)
 _OVERLOADS: dict[tuple[object, torch.dtype], object] = {}
-# kernel -> the rank of each of its array arguments (None for the others)
-_ARRAY_NDIMS: dict[object, list] = {}
+# kernel -> (rank, torch dtype) of each of its array arguments ((None, None) for the others; dtype
+# None for a generic wp.Float array, which takes the launch's dtype)
+_ARRAY_SPECS: dict[object, list] = {}
+_FIXED_DTYPES = {wp.int32: torch.int32, wp.float32: torch.float32, wp.float64: torch.float64}
+
+
+def _array_specs(kernel) -> list:
+    specs = []
+    for arg in kernel.adj.args:
+        ndim = getattr(arg.type, "ndim", None)
+        fixed = None if ndim is None else _FIXED_DTYPES.get(arg.type.dtype)
+        specs.append((ndim, fixed))
+    return specs
 
 
 def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None = None, block_dim: int | None = None) -> None:
@@ -89,18 +100,21 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
     """
     if not isinstance(device, torch.device):
         device = torch.device(device)
-    ndims = _ARRAY_NDIMS.get(kernel)
-    if ndims is None:
-        ndims = _ARRAY_NDIMS[kernel] = [getattr(arg.type, "ndim", None) for arg in kernel.adj.args]
+    specs = _ARRAY_SPECS.get(kernel)
+    if specs is None:
+        specs = _ARRAY_SPECS[kernel] = _array_specs(kernel)
     args = []
     for k, a in enumerate(inputs):
         if isinstance(a, torch.Tensor):
-            if dtype is None:
-                dtype = a.dtype
+            ndim, want = specs[k] if k < len(specs) else (None, None)
+            if want is None:
+                if dtype is None:
+                    dtype = a.dtype
+                want = dtype
             # The descriptors carry no dtype and Warp does not check them: a tensor of another dtype
             # or rank would be read as this kernel's floats (garbage, or past its end).
-            if a.device != device or a.dtype != dtype or (k < len(ndims) and a.dim() != ndims[k]):
-                _bad_argument(kernel, k, a, device, dtype, ndims[k] if k < len(ndims) else None)
+            if a.device != device or a.dtype != want or (ndim is not None and a.dim() != ndim):
+                _bad_argument(kernel, k, a, device, want, ndim)
             a = to_wp(a)
         args.append(a)
     k_ = _OVERLOADS.get((kernel, dtype), kernel)
@@ -126,8 +140,8 @@ def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: 
     if ndim is not None and a.dim() != ndim:
         raise ValueError(f"Warp kernel {kernel.key} takes a {ndim}-D array for {name}, got {_describe(a)}")
     raise ValueError(
-        f"Warp kernel {kernel.key} runs in {dtype} but its argument {name} has {_describe(a)}; "
-        f"use one floating dtype for every tensor"
+        f"Warp kernel {kernel.key} takes {dtype} for {name}, got {_describe(a)}; "
+        f"use one floating dtype for every float tensor"
     )
 
 

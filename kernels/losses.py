@@ -1,8 +1,8 @@
 """Losses: reverse Huber (berHu) regression and edge-aware smoothness.
 
-Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) is a torch
-reduction, and the backwards are written in gather form, so forward and backward are
-deterministic. Neither op synchronises with the host, so both can be captured in a CUDA graph.
+Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) runs in a fixed
+order (per-thread partials in Warp, reduced over the threads by torch), and the backwards are
+written in gather form, so forward and backward are deterministic. Neither op synchronises with the host, so both can be captured in a CUDA graph.
 """
 from __future__ import annotations
 
@@ -25,40 +25,89 @@ def signum(v: wp.Float):
 # berhu
 
 
-@wp.kernel(enable_backward=False)
-def berhu_abs_diff(
-    pred: wp.array4d(dtype=wp.Float),
-    target: wp.array4d(dtype=wp.Float),
-    mask: wp.array4d(dtype=wp.Float),
+BERHU_EPT = 16  # elements per thread of the berHu forward's reductions
+
+
+@wp.func
+def _berhu_residual(
+    pred: wp.array1d(dtype=wp.Float),
+    target: wp.array1d(dtype=wp.Float),
+    mask: wp.array1d(dtype=wp.Float),
     has_mask: int,
-    # outputs
-    diff: wp.array4d(dtype=wp.Float),
+    C: int,
+    HW: int,
+    i: int,
 ):
-    b, c, y, x = wp.tid()
-    d = wp.abs(pred[b, c, y, x] - target[b, c, y, x])
+    """|pred - target| of flat element i, and 1 if it counts (0 and 0 where the mask excludes it)."""
+    d = wp.abs(pred[i] - target[i])
+    inside = 1
     if has_mask != 0:
-        # A one-channel mask broadcasts over the channels; written as not (m > 0.5) so that a
-        # NaN mask value excludes, as in the reference.
-        if not (mask[b, wp.min(c, mask.shape[1] - 1), y, x] > pred.dtype(0.5)):
+        # A one-channel mask broadcasts over the channels (mask channels Cm = 1 or C); written as
+        # not (m > 0.5) so that a NaN mask value excludes, as in the reference.
+        Cm = mask.shape[0] / (pred.shape[0] / C)
+        b = i / (C * HW)
+        j = (b * Cm + wp.min((i / HW) % C, Cm - 1)) * HW + i % HW
+        if not (mask[j] > pred.dtype(0.5)):
             d = pred.dtype(0.0)
-    diff[b, c, y, x] = d
+            inside = 0
+    return d, inside
 
 
 @wp.kernel(enable_backward=False)
-def berhu_per_element(
+def berhu_max_count(
+    pred: wp.array1d(dtype=wp.Float),
+    target: wp.array1d(dtype=wp.Float),
+    mask: wp.array1d(dtype=wp.Float),
+    has_mask: int,
+    C: int,
+    HW: int,
+    # outputs
+    part_max: wp.array1d(dtype=wp.Float),
+    part_count: wp.array1d(dtype=wp.int32),
+):
+    """Thread t: the largest masked residual and the masked count of elements t, t + T, t + 2T, ...
+    (T threads, BERHU_EPT elements each: coalesced), for torch to reduce over the threads."""
+    t = wp.tid()
+    T = part_max.shape[0]
+    m = pred.dtype(0.0)
+    count = int(0)
+    for k in range(BERHU_EPT):
+        i = t + k * T
+        if i < pred.shape[0]:
+            d, inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
+            # A NaN residual is taken and then sticks (d > NaN is false), as torch.amax propagates it.
+            if d > m or d != d:
+                m = d
+            count += inside
+    part_max[t] = m
+    part_count[t] = count
+
+
+@wp.kernel(enable_backward=False)
+def berhu_sum(
+    pred: wp.array1d(dtype=wp.Float),
+    target: wp.array1d(dtype=wp.Float),
+    mask: wp.array1d(dtype=wp.Float),
+    has_mask: int,
+    C: int,
+    HW: int,
     c: wp.array1d(dtype=wp.Float),
     # outputs
-    diff: wp.array4d(dtype=wp.Float),
+    part_sum: wp.array1d(dtype=wp.Float),
 ):
-    # In place: diff (zero where not masked) becomes the per-element loss, and 0 stays 0.
-    b, ch, y, x = wp.tid()
+    """Thread t: the sum of the per-element losses of its elements (as in berhu_max_count)."""
+    t = wp.tid()
+    T = part_sum.shape[0]
     cc = c[0]
-    d = diff[b, ch, y, x]
-    out = diff.dtype(0.0)
+    s = pred.dtype(0.0)
     # c == 0: the loss is 0; a NaN c (a NaN residual) falls through and propagates.
-    if cc != diff.dtype(0.0):
-        out = wp.where(d <= cc, d, (d * d + cc * cc) / (diff.dtype(2.0) * cc))
-    diff[b, ch, y, x] = out
+    if cc != pred.dtype(0.0):
+        for k in range(BERHU_EPT):
+            i = t + k * T
+            if i < pred.shape[0]:
+                d, inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
+                s += wp.where(d <= cc, d, (d * d + cc * cc) / (pred.dtype(2.0) * cc))
+    part_sum[t] = s
 
 
 @wp.kernel(enable_backward=False)
@@ -100,16 +149,28 @@ def _berhu(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Returns (loss, c, count) with c and count (>= 1) shape (1,), kept for the backward."""
     B, C, H, W = pred.shape
+    # The kernels read flat views, so the shapes are checked here too (a direct op call skips
+    # berhu()'s checks; a smaller target or mask would be read past its end).
+    if target.shape != pred.shape:
+        raise ValueError(f"berhu: target must have pred's shape {tuple(pred.shape)}, got {_describe(target)}")
+    if mask is not None and (mask.dim() != 4 or mask.shape[0] != B or mask.shape[1] not in (1, C)
+                             or mask.shape[2:] != pred.shape[2:]):  # fmt: skip
+        raise ValueError(f"berhu takes a 4-D array for mask, (B, 1 or C, H, W) with pred's B, H, W, got {_describe(mask)}")
     m, has_mask = _mask_arg(mask, pred)
-    diff = torch.empty_like(pred)
-    launch(berhu_abs_diff, (B, C, H, W), [pred, target, m, has_mask, diff], pred.device)
-    c = (threshold * diff.amax()).reshape(1)
+    n = pred.numel()
+    T = max(1, -(-n // BERHU_EPT))
+    flat = [pred.reshape(-1), target.reshape(-1), m.reshape(-1), has_mask, C, H * W]
+    part_max = pred.new_empty((T,))
+    part_count = torch.empty((T,), dtype=torch.int32, device=pred.device)
+    launch(berhu_max_count, (T,), [*flat, part_max, part_count], pred.device, dtype=pred.dtype)
+    c = (threshold * part_max.amax()).reshape(1)
     if mask is None:
-        count = pred.new_full((1,), float(pred.numel()))
-    else:
-        count = ((mask > 0.5).sum() * (C // mask.shape[1])).to(pred.dtype).clamp_min(1).reshape(1)
-    launch(berhu_per_element, (B, C, H, W), [c, diff], pred.device)
-    return diff.sum() / count[0], c, count
+        count = pred.new_full((1,), float(n))
+    else:  # int32 partial counts, summed in int64: exact
+        count = part_count.sum().to(pred.dtype).clamp_min(1).reshape(1)
+    part_sum = pred.new_empty((T,))
+    launch(berhu_sum, (T,), [*flat, c, part_sum], pred.device)
+    return part_sum.sum() / count[0], c, count
 
 
 @_berhu.register_fake
@@ -165,8 +226,10 @@ def berhu(
     loss = mean over masked elements of (d if d <= c else (d^2 + c^2) / (2 c)); 0 when c = 0 or
     nothing is masked.
 
-    Three per-element Warp kernels (|pred - target| with the mask applied, the per-element loss,
-    the backward); the max and the sums are torch reductions, so the op is deterministic, and it
+    Three Warp kernels: the forward's two read pred, target and mask (the largest residual and the
+    masked count, then the loss sum), each thread reducing BERHU_EPT elements, torch reducing the
+    threads' partials; the backward is per element. Every reduction has a fixed order, so the op is
+    deterministic, and it
     never synchronises with the host (c = 0 and the empty mask are handled on the device), so it
     can be captured in a CUDA graph.
 
@@ -354,4 +417,4 @@ def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Ten
 
 
 # One module build for both float dtypes (instead of one rebuild per first launch of each).
-declare_float_overloads(berhu_abs_diff, berhu_per_element, berhu_bwd, smoothness_fwd, smoothness_bwd)
+declare_float_overloads(berhu_max_count, berhu_sum, berhu_bwd, smoothness_fwd, smoothness_bwd)

@@ -136,6 +136,20 @@ def test_berhu_propagates_nan():
     _close(berhu(pred, target, mask), berhu_ref(pred, target, mask))
 
 
+@pytest.mark.parametrize("nan_first", [True, False])
+def test_berhu_nan_sticks_within_a_thread(nan_first):
+    """A thread of the forward's reduction reads elements t, t + T, ...: a NaN residual before or
+    after a larger one in the same thread still makes the loss NaN (as torch.amax does)."""
+    from kernels.losses import BERHU_EPT
+
+    n = 3 * 5 * 7 * 11
+    T = -(-n // BERHU_EPT)
+    pred, target = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    pred[0 if nan_first else T], pred[T if nan_first else 0] = float("nan"), 1e6
+    pred, target = (t.reshape(3, 5, 7, 11).to(DEVICE) for t in (pred, target))
+    assert torch.isnan(berhu(pred, target)) and torch.isnan(berhu_ref(pred, target))
+
+
 def test_berhu_compiles_without_graph_breaks():
     # No host synchronisation (.item(), data-dependent branches) in the op: dynamo traces it whole.
     pred, target = (t.requires_grad_() for t in make_regression(1, 1, 4, 5))
@@ -261,9 +275,11 @@ def test_launch_rejects_a_tensor_on_another_device():
     pred, target = make_regression(1, 1, 4, 5)
     other = "cpu" if ON_CUDA else "meta"
     mask = torch.ones(1, 1, 4, 5, dtype=pred.dtype, device=other)
-    match = rf"berhu_abs_diff launches on {pred.device.type}.* argument mask has .*device {other}"
+    match = rf"berhu_max_count launches on {pred.device.type}.* argument mask has .*device {other}"
+    flat = [t.reshape(-1) for t in (pred, target, mask)]
+    outputs = [pred.new_empty((2,)), torch.empty(2, dtype=torch.int32, device=pred.device)]
     with pytest.raises(ValueError, match=match):
-        launch(losses.berhu_abs_diff, (1, 1, 4, 5), [pred, target, mask, 1, torch.empty_like(pred)], pred.device)
+        launch(losses.berhu_max_count, (2,), [*flat, 1, 1, 20, *outputs], pred.device)
     if ON_CUDA:
         with pytest.raises(ValueError, match=match):
             torch.ops.movingindoor.berhu.default(pred, target, mask, 0.2)
