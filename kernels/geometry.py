@@ -1,8 +1,8 @@
 """Camera geometry ops: depth backprojection, rigid flow, surface normals.
 
-All backwards are per-pixel Warp kernels (gather form for the normals' stencil) plus, for the
-small camera-parameter gradients, one reduction over pixels done as a batched matmul in torch: no
-atomics, bit-reproducible.
+All backwards are per-pixel Warp kernels (gather form for the normals' stencil); the small
+camera-parameter gradients are sums over pixels, reduced in the same kernels per block of pixels
+(Warp's block reduction) and over the blocks by torch: no atomics, bit-reproducible.
 """
 from __future__ import annotations
 
@@ -10,6 +10,15 @@ import torch
 
 from ._warp import warp_op, checked_before, remember_checked, host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
 from .reference import MIN_DEPTH_Z, NORMAL_EPS
+
+# Camera-parameter gradients are sums over pixels: each block of RED_BLOCK threads reduces
+# RED_PIXELS pixels of one image (thread lane takes pixels lane, lane + block_dim, ... of the block's
+# range: coalesced) with Warp's block reduction, and torch sums the blocks' partials; a fixed order
+# everywhere, so deterministic. On the CPU a block is one thread (without wp.config.enable_cpu_blocks)
+# that then takes all the block's pixels: the same sums in another order.
+RED_BLOCK = 256
+RED_PIXELS = 8 * RED_BLOCK
+
 
 # ----------------------------------------------------------------------------------------------
 # backproject
@@ -30,20 +39,43 @@ def backproject_fwd(
         points[b, i, y, x] = d * (K_inv[b, i, 0] * fx + K_inv[b, i, 1] * fy + K_inv[b, i, 2])
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": RED_BLOCK})
 def backproject_bwd(
     grad_points: wp.array4d(dtype=wp.Float),
+    depth: wp.array4d(dtype=wp.Float),
     K_inv: wp.array3d(dtype=wp.Float),
     # outputs
     grad_depth: wp.array4d(dtype=wp.Float),
+    part_K_inv: wp.array3d(dtype=wp.Float),
 ):
-    b, y, x = wp.tid()
-    fx = grad_points.dtype(x)
-    fy = grad_points.dtype(y)
-    g = grad_points.dtype(0.0)
+    """dL/ddepth per pixel, and per block of pixels the partial sums of dL/dK_inv[i, j] =
+    sum_p g_i(p) d(p) h_j(p), h = (x, y, 1), into ``part_K_inv[b, block]`` (row-major 3 x 3).
+    Grid (B, ceil(H W / RED_PIXELS)) blocks."""
+    b, blk, lane = wp.tid()
+    H = depth.shape[2]
+    W = depth.shape[3]
+    Ki = load_mat33(K_inv, b)
+    acc = wp.matrix(shape=(3, 3), dtype=depth.dtype)
+    for k in range(RED_PIXELS / wp.block_dim()):
+        p = blk * RED_PIXELS + k * wp.block_dim() + lane
+        if p < H * W:
+            y = p / W
+            x = p % W
+            h = wp.vector(depth.dtype(x), depth.dtype(y), depth.dtype(1.0))
+            ray = Ki @ h
+            d = depth[b, 0, y, x]
+            g = grad_points.dtype(0.0)
+            for i in range(3):
+                gi = grad_points[b, i, y, x]
+                g += gi * ray[i]
+                for j in range(3):
+                    acc[i, j] = acc[i, j] + gi * d * h[j]
+            grad_depth[b, 0, y, x] = g
     for i in range(3):
-        g += grad_points[b, i, y, x] * (K_inv[b, i, 0] * fx + K_inv[b, i, 1] * fy + K_inv[b, i, 2])
-    grad_depth[b, 0, y, x] = g
+        for j in range(3):
+            total = wp.tile_sum(wp.tile(acc[i, j]))
+            if lane == 0:
+                part_K_inv[b, blk, i * 3 + j] = total[0]
 
 
 @warp_op("backproject")
@@ -66,15 +98,11 @@ def _backproject_backward(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     B, _, H, W = depth.shape
     grad_depth = torch.empty_like(depth)
-    launch(backproject_bwd, (B, H, W), [grad_points, K_inv, grad_depth], depth.device)
-    # dL/dK_inv[b, i, j] = sum_p g_i(p) d(p) h_j(p), h = (x, y, 1): with the column sums of g d
-    # against x, the row sums against y and the total, three short reductions (deterministic; one
-    # (3 x HW)(HW x 3) product per image is a shape cuBLAS runs slowly).
-    gd = grad_points * depth
-    xs = torch.arange(W, dtype=depth.dtype, device=depth.device)
-    ys = torch.arange(H, dtype=depth.dtype, device=depth.device)
-    grad_K_inv = torch.stack([gd.sum(2) @ xs, gd.sum(3) @ ys, gd.sum((2, 3))], dim=-1)
-    return grad_depth, grad_K_inv
+    n_blocks = -(-H * W // RED_PIXELS)
+    part_K_inv = depth.new_empty((B, n_blocks, 9))
+    launch(backproject_bwd, (B, n_blocks), [grad_points, depth, K_inv, grad_depth, part_K_inv], depth.device,
+           block_dim=RED_BLOCK)  # fmt: skip
+    return grad_depth, part_K_inv.sum(1).view(B, 3, 3)
 
 
 @_backproject_backward.register_fake
@@ -186,7 +214,7 @@ def rigid_flow_fwd(
     valid[b, 0, y, x] = wp.where(z > min_z, depth.dtype(1.0), depth.dtype(0.0))
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": RED_BLOCK})
 def rigid_flow_bwd(
     grad_flow: wp.array4d(dtype=wp.Float),
     depth: wp.array4d(dtype=wp.Float),
@@ -195,30 +223,45 @@ def rigid_flow_bwd(
     min_z: wp.Float,
     # outputs
     grad_depth: wp.array4d(dtype=wp.Float),
-    grad_Xs: wp.array4d(dtype=wp.Float),
-    points_h: wp.array4d(dtype=wp.Float),
+    part_Rt: wp.array3d(dtype=wp.Float),
 ):
-    b, y, x = wp.tid()
+    """dL/ddepth per pixel, and per block of pixels the partial sums of dL/d[R | t] = sum_p g(p)
+    [X(p); 1]^T (g = dL/dX_s), 12 values into ``part_Rt[b, block]`` (row-major 3 x 4).
+    Grid (B, ceil(H W / RED_PIXELS)) blocks."""
+    b, blk, lane = wp.tid()
+    H = depth.shape[2]
+    W = depth.shape[3]
     zero = depth.dtype(0.0)
     Km = load_mat33(K, b)
-    ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
-    z = Xs[2]
-    num = Km @ Xs
-    zc = clamp_min(z, min_z)
-    g0 = grad_flow[b, 0, y, x]
-    g1 = grad_flow[b, 1, y, x]
-    # flow_i = num_i / zc with num = K X_s: the numerator path, then the denominator path, which
-    # (as torch.clamp's gradient) is open where z >= min_z.
-    g = wp.transpose(Km) @ wp.vector(g0 / zc, g1 / zc, zero)
-    gz = wp.where(z >= min_z, -(g0 * num[0] + g1 * num[1]) / (zc * zc), zero)
-    g = g + wp.vector(zero, zero, gz)
-    X = depth[b, 0, y, x] * ray
-    # Row-major per image row (grad_Xs (B, H, 3, W), points_h (B, H, W, 4)) for the reduction.
+    R = load_mat33(T_src_tgt, b)
+    acc = wp.matrix(shape=(3, 4), dtype=depth.dtype)
+    for k in range(RED_PIXELS / wp.block_dim()):
+        p = blk * RED_PIXELS + k * wp.block_dim() + lane
+        if p < H * W:
+            y = p / W
+            x = p % W
+            ray, Xs = source_point(depth, Km, T_src_tgt, b, y, x)
+            z = Xs[2]
+            num = Km @ Xs
+            zc = clamp_min(z, min_z)
+            g0 = grad_flow[b, 0, y, x]
+            g1 = grad_flow[b, 1, y, x]
+            # flow_i = num_i / zc with num = K X_s: the numerator path, then the denominator path, which
+            # (as torch.clamp's gradient) is open where z >= min_z.
+            g = wp.transpose(Km) @ wp.vector(g0 / zc, g1 / zc, zero)
+            gz = wp.where(z >= min_z, -(g0 * num[0] + g1 * num[1]) / (zc * zc), zero)
+            g = g + wp.vector(zero, zero, gz)
+            X = depth[b, 0, y, x] * ray
+            for i in range(3):
+                for j in range(3):
+                    acc[i, j] = acc[i, j] + g[i] * X[j]
+                acc[i, 3] = acc[i, 3] + g[i]
+            grad_depth[b, 0, y, x] = wp.dot(wp.transpose(R) @ g, ray)
     for i in range(3):
-        grad_Xs[b, y, i, x] = g[i]
-        points_h[b, y, x, i] = X[i]
-    points_h[b, y, x, 3] = depth.dtype(1.0)
-    grad_depth[b, 0, y, x] = wp.dot(wp.transpose(load_mat33(T_src_tgt, b)) @ g, ray)
+        for j in range(4):
+            total = wp.tile_sum(wp.tile(acc[i, j]))
+            if lane == 0:
+                part_Rt[b, blk, i * 4 + j] = total[0]
 
 
 @warp_op("rigid_flow")
@@ -243,15 +286,13 @@ def _rigid_flow_backward(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     B, _, H, W = depth.shape
     grad_depth = torch.empty_like(depth)
-    grad_Xs = torch.empty((B, H, 3, W), dtype=depth.dtype, device=depth.device)
-    points_h = torch.empty((B, H, W, 4), dtype=depth.dtype, device=depth.device)
+    n_blocks = -(-H * W // RED_PIXELS)
+    part_Rt = depth.new_empty((B, n_blocks, 12))
     min_z = scalar(MIN_DEPTH_Z, depth.dtype)
-    args = [grad_flow, depth, K, T_src_tgt, min_z, grad_depth, grad_Xs, points_h]
-    launch(rigid_flow_bwd, (B, H, W), args, depth.device)
-    # X_s = R X + t: [dL/dR | dL/dt] = sum_p g(p) [X(p); 1]^T: one (3 x W) @ (W x 4) product per
-    # image row, batched, then a sum over rows; deterministic. (One product per image, reducing
-    # over all H * W pixels at once, is a shape cuBLAS runs slowly: 3 ms at 4 x 480 x 640 on an H100.)
-    grad_Rt = torch.matmul(grad_Xs, points_h).sum(1)
+    args = [grad_flow, depth, K, T_src_tgt, min_z, grad_depth, part_Rt]
+    launch(rigid_flow_bwd, (B, n_blocks), args, depth.device, block_dim=RED_BLOCK)
+    # X_s = R X + t: [dL/dR | dL/dt], the blocks' partials summed; the last row of dL/dT is 0.
+    grad_Rt = part_Rt.sum(1).view(B, 3, 4)
     return grad_depth, torch.nn.functional.pad(grad_Rt, (0, 0, 0, 1))
 
 

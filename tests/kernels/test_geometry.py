@@ -6,9 +6,10 @@ import math
 import pytest
 import torch
 
-from kernels.geometry import backproject, depth_normals, rigid_flow
+from kernels._warp import wp
+from kernels.geometry import RED_PIXELS, backproject, depth_normals, rigid_flow
 from kernels.reference import MIN_DEPTH_Z, backproject_ref, depth_normals_ref, rigid_flow_ref
-from tests.conftest import DEVICE, assert_close, noncontig
+from tests.conftest import DEVICE, ON_CUDA, assert_close, noncontig
 
 DTYPES = [torch.float32, torch.float64]
 B, H, W = 2, 13, 17
@@ -81,6 +82,38 @@ def test_backproject_matches_reference(dtype, size):
     g = torch.randn_like(ref)
     for a, e, name in zip(_grads(out, (depth, K_inv), g), _grads(ref, (depth, K_inv), g), ("depth", "K_inv")):
         _close(a, e, name=f"grad {name}")
+
+
+# Sizes whose pixels span several blocks of the camera-gradient reductions, the last one partial.
+MULTI_BLOCK = (41, 2 * RED_PIXELS // 41 + 3)
+
+
+@pytest.fixture(params=["one", "cooperative"] if not ON_CUDA else ["cuda"])
+def reduction_blocks(request, monkeypatch):
+    """The block reductions on the CPU run as one thread per block, or (wp.config.enable_cpu_blocks)
+    as real blocks of RED_BLOCK lanes; on CUDA as real blocks."""
+    if request.param == "cooperative":
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    return request.param
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_camera_gradient_reductions_over_blocks(dtype, reduction_blocks):
+    """dL/dK_inv of backproject and dL/dT of rigid_flow, summed per block of pixels then over the
+    blocks, against the references; non-contiguous inputs."""
+    size = MULTI_BLOCK
+    depth = noncontig(make_depth(B, *size, dtype)).requires_grad_()
+    K = make_camera(B, *size, dtype)
+    K_inv = noncontig(torch.linalg.inv(K)).requires_grad_()
+    out, ref = backproject(depth, K_inv), backproject_ref(depth, K_inv)
+    g = torch.randn_like(ref)
+    for a, e, name in zip(_grads(out, (depth, K_inv), g), _grads(ref, (depth, K_inv), g), ("depth", "K_inv")):
+        _close(a, e, name=f"backproject grad {name}")
+    T = noncontig(make_pose(B, dtype)).requires_grad_()
+    (flow, _), (flow_r, _) = rigid_flow(depth, K, T), rigid_flow_ref(depth, K, T)
+    g = torch.randn_like(flow_r)
+    for a, e, name in zip(_grads(flow, (depth, T), g), _grads(flow_r, (depth, T), g), ("depth", "T_src_tgt")):
+        _close(a, e, name=f"rigid_flow grad {name}")
 
 
 def test_backproject_reprojects_to_pixel_grid():
