@@ -1,0 +1,103 @@
+"""Registers, spills and shared memory of every Warp kernel, compiled for a GPU that is not here.
+
+Warp generates each module's CUDA source and compiles it with its bundled NVRTC (no GPU or driver
+needed) to PTX for ``--arch``; the local ``ptxas -v`` then reports per kernel (float32 and float64
+overloads) what decides occupancy: registers per thread, spill stores/loads, static shared memory.
+This is how a kernel change is checked for register pressure before a GPU lease.
+
+    PYTHONPATH=. python bench/ptxas_report.py                   # every kernel of kernels/
+    PYTHONPATH=. python bench/ptxas_report.py --only cspn_bwd   # kernels whose name contains this
+
+Needs ``ptxas`` (a CUDA toolkit) on PATH; Warp's NVRTC may emit a newer PTX ISA than that ptxas
+reads, in which case the ``.version`` line is lowered to ptxas's (PTX of one major version differs
+little; a real incompatibility shows as a ptxas error).
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def _ptxas_version() -> str:
+    out = subprocess.run(["ptxas", "--version"], capture_output=True, text=True).stdout
+    m = re.search(r"release (\d+)\.(\d+)", out)
+    if not m:
+        raise RuntimeError(f"cannot read ptxas's version from {out!r}")
+    major, minor = int(m.group(1)), int(m.group(2))
+    return f"{major - 4}.{minor}"  # CUDA 12.x reads PTX ISA 8.x, CUDA 13.x reads 9.x
+
+
+def modules():
+    """The Warp modules of the kernels package, one (name, module) per distinct module."""
+    import kernels  # noqa: F401  (imports and declares every op's kernels)
+    from kernels import cspn, geometry, losses, photometric, warping
+    from kernels._warp import wp
+
+    seen = {}
+    for mod in (cspn, geometry, losses, photometric, warping):
+        for obj in vars(mod).values():
+            if isinstance(obj, wp.Kernel):
+                seen.setdefault(id(obj.module), (obj.module.name, obj.module))
+    return list(seen.values())
+
+
+def report(module, arch: int, work: Path, isa: str) -> list[dict]:
+    import warp._src.context as ctx
+    from warp._src.build import build_cuda
+
+    builder = ctx.ModuleBuilder(module, dict(module.options))
+    cu = work / "m.cu"
+    cu.write_text(builder.codegen("cuda"))
+    ptx = work / "m.ptx"
+    build_cuda(str(cu), arch, str(ptx), pch_dir=None, use_precompiled_headers=False)
+    text = ptx.read_bytes().replace(b"\0", b"").decode()
+    text = re.sub(r"^\.version \S+", f".version {isa}", text, count=1, flags=re.M)
+    ptx.write_text(text)
+    r = subprocess.run(["ptxas", f"-arch=sm_{arch}", "-v", str(ptx), "-o", str(work / "m.cubin")],
+                       capture_output=True, text=True)  # fmt: skip
+    if r.returncode != 0:
+        raise RuntimeError(f"ptxas failed on {module.name}: {r.stderr[-2000:]}")
+    rows, cur = [], None
+    for line in r.stderr.splitlines():
+        m = re.search(r"Compiling entry function '(\w+)'", line)
+        if m:
+            cur = {"kernel": m.group(1).replace("_cuda_kernel_forward", "")}
+            rows.append(cur)
+        elif cur is not None:
+            if m := re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", line):
+                cur["spill_st"], cur["spill_ld"] = int(m.group(1)), int(m.group(2))
+            if m := re.search(r"Used (\d+) registers.*?(\d+) bytes smem", line):
+                cur["regs"], cur["smem_static"] = int(m.group(1)), int(m.group(2))
+    # Which overload is which: the first float type in the kernel's CUDA signature.
+    source = cu.read_text()
+    for row in rows:
+        sig = source.split(f"void {row['kernel']}_cuda_kernel_forward(", 1)[-1][:2000]
+        m = re.search(r"wp::(float32|float64)", sig)
+        row["dtype"] = m.group(1) if m else "-"
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arch", type=int, default=90, help="SM version (90: H100/H200)")
+    p.add_argument("--only", default="", help="report only kernels whose name contains this")
+    args = p.parse_args(argv)
+    isa = _ptxas_version()
+    print(f"{'kernel':<44} {'dtype':<8} {'regs':>5} {'spill st/ld (B)':>16} {'static smem':>12}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, module in modules():
+            for row in report(module, args.arch, Path(tmp), isa):
+                if args.only and args.only not in row["kernel"]:
+                    continue
+                spill = f"{row.get('spill_st', 0)}/{row.get('spill_ld', 0)}"
+                print(f"{row['kernel']:<44} {row['dtype']:<8} {row.get('regs', '?'):>5} {spill:>16} "
+                      f"{row.get('smem_static', '?'):>12}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
