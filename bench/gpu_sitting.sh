@@ -2,33 +2,56 @@
 # The measuring of one GPU sitting, in two calls of at most 10 minutes each (results under $OUT).
 # On the lent machine, after the three .wpc transfers (see README):
 #   bash bench/gpu_sitting.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
-#        CUDA-graph capture tests), the CSPN launch-bounds settings compared (bench_cspn, Warp
-#        variants), per-op kernel/host profiles (bench/profile_ops.py), ncu counters of every Warp kernel
+#        CUDA-graph capture tests), with SWEEP=1 the CSPN launch-bounds settings compared (bench_cspn),
+#        per-op kernel/host profiles (bench/profile_ops.py), ncu counters of every Warp kernel, and
+#        ncu's full sections and per-instruction stall counters of the tiled CSPN kernels
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
-#        graph-replayed); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
+#        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
+#   bash bench/gpu_sitting.sh c : a short sitting: the GPU tests of $TESTS within $TESTS_S, then
+#        part b's bench_all with $BENCH_ARGS
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/card.txt"
-case ${1:?part: a | b} in
+case ${1:?part: a | b | c} in
 a)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-260} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
-  for fb in 2:1 2:2 3:1; do
-    MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \
-      python3 bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --reps 40 2>&1 \
-      | grep -E "graph|rror" | sed "s/^/[fwd ${fb%:*} bwd ${fb#*:} blocks\/SM] /" | tee -a "$OUT/cspn_blocks.log"
-  done
-  timeout 60 python3 bench/profile_ops.py --size 8x192x256 --iters 30 --out "$OUT" 2>&1 | grep "^==" | tee "$OUT/profile.log"
+  if [ -n "${SWEEP:-}" ]; then
+    for fb in 2:1 2:2 3:1; do
+      MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \
+        python3 bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --reps 40 2>&1 \
+        | grep -E "graph|rror" | sed "s/^/[fwd ${fb%:*} bwd ${fb#*:} blocks\/SM] /" | tee -a "$OUT/cspn_blocks.log"
+    done
+  fi
+  timeout 90 python3 bench/profile_ops.py --size 8x192x256 --iters 30 --out "$OUT" 2>&1 | grep "^==" | tee "$OUT/profile.log"
   M=$(python3 -c "from bench.profile_ops import NCU_METRICS; print(NCU_METRICS)")
-  timeout ${NCU_S:-120} ncu --clock-control none --target-processes all -k "regex:cuda_kernel_forward" --launch-count 60 \
+  timeout ${NCU_S:-120} ncu --clock-control none --target-processes all -k "regex:cuda_kernel_forward" --launch-count 80 \
     --metrics "$M" --csv --log-file "$OUT/ncu.csv" python3 bench/profile_ops.py --size 8x192x256 --iters 1 --no-profile \
     > "$OUT/ncu_run.log" 2>&1
-  python3 bench/profile_ops.py --ncu-summary "$OUT/ncu.csv"
+  python3 bench/profile_ops.py --ncu-summary "$OUT/ncu.csv" | tee "$OUT/ncu_summary.txt"
+  # Where the CSPN kernels stall: the full section set and the per-SASS-instruction source counters
+  # of one tiled forward and one tiled backward launch, as text.
+  timeout ${NCU_CSPN_S:-150} ncu --clock-control none --set full -k "regex:cspn_(fwd|bwd)_tiled" --launch-count 2 \
+    -f -o /tmp/cspn_full python3 bench/profile_ops.py --size 8x192x256 --iters 1 --no-profile --only cspn_propagate \
+    --impls warp > "$OUT/ncu_cspn_run.log" 2>&1
+  if [ -f /tmp/cspn_full.ncu-rep ]; then
+    ncu -i /tmp/cspn_full.ncu-rep --page details --print-details all > /tmp/cspn_details.txt 2>&1
+    ncu -i /tmp/cspn_full.ncu-rep --page source --csv --print-source sass > /tmp/cspn_source.csv 2>&1
+    tar czf "$OUT/ncu_cspn.tgz" -C /tmp cspn_details.txt cspn_source.csv
+  fi
   ;;
 b)
-  timeout 570 python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-500} 2>&1 | tee "$OUT/bench.log" | tail -70
+  # BENCH_ARGS: e.g. "--only ssim,losses,geometry,train_step --sizes 8x192x256,4x480x640"
+  timeout ${BENCH_S:-570} python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-500} ${BENCH_ARGS:-} 2>&1 \
+    | tee "$OUT/bench.log" | tail -70
+  ;;
+c)
+  MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-120} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
+    2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+  timeout ${BENCH_S:-400} python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-300} ${BENCH_ARGS:-} 2>&1 \
+    | tee "$OUT/bench.log" | tail -70
   ;;
 esac
