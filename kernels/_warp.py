@@ -16,6 +16,8 @@ How an op is built (see ``kernels/geometry.py`` ``backproject`` for the pattern)
 """
 from __future__ import annotations
 
+import ctypes
+import threading
 import weakref
 
 import torch
@@ -123,10 +125,43 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
         dev = stream.device
     else:
         stream, dev = None, "cpu"
-    if block_dim is None:
-        wp.launch(k_, dim=dim, inputs=args, device=dev, stream=stream)
-    else:
-        wp.launch_tiled(k_, dim=dim, inputs=args, block_dim=block_dim, device=dev, stream=stream)
+    _replay(k_, tuple(dim), args, dev, stream, block_dim)
+
+
+_LAUNCHES = threading.local()  # per thread: (kernel, device, block_dim, cpu blocks) -> [wp.Launch, dim]
+
+
+def _replay(kernel, dim: tuple, args: list, dev, stream, block_dim: int | None) -> None:
+    """``wp.launch`` through a recorded launch per kernel and device (``wp.Launch``, Warp's replay
+    object): the first call records it, later calls set the parameters in place and launch, which
+    skips most of ``wp.launch``'s per-call Python (about 9 of its 11 us per launch on a CPU here).
+
+    The key holds ``wp.config.enable_cpu_blocks`` because a recorded CPU launch keeps the block size
+    it resolved (1 without cooperative blocks)."""
+    cache = getattr(_LAUNCHES, "cmds", None)
+    if cache is None:
+        cache = _LAUNCHES.cmds = {}
+    key = (kernel, str(dev), block_dim, dev == "cpu" and bool(wp.config.enable_cpu_blocks))
+    full_dim = dim if block_dim is None else (*dim, block_dim)
+    entry = cache.get(key)
+    if entry is None:
+        cmd = wp.launch(kernel, dim=full_dim, inputs=args, device=dev, stream=stream, block_dim=block_dim or 256,
+                        record_cmd=True)  # fmt: skip
+        cache[key] = [cmd, full_dim]
+        cmd.launch(stream)
+        return
+    cmd = entry[0]
+    if entry[1] != full_dim:
+        cmd.set_dim(full_dim)
+        entry[1] = full_dim
+    for i, a in enumerate(args):
+        if isinstance(a, ctypes.Structure):  # an array descriptor
+            cmd.set_param_at_index_from_ctype(i, a)
+        elif isinstance(a, (bool, int, float)):
+            cmd.set_param_at_index_from_ctype(i, a)
+        else:  # a Warp scalar (wp.float32(...)) or another Warp value: Warp packs it
+            cmd.set_param_at_index(i, a)
+    cmd.launch(stream)
 
 
 def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: torch.dtype, ndim) -> None:
