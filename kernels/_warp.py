@@ -105,7 +105,6 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
     specs = _ARRAY_SPECS.get(kernel)
     if specs is None:
         specs = _ARRAY_SPECS[kernel] = _array_specs(kernel)
-    args = []
     for k, a in enumerate(inputs):
         if isinstance(a, torch.Tensor):
             ndim, want = specs[k] if k < len(specs) else (None, None)
@@ -117,24 +116,27 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
             # or rank would be read as this kernel's floats (garbage, or past its end).
             if a.device != device or a.dtype != want or (ndim is not None and a.dim() != ndim):
                 _bad_argument(kernel, k, a, device, want, ndim)
-            a = to_wp(a)
-        args.append(a)
     k_ = _OVERLOADS.get((kernel, dtype), kernel)
     if device.type == "cuda":
         stream = _warp_stream(device)
         dev = stream.device
     else:
         stream, dev = None, "cpu"
-    _replay(k_, tuple(dim), args, dev, stream, block_dim)
+    _replay(k_, tuple(dim), inputs, dev, stream, block_dim)
 
 
-_LAUNCHES = threading.local()  # per thread: (kernel, device, block_dim, cpu blocks) -> [wp.Launch, dim]
+_WP_SCALARS = (wp.float32, wp.float64)
+# per thread: (kernel, device, block_dim, cpu blocks) -> [wp.Launch, its dim, per argument the
+# (shape, strides) of the tensor whose descriptor the launch holds, or None]
+_LAUNCHES = threading.local()
 
 
-def _replay(kernel, dim: tuple, args: list, dev, stream, block_dim: int | None) -> None:
+def _replay(kernel, dim: tuple, inputs, dev, stream, block_dim: int | None) -> None:
     """``wp.launch`` through a recorded launch per kernel and device (``wp.Launch``, Warp's replay
-    object): the first call records it, later calls set the parameters in place and launch, which
-    skips most of ``wp.launch``'s per-call Python (about 9 of its 11 us per launch on a CPU here).
+    object): the first call records it, later calls set the parameters in place and launch. A tensor
+    laid out as the one before at its position only swaps the data pointer of the descriptor the
+    launch holds. This skips most of ``wp.launch``'s per-call Python and the descriptors' building
+    (a 4-array launch: 20 -> 9 us of host time on a CPU here).
 
     The key holds ``wp.config.enable_cpu_blocks`` because a recorded CPU launch keeps the block size
     it resolved (1 without cooperative blocks)."""
@@ -145,21 +147,37 @@ def _replay(kernel, dim: tuple, args: list, dev, stream, block_dim: int | None) 
     full_dim = dim if block_dim is None else (*dim, block_dim)
     entry = cache.get(key)
     if entry is None:
-        cmd = wp.launch(kernel, dim=full_dim, inputs=args, device=dev, stream=stream, block_dim=block_dim or 256,
+        descs = [to_wp(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+        cmd = wp.launch(kernel, dim=full_dim, inputs=descs, device=dev, stream=stream, block_dim=block_dim or 256,
                         record_cmd=True)  # fmt: skip
-        cache[key] = [cmd, full_dim]
+        entry = cache[key] = [cmd, full_dim, [None] * len(inputs)]
+        for i, a in enumerate(inputs):  # hold our descriptors, whose fields the next calls update
+            if isinstance(a, torch.Tensor):
+                cmd.set_param_at_index_from_ctype(i, descs[i])
+                entry[2][i] = (a.shape, a.stride())
         cmd.launch(stream)
         return
-    cmd = entry[0]
+    cmd, _, layouts = entry
     if entry[1] != full_dim:
         cmd.set_dim(full_dim)
         entry[1] = full_dim
-    for i, a in enumerate(args):
-        if isinstance(a, ctypes.Structure):  # an array descriptor
+    params = cmd.params
+    for i, a in enumerate(inputs):
+        if isinstance(a, torch.Tensor):
+            layout = (a.shape, a.stride())
+            if layouts[i] == layout:
+                params[i + 1].data = a.data_ptr()
+            else:
+                cmd.set_param_at_index_from_ctype(i, to_wp(a))
+                layouts[i] = layout
+        elif isinstance(a, ctypes.Structure):  # a descriptor from to_wp
             cmd.set_param_at_index_from_ctype(i, a)
+            layouts[i] = None
         elif isinstance(a, (bool, int, float)):
             cmd.set_param_at_index_from_ctype(i, a)
-        else:  # a Warp scalar (wp.float32(...)) or another Warp value: Warp packs it
+        elif type(a) in _WP_SCALARS:  # scalar(): wp.float32(v) / wp.float64(v)
+            cmd.set_param_at_index_from_ctype(i, a.value)
+        else:  # another Warp value: Warp packs it
             cmd.set_param_at_index(i, a)
     cmd.launch(stream)
 

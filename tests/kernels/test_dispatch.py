@@ -206,3 +206,28 @@ def test_berhu_ref_is_zero_at_threshold_zero():
     q = p.detach().clone()
     q[0, 0, 0, 0] = float("nan")
     assert torch.isnan(berhu_ref(q, t))
+
+
+def test_launch_replay_sets_every_argument():
+    """Repeated launches of one kernel replay one recorded wp.Launch: each call's tensors, whether
+    laid out as the previous call's (only the data pointer changes), with other strides or shapes,
+    or passed as prebuilt descriptors, and its scalars must reach the kernel (against torch)."""
+    from kernels.geometry import backproject_fwd
+
+    def expected(depth, K_inv):
+        B, _, H, W = depth.shape
+        ys, xs = torch.meshgrid(torch.arange(H, dtype=depth.dtype), torch.arange(W, dtype=depth.dtype), indexing="ij")
+        rays = torch.einsum("bij,jhw->bihw", K_inv, torch.stack([xs, ys, torch.ones_like(xs)]))
+        return depth * rays
+
+    calls = [(2, 5, 6, False, False), (2, 5, 6, False, False), (2, 5, 6, True, False), (3, 4, 7, False, True),
+             (2, 5, 6, False, False)]  # fmt: skip
+    for B, H, W, transposed, descriptors in calls:
+        depth = _r(B, 1, W, H).transpose(2, 3) if transposed else _r(B, 1, H, W)
+        K_inv = _r(B, 3, 3)
+        points = torch.empty(B, 3, H, W, dtype=torch.float64)
+        args = [depth, K_inv, points]
+        if descriptors:
+            args = [_warp.to_wp(t) for t in args]
+        _warp.launch(backproject_fwd, (B, H, W), args, depth.device, dtype=depth.dtype)
+        torch.testing.assert_close(points, expected(depth, K_inv), rtol=1e-12, atol=1e-12)
