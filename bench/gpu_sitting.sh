@@ -7,19 +7,28 @@
 #        ncu's full sections and per-instruction stall counters of the tiled CSPN kernels
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
-#   bash bench/gpu_sitting.sh c : a short sitting: the GPU tests of $TESTS within $TESTS_S, then
-#        part b's bench_all with $BENCH_ARGS
+#   bash bench/gpu_sitting.sh c : a short sitting: the GPU tests of $TESTS within $TESTS_S, the CSPN
+#        tile geometries compared (4 and 2 pixels per thread), then part b's bench_all with $BENCH_ARGS
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/card.txt"
+# The tiled CSPN kernels with 4 and 2 pixels per thread (320- / 640-thread blocks), one process each.
+cspn_tiles() {
+  for tr in 4 2; do
+    MOVINGINDOOR_CSPN_TILE_ROWS=$tr timeout 150 python3 bench/bench_cspn.py --sizes ${CSPN_SIZES:-8x192x256,4x480x640} \
+      --impls warp+graph --reps 40 2>&1 | grep -E "graph|rror" | sed "s/^/[${tr} pixels per thread] /" \
+      | tee -a "$OUT/cspn_tiles.log"
+  done
+}
 case ${1:?part: a | b | c} in
 a)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-260} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
   if [ -n "${SWEEP:-}" ]; then
+    cspn_tiles
     for fb in 2:1 2:2 3:1; do
       MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \
         python3 bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --reps 40 2>&1 \
@@ -51,6 +60,7 @@ b)
 c)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-120} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+  cspn_tiles
   timeout ${BENCH_S:-400} python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-300} ${BENCH_ARGS:-} 2>&1 \
     | tee "$OUT/bench.log" | tail -70
   ;;

@@ -65,6 +65,10 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   sum_{i<k} (2i + 1)^2 pixel-steps per output pixel (84 for k = 4), each with the 9 weights of
   its pixel, against (32 * 40) / (24 * 32) * 4 = 6.7 pixel-steps for a shared-memory tile with a
   4-pixel halo. Rejected beyond k = 2.
+* Registers (bench/ptxas_report.py, sm_90, float32): with 4 pixels per thread the forward takes 96
+  and the backward 168 (1 block of 10 warps per SM, ncu: 16 % of the warps active, stalled at the
+  barriers); with 2 pixels per thread (640-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=2) 48 and 96:
+  twice the warps per SM for both kernels, same shared memory per block.
 * ``tiled``: a launch reads affinity, mask, seeds and the state of its tile once (13 floats per
   pixel and the 1.67x of the halo: ~34 MB, ~21 MB of it distinct and L2-resident across the
   launches of one call) and writes one state (3.1 MB); the 4 steps run in shared memory. Fwd + bwd
@@ -104,18 +108,27 @@ STEPS_PER_LAUNCH = 2
 
 # Tile geometry of the tiled kernels (compile-time constants of their Warp modules).
 FUSE = 4  # the most steps per tiled launch = the tile halo = the cap of the checkpoint interval
-TILE_ROWS = 4  # pixels per thread, stacked in one column
-TILE_STRIPS = 8  # threads per tile column
+# Pixels per thread, stacked in one column: 4 (blocks of 320 threads) or 2 (640 threads, half the
+# registers per thread: sm_90 backward 96 instead of 168, so 20 warps per SM instead of 10) over the
+# same 32 x 40 tile; MOVINGINDOOR_CSPN_TILE_ROWS overrides it at import, for benchmarks.
+TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_TILE_ROWS", "4"))
+if TILE_ROWS not in (2, 4):
+    raise ValueError(f"MOVINGINDOOR_CSPN_TILE_ROWS must be 2 or 4, got {TILE_ROWS}")
+TILE_STRIPS = 32 // TILE_ROWS  # threads per tile column
 TILE_COLS = 40  # tile width = threads per strip
 TILE_BLOCK = TILE_STRIPS * TILE_COLS
 TILE_H = TILE_STRIPS * TILE_ROWS
 INNER_H = TILE_H - 2 * FUSE  # output rows per tile
 INNER_W = TILE_COLS - 2 * FUSE  # output columns per tile
 FWD_SLOTS = 2  # shared-memory slots (one field tile each) of the forward: a ping-pong pair
-# A thread's rows r * TILE_STRIPS + strip are all output rows but row 0 (strips < FUSE) or row
-# TILE_ROWS - 1 (the others): OUT_ROWS each, which cspn_bwd_tiled relies on.
-OUT_ROWS = TILE_ROWS - 1
-assert 2 * FUSE == TILE_STRIPS and INNER_H == OUT_ROWS * TILE_STRIPS, "tile geometry"
+# A thread's rows r * TILE_STRIPS + strip that are output rows (FUSE <= tile row < TILE_H - FUSE)
+# are consecutive, from its row first(strip) = ceil((FUSE - strip) / TILE_STRIPS) (0 for strips >=
+# FUSE); OUT_ROWS is the most a thread has (3 at 4 pixels per thread), which cspn_bwd_tiled's
+# weight-gradient accumulators hold.
+OUT_ROWS = max(
+    sum(FUSE <= r * TILE_STRIPS + strip < TILE_H - FUSE for r in range(TILE_ROWS)) for strip in range(TILE_STRIPS)
+)
+assert TILE_H == 32 and INNER_H > 0 and TILE_STRIPS >= FUSE, "tile geometry (first(strip) is 0 or 1)"
 BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (ping-pong)
 _TILED_OPTIONS = {"block_dim": TILE_BLOCK}
 # CUDA launch bounds (blocks per SM the compiler must fit in registers): the forward's 2 cap it at
@@ -551,12 +564,21 @@ def cspn_bwd_tiled(
                         row = _buf_row(1 + k * TILE_ROWS, f)
                         acc += wp.tile_extract(buf, row, _buf_col(1 + k * TILE_ROWS, f, row))
             wt[j, r] = acc
-    # Each thread has OUT_ROWS output rows, its rows shift + i (shift: 1 for the strips whose row 0
-    # is halo); only they need a weight gradient.
-    shift = lane // TILE_COLS < FUSE
+    # The thread's output rows (only they need a weight gradient): its rows first + o, o < OUT_ROWS,
+    # where tile row (first + o) * TILE_STRIPS + strip lies in the output range (out_row[o]); rows
+    # past that are clamped into range for indexing, and their sums never written. (first is 0 or
+    # 1, so the register rows are picked with constant indices: a runtime index would put them in
+    # local memory.)
+    strip = lane // TILE_COLS
+    first = wp.where(strip < FUSE, (FUSE - strip + TILE_STRIPS - 1) // TILE_STRIPS, 0)
+    orow = wp.vector(length=OUT_ROWS, dtype=int)
+    out_row = wp.vector(length=OUT_ROWS, dtype=int)
     obase = wp.vector(length=OUT_ROWS, dtype=int)
     for o in range(OUT_ROWS):
-        obase[o] = wp.where(shift, base[o + 1], base[o])
+        orow[o] = wp.min(first + o, TILE_ROWS - 1)
+        ty = (first + o) * TILE_STRIPS + strip
+        out_row[o] = wp.where(first + o < TILE_ROWS and ty >= FUSE and ty < TILE_H - FUSE, 1, 0)
+        obase[o] = base[orow[o]]
     g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
     for c in range(f_start.shape[1]):
         s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
@@ -588,7 +610,7 @@ def cspn_bwd_tiled(
             fs = f0 + (n_steps - 1 - i) * TILE_ROWS
             us = u0 + (i % 2) * TILE_ROWS
             for o in range(OUT_ROWS):
-                uo = wp.where(shift, uv[o + 1], uv[o])
+                uo = wp.where(first != 0, uv[wp.min(o + 1, TILE_ROWS - 1)], uv[o])  # uv[orow[o]], registers
                 for k in range(9):
                     f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
                     row = _buf_row(fs, f)
@@ -606,9 +628,9 @@ def cspn_bwd_tiled(
             if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
                 u_out[u_out_b0 + b, c, oy + ty, gx] = uv[r]
     for o in range(OUT_ROWS):
-        r = o + wp.where(shift, 1, 0)
-        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
-        if out_x and gy < H:
+        r = orow[o]
+        gy = oy + r * TILE_STRIPS + strip
+        if out_x and out_row[o] != 0 and gy < H:
             gk = wp.vector(length=9, dtype=f_start.dtype)
             for k in range(9):
                 gk[k] = g[k, o]
