@@ -7,8 +7,8 @@
 #        ncu's full sections and per-instruction stall counters of the tiled CSPN kernels
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
-#   bash bench/gpu_sitting.sh c : a short sitting: the GPU tests of $TESTS within $TESTS_S, the CSPN
-#        tile geometries compared (4 and 2 pixels per thread), then part b's bench_all with $BENCH_ARGS
+#   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
+#        $TESTS within $TESTS_S, the CSPN tile geometries compared (4 and 2 pixels per thread)
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
@@ -61,7 +61,5 @@ c)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-120} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
   cspn_tiles
-  timeout ${BENCH_S:-400} python3 bench/bench_all.py --out "$OUT" --budget-s ${BUDGET_S:-300} ${BENCH_ARGS:-} 2>&1 \
-    | tee "$OUT/bench.log" | tail -70
   ;;
 esac
