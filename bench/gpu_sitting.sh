@@ -18,7 +18,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 # The tiled CSPN kernels with 4 and 2 pixels per thread (320- / 640-thread blocks), one process each.
 cspn_tiles() {
   for tr in 4 2; do
-    MOVINGINDOOR_CSPN_TILE_ROWS=$tr timeout 150 python3 bench/bench_cspn.py --sizes ${CSPN_SIZES:-8x192x256,4x480x640} \
+    MOVINGINDOOR_CSPN_TILE_ROWS=$tr timeout ${CSPN_S:-150} python3 bench/bench_cspn.py --sizes ${CSPN_SIZES:-8x192x256,4x480x640} \
       --impls warp+graph --reps 40 2>&1 | grep -E "graph|rror" | sed "s/^/[${tr} pixels per thread] /" \
       | tee -a "$OUT/cspn_tiles.log"
   done
