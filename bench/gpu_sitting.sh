@@ -8,7 +8,8 @@
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 #   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
-#        $TESTS within $TESTS_S, the CSPN tile geometries compared (4 and 2 pixels per thread)
+#        $TESTS within $TESTS_S, the CSPN tile geometries compared (4 and 2 pixels per thread; part t
+#        alone; NO_TILES=1 skips them)
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
@@ -23,7 +24,7 @@ cspn_tiles() {
       | tee -a "$OUT/cspn_tiles.log"
   done
 }
-case ${1:?part: a | b | c} in
+case ${1:?part: a | b | c | t} in
 a)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-260} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
@@ -60,6 +61,9 @@ b)
 c)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-120} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+  [ -n "${NO_TILES:-}" ] || cspn_tiles
+  ;;
+t)
   cspn_tiles
   ;;
 esac
