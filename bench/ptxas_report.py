@@ -68,6 +68,8 @@ def report(module, arch: int, work: Path, isa: str) -> list[dict]:
             cur = {"kernel": m.group(1).replace("_cuda_kernel_forward", "")}
             rows.append(cur)
         elif cur is not None:
+            if m := re.search(r"(\d+) bytes stack frame", line):
+                cur["stack"] = int(m.group(1))
             if m := re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", line):
                 cur["spill_st"], cur["spill_ld"] = int(m.group(1)), int(m.group(2))
             if m := re.search(r"Used (\d+) registers.*?(\d+) bytes smem", line):
@@ -87,14 +89,14 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="", help="report only kernels whose name contains this")
     args = p.parse_args(argv)
     isa = _ptxas_version()
-    print(f"{'kernel':<44} {'dtype':<8} {'regs':>5} {'spill st/ld (B)':>16} {'static smem':>12}")
+    print(f"{'kernel':<44} {'dtype':<8} {'regs':>5} {'stack (B)':>9} {'spill st/ld (B)':>16} {'static smem':>12}")
     with tempfile.TemporaryDirectory() as tmp:
         for name, module in modules():
             for row in report(module, args.arch, Path(tmp), isa):
                 if args.only and args.only not in row["kernel"]:
                     continue
                 spill = f"{row.get('spill_st', 0)}/{row.get('spill_ld', 0)}"
-                print(f"{row['kernel']:<44} {row['dtype']:<8} {row.get('regs', '?'):>5} {spill:>16} "
+                print(f"{row['kernel']:<44} {row['dtype']:<8} {row.get('regs', '?'):>5} {row.get('stack', 0):>9} {spill:>16} "
                       f"{row.get('smem_static', '?'):>12}")
     return 0
 
