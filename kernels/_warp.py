@@ -90,7 +90,8 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
     ``inputs`` may hold torch tensors (passed zero-copy as array descriptors), descriptors made by
     :func:`to_wp`, or plain scalars / Warp values. A generic (``wp.Float``) kernel runs its
     overload for ``dtype`` (default: the first tensor's). ``block_dim`` set: a tiled launch
-    (``wp.launch_tiled``) with that many threads per block.
+    (``wp.launch_tiled``) with that many threads per block (on the CPU without
+    ``wp.config.enable_cpu_blocks``, where a block is one thread, with one).
 
     This is the hot path of every op (one call per kernel launch), so it does the least Python
     work that keeps it safe: one pass over the arguments, device and dtype compared per tensor.
@@ -122,6 +123,10 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
         dev = stream.device
     else:
         stream, dev = None, "cpu"
+        if block_dim is not None and not wp.config.enable_cpu_blocks:
+            # Without cooperative CPU blocks every lane of a tiled launch runs as a block of its own
+            # (wp.block_dim() == 1): launch one lane per block, or each lane repeats the block's work.
+            block_dim = 1
     _replay(k_, tuple(dim), inputs, dev, stream, block_dim)
 
 
