@@ -82,11 +82,13 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   of these loops (spilled setup values are reloaded once per channel: 27 in the forward, 21 in
   the backward). Forward 96 registers (2 blocks of 10 warps per SM), backward 168 (1 block).
   float64 (gradcheck) spills inside its loops too: correct, not tuned.
-* Expected H100 time (shared-load bound, ~1 warp load per clock per SM, 512 blocks at this size):
+* Estimated from the shared-load counts (~1 warp load per clock per SM, 512 blocks at this size):
   forward ~8 us per launch (288 loads per thread), backward ~20-25 us per launch (~1050 loads per
-  thread), so fwd + bwd ~0.13 ms of GPU time plus launch gaps. Eagerly, the host side (8 launches,
-  15 ``wp.from_torch`` conversions, two custom-op dispatches) is of the same order; CUDA-graph
-  replay removes it. Unmeasured here (no GPU): ``bench/bench_cspn.py`` compares the variants.
+  thread), fwd + bwd ~0.13 ms. Measured on an H100 (ncu, 4 pixels per thread): forward 38-43 us
+  and backward 110-155 us per launch, 0.78 ms fwd + bwd graph-replayed (BENCHMARKS.md): the
+  kernels run 4-6x slower than their loads predict, at 30 % (forward) and 16 % (backward) of the
+  warps active and stalled mostly at the barriers. 2 pixels per thread (above) doubles the warps;
+  ``bench/gpu_sitting.sh a`` records ncu's per-instruction stall counters of both kernels.
 """
 from __future__ import annotations
 
