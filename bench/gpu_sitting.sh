@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
-# The measuring of one GPU sitting, in two calls of at most 10 minutes each (results under $OUT).
+# The measuring of one GPU sitting, in calls of at most 10 minutes each (results under $OUT); each
+# part's timeouts add up to less than that.
 # On the lent machine, after the three .wpc transfers (see README):
 #   bash bench/gpu_sitting.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
-#        CUDA-graph capture tests), with SWEEP=1 the CSPN launch-bounds settings compared (bench_cspn),
-#        per-op kernel/host profiles (bench/profile_ops.py), ncu counters of every Warp kernel, and
-#        ncu's full sections and per-instruction stall counters of the tiled CSPN kernels
+#        CUDA-graph capture tests, within $TESTS_S), per-op kernel/host profiles (bench/profile_ops.py),
+#        ncu counters of every Warp kernel, and ncu's full sections and per-instruction stall
+#        counters of the tiled CSPN kernels
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 #   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
-#        $TESTS within $TESTS_S, the CSPN tile geometries compared (4 and 2 pixels per thread; part t
-#        alone; NO_TILES=1 skips them)
+#        $TESTS within $TESTS_S, then part t (NO_TILES=1 skips it)
+#   bash bench/gpu_sitting.sh t : the CSPN tile geometries compared (4 and 2 pixels per thread,
+#        $CSPN_SIZES), with SWEEP=1 also the launch-bounds settings (blocks per SM)
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
@@ -26,25 +28,17 @@ cspn_tiles() {
 }
 case ${1:?part: a | b | c | t} in
 a)
-  MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-260} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
+  MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-200} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
-  if [ -n "${SWEEP:-}" ]; then
-    cspn_tiles
-    for fb in 2:1 2:2 3:1; do
-      MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \
-        python3 bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --reps 40 2>&1 \
-        | grep -E "graph|rror" | sed "s/^/[fwd ${fb%:*} bwd ${fb#*:} blocks\/SM] /" | tee -a "$OUT/cspn_blocks.log"
-    done
-  fi
-  timeout 90 python3 bench/profile_ops.py --size 8x192x256 --iters 30 --out "$OUT" 2>&1 | grep "^==" | tee "$OUT/profile.log"
+  timeout 60 python3 bench/profile_ops.py --size 8x192x256 --iters 30 --out "$OUT" 2>&1 | grep "^==" | tee "$OUT/profile.log"
   M=$(python3 -c "from bench.profile_ops import NCU_METRICS; print(NCU_METRICS)")
-  timeout ${NCU_S:-120} ncu --clock-control none --target-processes all -k "regex:cuda_kernel_forward" --launch-count 80 \
+  timeout ${NCU_S:-110} ncu --clock-control none --target-processes all -k "regex:cuda_kernel_forward" --launch-count 80 \
     --metrics "$M" --csv --log-file "$OUT/ncu.csv" python3 bench/profile_ops.py --size 8x192x256 --iters 1 --no-profile \
     > "$OUT/ncu_run.log" 2>&1
   python3 bench/profile_ops.py --ncu-summary "$OUT/ncu.csv" | tee "$OUT/ncu_summary.txt"
   # Where the CSPN kernels stall: the full section set and the per-SASS-instruction source counters
   # of one tiled forward and one tiled backward launch, as text.
-  timeout ${NCU_CSPN_S:-150} ncu --clock-control none --set full -k "regex:cspn_(fwd|bwd)_tiled" --launch-count 2 \
+  timeout ${NCU_CSPN_S:-120} ncu --clock-control none --set full -k "regex:cspn_(fwd|bwd)_tiled" --launch-count 2 \
     -f -o /tmp/cspn_full python3 bench/profile_ops.py --size 8x192x256 --iters 1 --no-profile --only cspn_propagate \
     --impls warp > "$OUT/ncu_cspn_run.log" 2>&1
   if [ -f /tmp/cspn_full.ncu-rep ]; then
@@ -65,5 +59,12 @@ c)
   ;;
 t)
   cspn_tiles
+  if [ -n "${SWEEP:-}" ]; then  # the launch bounds (blocks per SM the compiler must fit), default tiles
+    for fb in 2:1 2:2 3:1; do
+      MOVINGINDOOR_CSPN_FWD_BLOCKS=${fb%:*} MOVINGINDOOR_CSPN_BWD_BLOCKS=${fb#*:} timeout 60 \
+        python3 bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --reps 40 2>&1 \
+        | grep -E "graph|rror" | sed "s/^/[fwd ${fb%:*} bwd ${fb#*:} blocks\/SM] /" | tee -a "$OUT/cspn_blocks.log"
+    done
+  fi
   ;;
 esac

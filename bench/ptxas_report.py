@@ -9,8 +9,8 @@ This is how a kernel change is checked for register pressure before a GPU lease.
     PYTHONPATH=. python bench/ptxas_report.py --only cspn_bwd   # kernels whose name contains this
 
 Needs ``ptxas`` (a CUDA toolkit) on PATH; Warp's NVRTC may emit a newer PTX ISA than that ptxas
-reads, in which case the ``.version`` line is lowered to ptxas's (PTX of one major version differs
-little; a real incompatibility shows as a ptxas error).
+reads, in which case the ``.version`` line is lowered to the one ptxas names in its refusal (PTX
+of one major version differs little; a real incompatibility shows as a ptxas error).
 """
 from __future__ import annotations
 
@@ -20,15 +20,6 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-
-
-def _ptxas_version() -> str:
-    out = subprocess.run(["ptxas", "--version"], capture_output=True, text=True).stdout
-    m = re.search(r"release (\d+)\.(\d+)", out)
-    if not m:
-        raise RuntimeError(f"cannot read ptxas's version from {out!r}")
-    major, minor = int(m.group(1)), int(m.group(2))
-    return f"{major - 4}.{minor}"  # CUDA 12.x reads PTX ISA 8.x, CUDA 13.x reads 9.x
 
 
 def modules():
@@ -45,7 +36,7 @@ def modules():
     return list(seen.values())
 
 
-def report(module, arch: int, work: Path, isa: str) -> list[dict]:
+def report(module, arch: int, work: Path) -> list[dict]:
     import warp._src.context as ctx
     from warp._src.build import build_cuda
 
@@ -55,10 +46,15 @@ def report(module, arch: int, work: Path, isa: str) -> list[dict]:
     ptx = work / "m.ptx"
     build_cuda(str(cu), arch, str(ptx), pch_dir=None, use_precompiled_headers=False)
     text = ptx.read_bytes().replace(b"\0", b"").decode()
-    text = re.sub(r"^\.version \S+", f".version {isa}", text, count=1, flags=re.M)
-    ptx.write_text(text)
-    r = subprocess.run(["ptxas", f"-arch=sm_{arch}", "-v", str(ptx), "-o", str(work / "m.cubin")],
-                       capture_output=True, text=True)  # fmt: skip
+    for _ in range(2):
+        ptx.write_text(text)
+        r = subprocess.run(["ptxas", f"-arch=sm_{arch}", "-v", str(ptx), "-o", str(work / "m.cubin")],
+                           capture_output=True, text=True)  # fmt: skip
+        # A newer PTX ISA than this ptxas reads: lower the .version line to the one it names, once.
+        m = re.search(r"current version is '(\d+\.\d+)'", r.stderr)
+        if r.returncode == 0 or not m:
+            break
+        text = re.sub(r"^\.version \S+", f".version {m.group(1)}", text, count=1, flags=re.M)
     if r.returncode != 0:
         raise RuntimeError(f"ptxas failed on {module.name}: {r.stderr[-2000:]}")
     rows, cur = [], None
@@ -88,11 +84,10 @@ def main(argv=None) -> int:
     p.add_argument("--arch", type=int, default=90, help="SM version (90: H100/H200)")
     p.add_argument("--only", default="", help="report only kernels whose name contains this")
     args = p.parse_args(argv)
-    isa = _ptxas_version()
     print(f"{'kernel':<44} {'dtype':<8} {'regs':>5} {'stack (B)':>9} {'spill st/ld (B)':>16} {'static smem':>12}")
     with tempfile.TemporaryDirectory() as tmp:
         for name, module in modules():
-            for row in report(module, args.arch, Path(tmp), isa):
+            for row in report(module, args.arch, Path(tmp)):
                 if args.only and args.only not in row["kernel"]:
                     continue
                 spill = f"{row.get('spill_st', 0)}/{row.get('spill_ld', 0)}"

@@ -99,24 +99,38 @@ def launch(kernel, dim, inputs, device: torch.device, dtype: torch.dtype | None 
     Raises:
         ValueError: a tensor argument is not on ``device``, not in ``dtype`` or not of its array's
             rank (a kernel handed a pointer to another device's memory would crash, one of another
-            dtype or rank read garbage or past the end).
+            dtype or rank read garbage or past the end), a tensor where the kernel takes a scalar, or
+            a wrong number of arguments.
+        TypeError: an array argument that is neither a tensor nor a :func:`to_wp` descriptor.
     """
     if not isinstance(device, torch.device):
         device = torch.device(device)
     specs = _ARRAY_SPECS.get(kernel)
     if specs is None:
         specs = _ARRAY_SPECS[kernel] = _array_specs(kernel)
+    if len(inputs) != len(specs):
+        # A replayed launch would keep the missing arguments of the previous call.
+        raise ValueError(f"Warp kernel {kernel.key} takes {len(specs)} arguments, got {len(inputs)}")
     for k, a in enumerate(inputs):
+        ndim, want = specs[k]
         if isinstance(a, torch.Tensor):
-            ndim, want = specs[k] if k < len(specs) else (None, None)
+            if ndim is None:
+                _bad_argument(kernel, k, a, device, want, ndim)
             if want is None:
                 if dtype is None:
                     dtype = a.dtype
                 want = dtype
             # The descriptors carry no dtype and Warp does not check them: a tensor of another dtype
             # or rank would be read as this kernel's floats (garbage, or past its end).
-            if a.device != device or a.dtype != want or (ndim is not None and a.dim() != ndim):
+            if a.device != device or a.dtype != want or a.dim() != ndim:
                 _bad_argument(kernel, k, a, device, want, ndim)
+        elif ndim is not None and not isinstance(a, ctypes.Structure):
+            raise TypeError(
+                f"Warp kernel {kernel.key} takes a {ndim}-D array (a tensor or a to_wp descriptor) for "
+                f"{kernel.adj.args[k].label}, got {type(a).__name__}"
+            )
+    if 0 in dim:  # nothing to run (wp.launch returns no record for an empty launch)
+        return
     k_ = _OVERLOADS.get((kernel, dtype), kernel)
     if device.type == "cuda":
         stream = _warp_stream(device)
@@ -178,12 +192,13 @@ def _replay(kernel, dim: tuple, inputs, dev, stream, block_dim: int | None) -> N
         elif isinstance(a, ctypes.Structure):  # a descriptor from to_wp
             cmd.set_param_at_index_from_ctype(i, a)
             layouts[i] = None
-        elif isinstance(a, (bool, int, float)):
+        elif isinstance(a, (bool, int, float)):  # launch() let only scalar parameters get here
             cmd.set_param_at_index_from_ctype(i, a)
         elif type(a) in _WP_SCALARS:  # scalar(): wp.float32(v) / wp.float64(v)
             cmd.set_param_at_index_from_ctype(i, a.value)
-        else:  # another Warp value: Warp packs it
+        else:  # another Warp value: Warp packs (and checks) it, into a parameter that is not ours
             cmd.set_param_at_index(i, a)
+            layouts[i] = None
     cmd.launch(stream)
 
 
@@ -195,7 +210,9 @@ def _bad_argument(kernel, k: int, a: torch.Tensor, device: torch.device, dtype: 
             f"Warp kernel {kernel.key} launches on {device} but its argument {name} has {_describe(a)}; "
             f"put every tensor on one device"
         )
-    if ndim is not None and a.dim() != ndim:
+    if ndim is None:
+        raise ValueError(f"Warp kernel {kernel.key} takes a scalar for {name}, got a tensor of {_describe(a)}")
+    if a.dim() != ndim:
         raise ValueError(f"Warp kernel {kernel.key} takes a {ndim}-D array for {name}, got {_describe(a)}")
     raise ValueError(
         f"Warp kernel {kernel.key} takes {dtype} for {name}, got {_describe(a)}; "

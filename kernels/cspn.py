@@ -68,7 +68,8 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
 * Registers (bench/ptxas_report.py, sm_90, float32): with 4 pixels per thread the forward takes 96
   and the backward 168 (1 block of 10 warps per SM, ncu: 16 % of the warps active, stalled at the
   barriers); with 2 pixels per thread (640-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=2) 48 and 96:
-  twice the warps per SM for both kernels, same shared memory per block.
+  twice the warps per SM for both kernels, about the same shared memory per block (the two padding
+  rows are a block wide: +3 % backward, +20 % forward).
 * ``tiled``: a launch reads affinity, mask, seeds and the state of its tile once (13 floats per
   pixel and the 1.67x of the halo: ~34 MB, ~21 MB of it distinct and L2-resident across the
   launches of one call) and writes one state (3.1 MB); the 4 steps run in shared memory. Fwd + bwd

@@ -2,7 +2,8 @@
 
 Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) runs in a fixed
 order (per-thread partials in Warp, reduced over the threads by torch), and the backwards are
-written in gather form, so forward and backward are deterministic. Neither op synchronises with the host, so both can be captured in a CUDA graph.
+written in gather form, so forward and backward are deterministic. Neither op synchronises with
+the host, so both can be captured in a CUDA graph.
 """
 from __future__ import annotations
 
@@ -147,7 +148,7 @@ def _mask_arg(mask: torch.Tensor | None, pred: torch.Tensor) -> tuple[torch.Tens
 def _berhu(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None, threshold: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Returns (loss, c, count) with c and count (>= 1) shape (1,), kept for the backward."""
+    """Returns (loss, c, count) with c and count (>= 1 for a non-empty pred) shape (1,), kept for the backward."""
     B, C, H, W = pred.shape
     # The kernels read flat views, so the shapes are checked here too (a direct op call skips
     # berhu()'s checks; a smaller target or mask would be read past its end).
@@ -155,7 +156,9 @@ def _berhu(
         raise ValueError(f"berhu: target must have pred's shape {tuple(pred.shape)}, got {_describe(target)}")
     if mask is not None and (mask.dim() != 4 or mask.shape[0] != B or mask.shape[1] not in (1, C)
                              or mask.shape[2:] != pred.shape[2:]):  # fmt: skip
-        raise ValueError(f"berhu takes a 4-D array for mask, (B, 1 or C, H, W) with pred's B, H, W, got {_describe(mask)}")
+        raise ValueError(
+            f"berhu takes a 4-D array for mask, (B, 1 or C, H, W) with pred's B, H, W, got {_describe(mask)}"
+        )
     m, has_mask = _mask_arg(mask, pred)
     n = pred.numel()
     T = max(1, -(-n // BERHU_EPT))
@@ -166,7 +169,7 @@ def _berhu(
     c = (threshold * part_max.amax()).reshape(1)
     if mask is None:
         count = pred.new_full((1,), float(n))
-    else:  # int32 partial counts, summed in int64: exact
+    else:  # int32 partial counts summed in int64 (exact), then in pred's dtype (float32: exact to 2^24)
         count = part_count.sum().to(pred.dtype).clamp_min(1).reshape(1)
     part_sum = pred.new_empty((T,))
     launch(berhu_sum, (T,), [*flat, c, part_sum], pred.device)

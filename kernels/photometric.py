@@ -4,8 +4,9 @@ Two implementations of each op, chosen per call by the module setting ``VARIANT`
 same per-window expressions in the same order (bitwise-equal results on the CPU backend):
 
 ``rows`` (the default): one thread per column of ``ROWS`` = 8 output rows, sliding the 3x3 window
-down the column with the last rows' pixels in registers, so each input pixel is read from memory
-about (ROWS + 2) / ROWS times per thread instead of 9 times.
+down the column with the last rows' pixels in registers: the forward loads 3 (ROWS + 2) / ROWS =
+3.75 pixels of each image per output instead of 9, the backward 5 (ROWS + 4) / ROWS = 7.5 (plus the
+upstream gradients) instead of the statistics buffer's 36 and the images' 9.
 
 * ``ssim_fwd_rows`` / ``photometric_fwd_rows``  the forward (photometric: all channels, one output).
 * ``ssim_bwd_rows``  the whole backward in one kernel: each thread recomputes the statistics of the
@@ -444,7 +445,8 @@ def _backward(
     grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, scale: float, l1_scale: float, rows: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The gradients of both images, by the ``rows`` kernel or the ``pixel`` pair (``rows``: the
-    variant the forward ran, recorded at the forward, so a later change of ``VARIANT`` cannot mix them)."""
+    variant of the forward, recorded when it runs eagerly or, under torch.compile, when it is traced;
+    the two variants compute the same values, so a mix would change only the speed)."""
     B, C, H, W = x.shape
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
     grad_x = torch.empty_like(x)

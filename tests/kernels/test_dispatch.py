@@ -231,3 +231,37 @@ def test_launch_replay_sets_every_argument():
             args = [_warp.to_wp(t) for t in args]
         _warp.launch(backproject_fwd, (B, H, W), args, depth.device, dtype=depth.dtype)
         torch.testing.assert_close(points, expected(depth, K_inv), rtol=1e-12, atol=1e-12)
+
+
+@_warp.wp.kernel(enable_backward=False)
+def _scaled_sum(v: _warp.wp.vec3d, s: float, x: _warp.wp.array2d(dtype=_warp.wp.float64),
+                out: _warp.wp.array1d(dtype=_warp.wp.float64)):  # fmt: skip
+    i = _warp.wp.tid()
+    out[i] = _warp.wp.float64(s) * (v[0] * x[i, 0] + v[1] * x[i, 1] + v[2] * x[i, 2])
+
+
+def test_launch_replay_scalars_and_warp_values():
+    """Float, Warp-vector and tensor arguments of repeated launches all reach the kernel."""
+    for n, s, v in ((5, 2.0, (1.0, 2.0, 3.0)), (5, -1.0, (0.5, 0.0, 1.0)), (7, 3.0, (2.0, 1.0, 0.0))):
+        x = _r(n, 3)
+        out = torch.empty(n, dtype=torch.float64)
+        _warp.launch(_scaled_sum, (n,), [_warp.wp.vec3d(*v), s, x, out], x.device, dtype=torch.float64)
+        torch.testing.assert_close(out, s * (x @ torch.tensor(v, dtype=torch.float64)), rtol=1e-6, atol=1e-12)
+
+
+def test_launch_refuses_misplaced_arguments():
+    """What a replayed launch could not tell apart is refused before it: a tensor where the kernel
+    takes a scalar, a number where it takes an array, a wrong argument count; an empty launch is a
+    no-op."""
+    x, out = _r(4, 3), torch.empty(4, dtype=torch.float64)
+    v = _warp.wp.vec3d(1.0, 1.0, 1.0)
+    _warp.launch(_scaled_sum, (4,), [v, 1.0, x, out], x.device, dtype=torch.float64)
+    with pytest.raises(ValueError, match="takes a scalar for s, got a tensor"):
+        _warp.launch(_scaled_sum, (4,), [v, torch.tensor(1.0, dtype=torch.float64), x, out], x.device)
+    with pytest.raises(TypeError, match="takes a 2-D array .* for x, got int"):
+        _warp.launch(_scaled_sum, (4,), [v, 1.0, 3, out], x.device, dtype=torch.float64)
+    with pytest.raises(ValueError, match="takes 4 arguments, got 3"):
+        _warp.launch(_scaled_sum, (4,), [v, 1.0, x], x.device, dtype=torch.float64)
+    before = out.clone()
+    _warp.launch(_scaled_sum, (0,), [v, 2.0, x, out], x.device, dtype=torch.float64)
+    assert torch.equal(out, before)

@@ -147,7 +147,15 @@ def test_berhu_nan_sticks_within_a_thread(nan_first):
     pred, target = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
     pred[0 if nan_first else T], pred[T if nan_first else 0] = float("nan"), 1e6
     pred, target = (t.reshape(3, 5, 7, 11).to(DEVICE) for t in (pred, target))
-    assert torch.isnan(berhu(pred, target)) and torch.isnan(berhu_ref(pred, target))
+    from kernels.losses import _berhu
+
+    loss, c, _ = _berhu(pred, target, None, 0.2)
+    assert torch.isnan(c).all(), "the threshold c = 0.2 max|d| must be NaN (the sum alone would be NaN anyway)"
+    assert torch.isnan(loss) and torch.isnan(berhu_ref(pred, target))
+    # With c NaN every element's gradient is NaN, as in the reference (a finite c would give one NaN).
+    g = torch.autograd.grad(berhu(pred.requires_grad_(), target), pred)[0]
+    g_ref = torch.autograd.grad(berhu_ref(pred, target), pred)[0]
+    assert torch.equal(torch.isnan(g), torch.isnan(g_ref)) and torch.isnan(g).all()
 
 
 def test_berhu_compiles_without_graph_breaks():
