@@ -211,7 +211,7 @@ def test_berhu_ref_is_zero_at_threshold_zero():
 def test_launch_replay_sets_every_argument():
     """Repeated launches of one kernel replay one recorded wp.Launch: each call's tensors, whether
     laid out as the previous call's (only the data pointer changes), with other strides or shapes,
-    or passed as prebuilt descriptors, and its scalars must reach the kernel (against torch)."""
+    or passed as prebuilt descriptors, must reach the kernel (against torch; scalars: the next test)."""
     from kernels.geometry import backproject_fwd
 
     def expected(depth, K_inv):
