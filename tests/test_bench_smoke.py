@@ -136,3 +136,14 @@ def test_ncu_summary_one_line_per_kernel(tmp_path):
     (tmp_path / "ncu.csv").write_text(body)
     assert profile_ops.ncu_summary(str(tmp_path / "ncu.csv")) == [
         "k_a ns=1,200 | sm__warps_active%=15.5", "k_b registers_per_thread=96"]
+
+
+def test_bench_host_times_every_op_both_ways(tmp_path):
+    """bench/bench_host.py (host time of eager op calls) at a tiny size: one row per op with a
+    positive time for the Warp op and for its reference, and the JSON written."""
+    from bench import bench_host, profile_ops
+
+    rows = bench_host.main(["--reps", "2", "--rounds", "1", "--out", str(tmp_path)])
+    assert [r["op"] for r in rows] == list(profile_ops.make_cases(1, 6, 8, torch.device("cpu")))
+    assert all(r["warp_us"] > 0 and r["torch_us"] > 0 for r in rows)
+    assert len(list(tmp_path.glob("host_cpu_*.json"))) == 1
