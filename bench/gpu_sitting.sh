@@ -9,7 +9,8 @@
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 #   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
-#        $TESTS within $TESTS_S, then part t (NO_TILES=1 skips it)
+#        $TESTS within $TESTS_S, the host time of eager op calls (bench_host.py), then part t
+#        (NO_TILES=1 skips it)
 #   bash bench/gpu_sitting.sh t : the CSPN tile geometries compared (4 and 2 pixels per thread,
 #        $CSPN_SIZES), with SWEEP=1 also the launch-bounds settings (blocks per SM)
 set -uo pipefail
@@ -55,6 +56,7 @@ b)
 c)
   MOVINGINDOOR_TEST_DEVICE=cuda timeout ${TESTS_S:-120} python3 -m pytest -q -p no:cacheprovider ${TESTS:-tests/kernels} \
     2>&1 | tee "$OUT/gpu_tests.log" | tail -6
+  timeout 60 python3 bench/bench_host.py --device cuda --out "$OUT" 2>&1 | tail -12 | tee "$OUT/host.log"
   [ -n "${NO_TILES:-}" ] || cspn_tiles
   ;;
 t)
