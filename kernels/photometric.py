@@ -445,8 +445,7 @@ def _backward(
     grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, scale: float, l1_scale: float, rows: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The gradients of both images, by the ``rows`` kernel or the ``pixel`` pair (``rows``: the
-    variant of the forward, recorded when it runs eagerly or, under torch.compile, when it is traced;
-    the two variants compute the same values, so a mix would change only the speed)."""
+    forward op's own argument, so the backward runs the forward's variant)."""
     B, C, H, W = x.shape
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
     grad_x = torch.empty_like(x)
@@ -468,11 +467,13 @@ def _backward(
 
 
 @warp_op("ssim")
-def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def _ssim(x: torch.Tensor, y: torch.Tensor, rows: bool) -> torch.Tensor:
+    """``rows``: the ``rows`` kernels (else ``pixel``), an argument so that the forward and its
+    backward run one variant, eagerly and as traced by torch.compile alike."""
     B, C, H, W = x.shape
     out = torch.empty_like(x)
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
-    if _use_rows():
+    if rows:
         launch(ssim_fwd_rows, (B, C, -(-H // ROWS), W), [x, y, c1, c2, out], x.device)
     else:
         launch(ssim_fwd, (B, C, H, W), [x, y, c1, c2, out], x.device)
@@ -480,7 +481,7 @@ def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 @_ssim.register_fake
-def _(x, y):
+def _(x, y, rows):
     return torch.empty_like(x)
 
 
@@ -497,13 +498,14 @@ def _(grad, x, y, rows):
 
 
 def _ssim_setup(ctx, inputs, output):
-    ctx.save_for_backward(*inputs)
-    ctx.rows = _use_rows()
+    x, y, rows = inputs
+    ctx.save_for_backward(x, y)
+    ctx.rows = rows
 
 
 def _ssim_grad(ctx, grad):
     x, y = ctx.saved_tensors
-    return _ssim_backward(grad.contiguous(), x, y, ctx.rows)
+    return *_ssim_backward(grad.contiguous(), x, y, ctx.rows), None
 
 
 _ssim.register_autograd(_ssim_grad, setup_context=_ssim_setup)
@@ -533,7 +535,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         bit-reproducible.
     """
     x, y = _check_pair("x", x, "y", y)
-    return _ssim(x, y)
+    return _ssim(x, y, _use_rows())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -541,12 +543,12 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 @warp_op("photometric_error")
-def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float) -> torch.Tensor:
+def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float, rows: bool) -> torch.Tensor:
     B, C, H, W = target.shape
     out = target.new_empty((B, 1, H, W))
     dt = target.dtype
     args = [target, warped, scalar(SSIM_C1, dt), scalar(SSIM_C2, dt), scalar(alpha, dt), scalar(1 - alpha, dt), out]
-    if _use_rows():
+    if rows:
         launch(photometric_fwd_rows, (B, -(-H // ROWS), W), args, target.device)
     else:
         launch(photometric_fwd, (B, H, W), args, target.device)
@@ -554,7 +556,7 @@ def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float)
 
 
 @_photometric_error.register_fake
-def _(target, warped, alpha):
+def _(target, warped, alpha, rows):
     B, C, H, W = target.shape
     return target.new_empty((B, 1, H, W))
 
@@ -573,16 +575,16 @@ def _(grad, target, warped, alpha, rows):
 
 
 def _photometric_setup(ctx, inputs, output):
-    target, warped, alpha = inputs
+    target, warped, alpha, rows = inputs
     ctx.save_for_backward(target, warped)
     ctx.alpha = alpha
-    ctx.rows = _use_rows()
+    ctx.rows = rows
 
 
 def _photometric_grad(ctx, grad):
     target, warped = ctx.saved_tensors
     grad_target, grad_warped = _photometric_error_backward(grad.contiguous(), target, warped, ctx.alpha, ctx.rows)
-    return grad_target, grad_warped, None
+    return grad_target, grad_warped, None, None
 
 
 _photometric_error.register_autograd(_photometric_grad, setup_context=_photometric_setup)
@@ -609,7 +611,7 @@ def photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float =
         isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha)
     ):
         raise TypeError(f"alpha must be a finite float, got {alpha!r} ({type(alpha).__name__})")
-    return _photometric_error(target, warped, float(alpha))
+    return _photometric_error(target, warped, float(alpha), _use_rows())
 
 
 # One module build for both float dtypes (instead of one rebuild per first launch of each).

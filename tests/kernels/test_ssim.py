@@ -195,12 +195,13 @@ def test_backward_bitwise_reproducible(op):
 def test_custom_op_registration(variant):
     """Schema, fake (meta) kernels, autograd registration and AOT dispatch of the four custom ops."""
     a, b = make_inputs(2, 3, 4, 5, dtype=torch.float64)
-    torch.library.opcheck(_ssim.op, (a, b))
-    torch.library.opcheck(_photometric_error.op, (a, b, 0.85))
+    rows = variant == "rows"
+    torch.library.opcheck(_ssim.op, (a, b, rows))
+    torch.library.opcheck(_photometric_error.op, (a, b, 0.85, rows))
     a, b = a.detach(), b.detach()
-    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b, variant == "rows"))
+    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b, rows))
     grad = torch.randn(2, 1, 4, 5, dtype=a.dtype).to(DEVICE)
-    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85, variant == "rows"))
+    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85, rows))
 
 
 def _bad_inputs():
@@ -235,3 +236,25 @@ def test_bad_inputs(op, args, kwargs, error, match):
 def test_device_mismatch(op):
     with pytest.raises(ValueError, match=r" is on cuda"):
         OPS[op][0](torch.rand(1, 1, 4, 4), torch.rand(1, 1, 4, 4, device="cuda"))
+
+
+@pytest.mark.parametrize("op", OPS)
+def test_backward_runs_the_forward_variant(op, monkeypatch):
+    """The variant is an argument of the forward op: a VARIANT changed between forward and backward
+    does not change which backward kernels run."""
+    launched = []
+    real_launch = photometric.launch
+    def spy(kernel, *args, **kwargs):
+        launched.append(kernel)
+        return real_launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(photometric, "launch", spy)
+    a, b = make_inputs(1, 3, 9, 7)
+    for fwd, other in (("rows", "pixel"), ("pixel", "rows")):
+        monkeypatch.setattr(photometric, "VARIANT", fwd)
+        out = OPS[op][0](a, b)
+        monkeypatch.setattr(photometric, "VARIANT", other)
+        launched.clear()
+        torch.autograd.grad(out, (a, b), torch.ones_like(out))
+        pixel = [photometric.ssim_bwd_stats, photometric.ssim_bwd_gather]
+        assert launched == ([photometric.ssim_bwd_rows] if fwd == "rows" else pixel)
