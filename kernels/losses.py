@@ -106,7 +106,7 @@ def berhu_sum(
         for k in range(BERHU_EPT):
             i = t + k * T
             if i < pred.shape[0]:
-                d, inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
+                d, _inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
                 s += wp.where(d <= cc, d, (d * d + cc * cc) / (pred.dtype(2.0) * cc))
     part_sum[t] = s
 
@@ -148,7 +148,8 @@ def _mask_arg(mask: torch.Tensor | None, pred: torch.Tensor) -> tuple[torch.Tens
 def _berhu(
     pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None, threshold: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Returns (loss, c, count) with c and count (>= 1 for a non-empty pred) shape (1,), kept for the backward."""
+    """Returns (loss, c, count) with c and count (>= 1 for a non-empty pred) shape (1,), kept for
+    the backward."""
     B, C, H, W = pred.shape
     # The kernels read flat views, so the shapes are checked here too (a direct op call skips
     # berhu()'s checks; a smaller target or mask would be read past its end).
@@ -232,9 +233,8 @@ def berhu(
     Three Warp kernels: the forward's two read pred, target and mask (the largest residual and the
     masked count, then the loss sum), each thread reducing BERHU_EPT elements, torch reducing the
     threads' partials; the backward is per element. Every reduction has a fixed order, so the op is
-    deterministic, and it
-    never synchronises with the host (c = 0 and the empty mask are handled on the device), so it
-    can be captured in a CUDA graph.
+    deterministic, and it never synchronises with the host (c = 0 and the empty mask are handled on
+    the device), so it can be captured in a CUDA graph.
 
     Args:
         pred: (B, C, H, W) prediction.

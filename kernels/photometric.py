@@ -201,6 +201,31 @@ def ssim_bwd_stats(
     gstat[b, 4 * c + 3, py, px] = g_xy
 
 
+@wp.func
+def _reads(q: int, d: int, n: int):
+    """How often the window at q + d (inside [0, n)) reads pixel q: twice where reflection padding
+    folds its far tap back onto q (the window at 0 reads 1 as rows -1 and 1; at n-1 it reads n-2
+    twice), else once."""
+    return 1 + wp.where(q == 1 and d == -1, 1, 0) + wp.where(q == n - 2 and d == 1, 1, 0)
+
+
+@wp.func
+def _pixel_grads(
+    a_mx: Any, a_my: Any, a_e: Any, a_xy: Any, xq: Any, yq: Any, l1_scale: Any, grad: Any, b: int, c: int, qy: int, qx: int
+):
+    """dL/dx(q), dL/dy(q) from the summed stat gradients of the windows reading q, plus the L1 term
+    ``l1_scale * grad[b, c, qy, qx] * sign(x - y)`` (the upstream gradient is not read at l1_scale 0)."""
+    two = type(xq)(2.0)
+    nine = type(xq)(9.0)
+    gx = (a_mx + two * xq * a_e + yq * a_xy) / nine
+    gy = (a_my + two * yq * a_e + xq * a_xy) / nine
+    if l1_scale != type(xq)(0.0):
+        s = l1_scale * grad[b, c, qy, qx] * _sign(xq - yq)
+        gx += s
+        gy -= s
+    return gx, gy
+
+
 @wp.kernel(enable_backward=False)
 def ssim_bwd_gather(
     gstat: wp.array4d(dtype=wp.Float),
@@ -223,28 +248,17 @@ def ssim_bwd_gather(
     for dy in range(-1, 2):
         py = qy + dy
         if py >= 0 and py < H:
-            # The window at row 0 reads row 1 twice (rows -1 and 1); the window at row H-1 reads
-            # row H-2 twice. Same for columns.
-            wy = 1 + wp.where(qy == 1 and dy == -1, 1, 0) + wp.where(qy == H - 2 and dy == 1, 1, 0)
+            wy = _reads(qy, dy, H)
             for dx in range(-1, 2):
                 px = qx + dx
                 if px >= 0 and px < W:
-                    wx = 1 + wp.where(qx == 1 and dx == -1, 1, 0) + wp.where(qx == W - 2 and dx == 1, 1, 0)
-                    m = x.dtype(wy * wx)
+                    m = x.dtype(wy * _reads(qx, dx, W))
                     a_mx += m * gstat[b, 4 * c + 0, py, px]
                     a_my += m * gstat[b, 4 * c + 1, py, px]
                     a_e += m * gstat[b, 4 * c + 2, py, px]
                     a_xy += m * gstat[b, 4 * c + 3, py, px]
-    xq = x[b, c, qy, qx]
-    yq = y[b, c, qy, qx]
-    two = x.dtype(2.0)
-    nine = x.dtype(9.0)
-    gx = (a_mx + two * xq * a_e + yq * a_xy) / nine
-    gy = (a_my + two * yq * a_e + xq * a_xy) / nine
-    if l1_scale != x.dtype(0.0):
-        s = l1_scale * grad[b, c % grad.shape[1], qy, qx] * _sign(xq - yq)
-        gx += s
-        gy -= s
+    gx, gy = _pixel_grads(a_mx, a_my, a_e, a_xy, x[b, c, qy, qx], y[b, c, qy, qx], l1_scale,
+                          grad, b, c % grad.shape[1], qy, qx)  # fmt: skip
     grad_x[b, c, qy, qx] = gx
     grad_y[b, c, qy, qx] = gy
 
@@ -370,8 +384,6 @@ def ssim_bwd_rows(
     cg = c % grad.shape[1]
     y0 = by * ROWS
     zero = x.dtype(0.0)
-    two = x.dtype(2.0)
-    nine = x.dtype(9.0)
     xs = wp.matrix(shape=(3, 5), dtype=x.dtype)  # pixels of the last three input rows
     ys = wp.matrix(shape=(3, 5), dtype=x.dtype)
     gs = wp.matrix(shape=(3, 12), dtype=x.dtype)  # stat gradients (4 per window) of the last three window rows
@@ -405,27 +417,18 @@ def ssim_bwd_rows(
             for k in range(3):  # window row py = qy + dy, dy = k - 1, in gs row (t - 2 + k) % 3
                 dy = k - 1
                 if qy + dy >= 0 and qy + dy < H:
-                    # The window at row 0 reads row 1 twice (rows -1 and 1); the window at row H-1 reads
-                    # row H-2 twice. Same for columns.
-                    wy = 1 + wp.where(qy == 1 and dy == -1, 1, 0) + wp.where(qy == H - 2 and dy == 1, 1, 0)
+                    wy = _reads(qy, dy, H)
                     for j in range(3):
                         dx = j - 1
                         if qx + dx >= 0 and qx + dx < W:
-                            wx = 1 + wp.where(qx == 1 and dx == -1, 1, 0) + wp.where(qx == W - 2 and dx == 1, 1, 0)
-                            m = x.dtype(wy * wx)
+                            m = x.dtype(wy * _reads(qx, dx, W))
                             g = (t - 2 + k) % 3
                             a_mx += m * gs[g, 4 * j + 0]
                             a_my += m * gs[g, 4 * j + 1]
                             a_e += m * gs[g, 4 * j + 2]
                             a_xy += m * gs[g, 4 * j + 3]
-            xq = xs[(t - 2) % 3, 2]
-            yq = ys[(t - 2) % 3, 2]
-            gx = (a_mx + two * xq * a_e + yq * a_xy) / nine
-            gy = (a_my + two * yq * a_e + xq * a_xy) / nine
-            if l1_scale != zero:
-                sl = l1_scale * grad[b, cg, qy, qx] * _sign(xq - yq)
-                gx += sl
-                gy -= sl
+            gx, gy = _pixel_grads(a_mx, a_my, a_e, a_xy, xs[(t - 2) % 3, 2], ys[(t - 2) % 3, 2], l1_scale,
+                                  grad, b, cg, qy, qx)  # fmt: skip
             grad_x[b, c, qy, qx] = gx
             grad_y[b, c, qy, qx] = gy
 
