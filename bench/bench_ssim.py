@@ -3,12 +3,13 @@
 Times the forward, the backward (of a forward done beforehand) and both, gradients to both images,
 at 8x192x256, 32x192x256 and 4x480x640, C = 3, float32, for each op and
 
-* ``warp``           the Warp op, eager (its default ``rows`` kernels);
-* ``warp-pixel``     the Warp op with ``kernels.photometric.VARIANT = "pixel"`` (one thread per
-  output, the backward in two kernels through a statistics buffer), eager;
+* ``warp``           the Warp op, eager (its default ``pixel`` kernels: one thread per output, the
+  backward in two kernels through a statistics buffer);
+* ``warp-rows``      the Warp op with ``kernels.photometric.VARIANT = "rows"`` (one thread per 8 rows
+  of a column, the backward in one kernel), eager;
 * ``torch``          ``kernels.reference.ssim_ref`` / ``photometric_error_ref`` (monodepth2's
   avg_pool2d formulation), eager;
-* on CUDA also ``warp+graph`` / ``warp-pixel+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
+* on CUDA also ``warp+graph`` / ``warp-rows+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
   replayed) and ``torch.compile`` (the reference compiled by inductor).
 
 Each case first checks the Warp ops against the references (max relative error of the output and of
@@ -90,11 +91,11 @@ def implementations(op: str, device: torch.device) -> dict:
     import kernels.photometric as ssim
 
     impl, ref = getattr(ssim, op), getattr(reference, f"{op}_ref")
-    pixel = _variant(op, "pixel")
-    impls = {"warp": (impl, False), "warp-pixel": (pixel, False), "torch": (ref, False)}
+    rows = _variant(op, "rows")
+    impls = {"warp": (impl, False), "warp-rows": (rows, False), "torch": (ref, False)}
     if device.type == "cuda":
         impls["warp+graph"] = (impl, True)
-        impls["warp-pixel+graph"] = (pixel, True)
+        impls["warp-rows+graph"] = (rows, True)
         impls["torch+graph"] = (ref, True)
         impls["torch.compile"] = (torch.compile(ref, dynamic=False), False)
     return impls
@@ -122,8 +123,8 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
     base = {"op": op, "B": B, "C": C, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets}
     errs = check_case(impls["warp"][0], impls["torch"][0], sets[0])
     log.info("%s %s: warp vs reference max rel. error %s", op, shape, {k: f"{v:.1e}" for k, v in errs.items()})
-    errs_pixel = check_case(impls["warp-pixel"][0], impls["torch"][0], sets[0])
-    log.info("%s %s: warp-pixel vs reference %s", op, shape, {k: f"{v:.1e}" for k, v in errs_pixel.items()})
+    errs_rows = check_case(impls["warp-rows"][0], impls["torch"][0], sets[0])
+    log.info("%s %s: warp-rows vs reference %s", op, shape, {k: f"{v:.1e}" for k, v in errs_rows.items()})
     rows = []
     for name, (impl, graphed) in impls.items():
         for mode in MODES:
@@ -157,7 +158,7 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
             if ref_ms.get(r["mode"]):
                 r["speedup_vs_torch"] = ref_ms[r["mode"]] / r["median_ms"]
             r["speedup_vs_best_torch"] = best_torch[r["mode"]] / r["median_ms"]
-        r.update(errs_pixel if r["impl"].startswith("warp-pixel") else errs)
+        r.update(errs_rows if r["impl"].startswith("warp-rows") else errs)
     return rows
 
 

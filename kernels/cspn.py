@@ -26,10 +26,11 @@ looping over the channels, so the nine weights of a pixel are read once for all 
 The weights are a 3x3 stencil, channel ``k`` at offset ``(k // 3 - 1, k % 3 - 1)``, so the centre
 weight is channel 4 and the affinity channel ``n`` is stencil channel ``n + n // 4``.
 
-Tiled kernels. A block of ``TILE_BLOCK`` = 320 threads owns a ``TILE_H`` x ``TILE_COLS`` = 32 x 40
+Tiled kernels. A block of ``TILE_BLOCK`` threads owns a ``TILE_H`` x ``TILE_COLS`` = 32 x 40
 tile: its ``INNER_H`` x ``INNER_W`` = 24 x 32 output pixels and a halo of ``FUSE`` = 4 pixels. Thread
-``lane`` owns the ``TILE_ROWS`` = 4 pixels of column ``lane % 40`` in rows ``r * 8 + lane // 40``,
-r = 0..3, and keeps their mask and seeds (and in the forward their weights) in registers; only
+``lane`` owns the ``TILE_ROWS`` pixels of column ``lane % 40`` in rows ``r * TILE_STRIPS + lane // 40``,
+r < TILE_ROWS (described here for TILE_ROWS = 4, 320 threads, rows ``r * 8 + lane // 40``; the
+default is 2 pixels, 640 threads), and keeps their mask and seeds (and in the forward their weights) in registers; only
 the field, which the neighbours read, goes through shared memory (and in the backward the staged
 weights, which in registers would spill). A slot (one field tile) is ``TILE_ROWS`` rows of 320
 values, one per lane, which with that row interleaving is the tile in row-major order: a slot is
@@ -88,7 +89,10 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   thread), fwd + bwd ~0.13 ms. Measured on an H100 (ncu, 4 pixels per thread): forward 38-43 us
   and backward 110-155 us per launch, 0.78 ms fwd + bwd graph-replayed (BENCHMARKS.md): the
   kernels run 4-6x slower than their loads predict, at 30 % (forward) and 16 % (backward) of the
-  warps active and stalled mostly at the barriers. 2 pixels per thread (above) doubles the warps;
+  warps active and stalled mostly at the barriers. 2 pixels per thread (above) doubles the warps:
+  graph-replayed on an H100 the backward went 0.632 -> 0.499 ms and the forward 0.156 -> 0.201 ms
+  (16 steps, 8x192x256), fwd + bwd 0.786 -> 0.695 ms, so 2 is the default (a forward with 4 and a
+  backward with 2 would be faster still: the geometry is one module constant for now).
   ``bench/gpu_sitting.sh a`` records ncu's per-instruction stall counters of both kernels.
 """
 from __future__ import annotations
@@ -111,10 +115,12 @@ STEPS_PER_LAUNCH = 2
 
 # Tile geometry of the tiled kernels (compile-time constants of their Warp modules).
 FUSE = 4  # the most steps per tiled launch = the tile halo = the cap of the checkpoint interval
-# Pixels per thread, stacked in one column: 4 (blocks of 320 threads) or 2 (640 threads, half the
-# registers per thread: sm_90 backward 96 instead of 168, so 20 warps per SM instead of 10) over the
-# same 32 x 40 tile; MOVINGINDOOR_CSPN_TILE_ROWS overrides it at import, for benchmarks.
-TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_TILE_ROWS", "4"))
+# Pixels per thread, stacked in one column: 2 (blocks of 640 threads, the default) or 4 (320 threads,
+# twice the registers per thread: sm_90 backward 168 instead of 96, 10 warps per SM instead of 20)
+# over the same 32 x 40 tile; MOVINGINDOOR_CSPN_TILE_ROWS overrides it at import, for benchmarks.
+# H100, 8x192x256, 16 steps, graph-replayed (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels
+# fwd 0.201 / bwd 0.499 / fwd+bwd 0.695 ms, 4 pixels 0.156 / 0.632 / 0.786.
+TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_TILE_ROWS", "2"))
 if TILE_ROWS not in (2, 4):
     raise ValueError(f"MOVINGINDOOR_CSPN_TILE_ROWS must be 2 or 4, got {TILE_ROWS}")
 TILE_STRIPS = 32 // TILE_ROWS  # threads per tile column

@@ -3,7 +3,12 @@
 Two implementations of each op, chosen per call by the module setting ``VARIANT``; they evaluate the
 same per-window expressions in the same order (bitwise-equal results on the CPU backend):
 
-``rows`` (the default): one thread per column of ``ROWS`` = 8 output rows, sliding the 3x3 window
+``pixel`` (the default) and ``rows``. Measured on an H100 (``bench/results/nvidia-h100-80gb-hbm3_20261212-170809.json``,
+8x192x256, CUDA-graph replayed): the ``rows`` forward is faster (0.022 vs 0.028 ms), its backward
+4.8x slower (0.536 vs 0.111 ms: each thread runs 8 rows one after the other and recomputes three
+columns of statistics, 93 registers), so ``pixel`` runs both passes by default.
+
+``rows``: one thread per column of ``ROWS`` = 8 output rows, sliding the 3x3 window
 down the column with the last rows' pixels in registers: the forward loads 3 (ROWS + 2) / ROWS =
 3.75 pixels of each image per output instead of 9, the backward 5 (ROWS + 4) / ROWS = 7.5 (plus the
 upstream gradients) instead of the statistics buffer's 36 and the images' 9.
@@ -433,9 +438,9 @@ def ssim_bwd_rows(
             grad_y[b, c, qy, qx] = gy
 
 
-# Which kernels run the ops: "rows" (the default) or "pixel". A module setting read at call time, so
-# tests and benchmarks can compare; the two agree to rounding.
-VARIANT = "rows"
+# Which kernels run the ops: "pixel" (the default, the faster fwd+bwd on an H100) or "rows". A module
+# setting read at call time, so tests and benchmarks can compare; the two agree to rounding.
+VARIANT = "pixel"
 
 
 def _use_rows() -> bool:

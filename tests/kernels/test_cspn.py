@@ -286,19 +286,19 @@ def test_cuda_variants_match_reference(dtype, monkeypatch):
 
 
 @cpu_only("runs the CPU's cooperative blocks in a fresh process; on a GPU the sitting's benchmark compares them")
-def test_tiled_kernels_with_two_pixels_per_thread(tmp_path):
-    """The tiled kernels built for 2 pixels per thread (640-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=2,
-    a compile-time constant) pass every tiled test of this file in a process of their own."""
+def test_tiled_kernels_with_four_pixels_per_thread(tmp_path):
+    """The tiled kernels built for 4 pixels per thread (320-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=4,
+    a compile-time constant; the default is 2) pass every tiled test of this file in a process of their own."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ, MOVINGINDOOR_CSPN_TILE_ROWS="2", PYTHONPATH=str(root),
+    env = dict(os.environ, MOVINGINDOOR_CSPN_TILE_ROWS="4", PYTHONPATH=str(root),
                WARP_CACHE_PATH=str(tmp_path / "warp"))  # fmt: skip
     r = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", "tiled and not two_pixels"],
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", "tiled and not four_pixels"],
         cwd=root, env=env, capture_output=True, text=True, timeout=900,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]

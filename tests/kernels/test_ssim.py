@@ -1,7 +1,7 @@
 """kernels.photometric (ssim, photometric_error) against the plain-torch references, on the test device.
 
-Every test runs once per implementation (``kernels.photometric.VARIANT``: ``rows``, the default, and
-``pixel``)."""
+Every test runs once per implementation (``kernels.photometric.VARIANT``: ``pixel``, the default, and
+``rows``)."""
 from __future__ import annotations
 
 import functools
