@@ -45,6 +45,7 @@ import colorsys
 import json
 import logging
 import math
+import os
 import shutil
 import sys
 from dataclasses import asdict, dataclass
@@ -706,7 +707,13 @@ def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progr
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"out = {out} exists and does not hold this set ({preset}, seed {seed}); "
                               "choose an empty or new folder")
-    tmp = out.parent / f".{out.name}.partial"
+    # One partial folder per process: two runs that need the same set at once both render it (the
+    # same bytes), and the first rename wins (see the end).
+    for stale in out.parent.glob(f".{out.name}.partial-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -722,11 +729,28 @@ def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progr
     bar.close()
     (tmp / "splits.txt").write_text("".join(f"{n} {splits[n]}\n" for n in names))
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    if out.exists():
-        out.rmdir()  # empty, checked above
-    tmp.rename(out)
+    try:
+        if out.exists():
+            out.rmdir()  # empty, checked above (fails if another process has just renamed its set here)
+        tmp.rename(out)
+    except OSError:
+        if not (out / "meta.json").is_file():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # another process finished the same set first
+        log.info("%s was written by another process meanwhile; using it", out)
+        return out
     log.info("wrote %d sequences x %d frames at %dx%d to %s", p.n_sequences, p.n_frames, p.height, p.width, out)
     return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 # ----------------------------------------------------------------------------------------------

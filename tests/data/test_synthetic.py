@@ -121,6 +121,27 @@ def test_existing_set_is_reused_and_a_different_one_refused(tiny):
         S.generate("tiny", 1, tiny, progress=False)
 
 
+def test_two_processes_generating_one_set_at_once(tiny, tmp_path):
+    """Two runs that need the same set at once (the cache of two concurrent train.py calls) both get
+    it, byte for byte the module's set; a partial folder left by a dead process is cleared."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "tiny"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".tiny.partial-{int(dead.stdout)}"
+    (stale / "seq_000" / "rgb").mkdir(parents=True)
+    code = ("import sys; from data import synthetic as S; "
+            "print(S.generate('tiny', 0, sys.argv[1], progress=False))")
+    root = Path(__file__).resolve().parents[2]
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [r[1][-2000:] for r in results]
+    assert files_of(out) == files_of(tiny)
+    assert not list(tmp_path.glob(".tiny.partial-*"))
+
+
 def test_bad_arguments_are_named(tmp_path):
     with pytest.raises(ValueError, match="preset must be one of"):
         S.generate("huge", 0, tmp_path / "x")
