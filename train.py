@@ -375,6 +375,7 @@ def build_depth_pose(cfg: Config):
         pretrained_path=cfg.depth.pretrained_path or None,
         encoder_width=cfg.depth.encoder_width,
         decoder_channels=cfg.depth.decoder_channels,
+        center_logits=cfg.depth.center_logits,
     )
     pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels)
     return depth, pose
@@ -648,11 +649,12 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
         poses = source_poses(posenet, batch, flows)
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss)
         losses["depth_cv"] = depth_variation(depths[0].detach())
-        # The share of sigmoid disparities at either end (< 0.01 or > 0.99), where their gradient
+        # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where their gradient
         # vanishes: a depth that collapses there cannot come back (a candidate cause of the collapses
         # seen on the GPU; see RESULTS.md section 1).
         disp = out["disp"][0].detach()
-        losses["disp_saturated"] = ((disp < 0.01) | (disp > 0.99)).float().mean()
+        losses["disp_low"] = (disp < 0.01).float().mean()
+        losses["disp_high"] = (disp > 0.99).float().mean()
         return losses
 
     stage.train(make_loader(cfg, train_set, rt), step, metrics, vis_fn=lambda b, s: _vis_depth(run, depthnet, b, s))

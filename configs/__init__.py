@@ -68,9 +68,10 @@ class DepthConfig:
     num_layers: int = 18
     min_depth: float = 0.1
     max_depth: float = 10.0
-    normalize: str = "mean"  # mean | mean_disp | none (the paper's scale normalisation)
+    normalize: str = "mean_disp"  # mean_disp | mean | none (the paper's, Wang et al.'s, scale normalisation)
     encoder_width: int = 64  # ResNet stem width; < 64 for small CPU models (pretrained weights need 64)
     decoder_channels: int = 16
+    center_logits: bool = True  # centre the disparity logits per image (no offset to saturate the sigmoid)
     pretrained_path: str = ""  # torchvision-format ResNet weights
 
 
@@ -318,4 +319,8 @@ def load_config(paths=None, overrides=()) -> Config:
     data: dict = {}
     for p in paths:
         data = _merge(data, _read_yaml(Path(p).resolve()))
-    return from_dict(Config, apply_overrides(data, overrides))
+    cfg = from_dict(Config, apply_overrides(data, overrides))
+    if cfg.depth.center_logits and cfg.depth.normalize == "none":
+        raise ConfigError("depth.center_logits: true needs depth.normalize mean or mean_disp (centred "
+                          "logits fix the depth's scale), got depth.normalize none; set one of them")
+    return cfg

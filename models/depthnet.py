@@ -87,21 +87,32 @@ class DepthNet(nn.Module):
     is compared at full resolution), or left at its native size H / 2^i (``upsample=False``).
     depth = 1 / (1/max + (1/min - 1/max) disp) lies in [min_depth, max_depth]; then per image and scale,
 
-    * ``normalize="mean"``: depth / mean(depth), so mean depth is 1 (Wang et al. 2018's scale
-      normalisation, here on depth): depth cannot shrink to 0 and a collapsed net predicts 1 everywhere;
-    * ``"mean_disp"``: inverse depth divided by its mean, as Wang et al. write it (depth = 1 / that);
+    * ``normalize="mean_disp"`` (default): inverse depth divided by its mean, Wang et al. 2018's
+      scale normalisation (depth = 1 / that): the mean parallax a translation makes is then set by
+      the translation alone, the depth cannot shrink to 0, and a collapsed net predicts 1 everywhere;
+    * ``"mean"``: depth / mean(depth) (mean depth 1). Here a few far pixels can carry the mean and
+      leave every other pixel near, which inflates the parallax of a too-small early translation:
+      training runs into that state (RESULTS.md section 0);
     * ``"none"``: depth in [min_depth, max_depth].
+
+    ``center_logits`` (default; with a normalisation only): the disparity logits are centred per image and
+    scale before the sigmoid. Under a normalisation their common offset sets no scale; what it still
+    sets is where the sigmoid works, and at either end the depth map flattens and the gradient
+    vanishes. Left free, training can run that offset into an end (every disparity > 0.99 or a
+    few far pixels against near ones): the depth collapses and cannot come back (RESULTS.md
+    section 0). Centred, the offset has no effect and gets no gradient.
 
     Args:
         num_layers: 18 or 34 (ResNet depth).
         min_depth, max_depth: range of the depth before normalisation.
         scales: output scales, each in 0..4 (disp_i has stride 2^i before upsampling).
-        normalize: "mean", "mean_disp" or "none".
+        normalize: "mean_disp", "mean" or "none".
         pretrained_path: a torchvision-format ResNet state_dict file (``fc.*`` ignored) for the encoder.
         encoder_width: ResNet base width; 64 is torchvision's (needed for ``pretrained_path``).
         decoder_channels: decoder width at full resolution; stage i has decoder_channels * 2^i
             (16 is monodepth2's 16, 32, 64, 128, 256).
         upsample: return every scale at the input resolution (True) or at its own (False).
+        center_logits: centre the disparity logits per image and scale (needs a normalisation).
     """
 
     def __init__(
@@ -110,11 +121,12 @@ class DepthNet(nn.Module):
         min_depth: float = 0.1,
         max_depth: float = 10.0,
         scales: Sequence[int] = (0, 1, 2, 3),
-        normalize: str = "mean",
+        normalize: str = "mean_disp",
         pretrained_path: str | None = None,
         encoder_width: int = 64,
         decoder_channels: int = 16,
         upsample: bool = True,
+        center_logits: bool = True,
     ):
         super().__init__()
         if not 0 < min_depth < max_depth:
@@ -127,6 +139,10 @@ class DepthNet(nn.Module):
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.normalize = normalize
         self.upsample = bool(upsample)
+        if center_logits and normalize == "none":
+            raise ValueError("center_logits=True needs normalize='mean' or 'mean_disp' (centred logits "
+                             "fix the depth's scale), got normalize='none'")
+        self.center_logits = bool(center_logits)
         self.register_buffer("img_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("img_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -167,7 +183,10 @@ class DepthNet(nn.Module):
             x = upsample_to(self.upconv0[i](x), feats[i - 1].shape[-2:] if i > 0 else (H, W))
             x = self.upconv1[i](torch.cat([x, feats[i - 1]], 1) if i > 0 else x)
             if str(i) in self.dispconv:
-                disps[i] = torch.sigmoid(self.dispconv[str(i)](x))
+                logit = self.dispconv[str(i)](x)
+                if self.center_logits:  # per image: no common offset to run the sigmoid into an end
+                    logit = logit - logit.mean(dim=(1, 2, 3), keepdim=True)
+                disps[i] = torch.sigmoid(logit)
         out = {"depth": [], "disp": []}
         for s in self.scales:
             disp = upsample_to(disps[s], (H, W), mode="bilinear") if self.upsample else disps[s]

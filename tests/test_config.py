@@ -32,7 +32,8 @@ def test_unknown_key_names_the_key(tmp_path):
     "text, key",
     [("stage1: {steps: 1.5}", "stage1.steps"), ("filter: {enabled: 1}", "filter.enabled"),
      ("name: 3", "name"), ("loss: {flow: abc}", "loss.flow"), ("data: 5", "data"),
-     ("supervision: nope", "supervision"), ("pose: {input: depth}", "pose.input")],
+     ("supervision: nope", "supervision"), ("pose: {input: depth}", "pose.input"),
+     ("depth: {normalize: none, center_logits: true}", "depth.center_logits")],
 )
 def test_wrong_types_and_choices(tmp_path, text, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

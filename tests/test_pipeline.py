@@ -30,7 +30,7 @@ def test_all_stages_and_eval(tiny_set, tmp_path):
     assert {r["stage"] for r in records} == {"stage1", "stage3"}
     assert all(torch.isfinite(torch.tensor(r["train/loss"])) for r in records)
     stage3 = [r for r in records if r["stage"] == "stage3"]
-    assert all(0 <= r["train/disp_saturated"] <= 1 and r["train/depth_cv"] >= 0 for r in stage3)
+    assert all(0 <= r["train/disp_low"] + r["train/disp_high"] <= 1 and r["train/depth_cv"] >= 0 for r in stage3)
     m = json.loads((out / "metrics.json").read_text())
     assert 0 < m["depth"]["abs_rel"] < 1 and 0 <= m["depth"]["d1"] <= 1
     assert set(m["flow"]) == {"sfnet", "dis"} and m["flow"]["dis"]["all"] > 0

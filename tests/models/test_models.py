@@ -216,7 +216,7 @@ def _native_size(n: int, s: int) -> int:
 def test_depthnet_shapes_and_ranges(size):
     H, W = size
     torch.manual_seed(3)
-    net = _small_depthnet(normalize="none", min_depth=0.1, max_depth=10.0).eval()
+    net = _small_depthnet(normalize="none", center_logits=False, min_depth=0.1, max_depth=10.0).eval()
     x = torch.rand(2, 3, H, W)
     out = net(x)
     assert len(out["depth"]) == len(out["disp"]) == 4
@@ -225,7 +225,7 @@ def test_depthnet_shapes_and_ranges(size):
         assert (d >= 0.1).all() and (d <= 10.0).all()
         assert torch.allclose(d, 1 / (1 / 10.0 + (1 / 0.1 - 1 / 10.0) * disp), rtol=1e-6)
     for mode in ("mean", "mean_disp"):
-        other = _small_depthnet(normalize=mode).eval()
+        other = _small_depthnet(normalize=mode, center_logits=False).eval()
         other.load_state_dict(net.state_dict())
         for d_raw, d in zip(out["depth"], other(x)["depth"]):
             if mode == "mean":
@@ -246,6 +246,34 @@ def test_depthnet_collapsed_predicts_one():
             conv.bias.fill_(0.3)
     for d in net(torch.rand(2, 3, 48, 64))["depth"]:
         assert torch.allclose(d, torch.ones_like(d), atol=1e-6)
+
+
+@pytest.mark.parametrize("normalize", ["mean", "mean_disp"])
+def test_depthnet_centred_logits(normalize):
+    """center_logits: per image and scale the disparity logits have mean 0 (checked through
+    torch.logit of the native-size disparities), so a common offset of the logits (the heads' bias)
+    changes nothing and gets no gradient; without it the offset moves every disparity."""
+    torch.manual_seed(4)
+    x = torch.rand(2, 3, 40, 56)
+    kw = dict(normalize=normalize, upsample=False, scales=(0, 1, 2, 3))
+    net = _small_depthnet(center_logits=True, **kw).eval()
+    plain = _small_depthnet(center_logits=False, **kw).eval()
+    plain.load_state_dict(net.state_dict())
+    out = net(x)
+    for disp in out["disp"]:
+        logit = torch.logit(disp.double())
+        assert torch.allclose(logit.mean(dim=(1, 2, 3)), torch.zeros(2, dtype=torch.float64), atol=1e-4)
+    before = plain(x)["depth"]
+    with torch.no_grad():
+        for conv in list(net.dispconv.values()) + list(plain.dispconv.values()):
+            conv.bias.add_(3.0)
+    for d0, d1, p0, p1 in zip(out["depth"], net(x)["depth"], before, plain(x)["depth"]):
+        assert torch.allclose(d0, d1, rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(p0, p1, rtol=1e-3)
+    net.train()
+    sum((d * torch.randn_like(d)).sum() for d in net(x)["depth"]).backward()
+    for conv in net.dispconv.values():
+        assert conv.bias.grad.abs().max() < 1e-4 * conv.weight.grad.abs().max()  # float32 cancellation
 
 
 def test_depthnet_normalises_input_with_imagenet_statistics():
