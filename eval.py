@@ -267,11 +267,11 @@ def _load_models(cfg, run: Path, device):
 def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> dict:
     """Evaluate a trained run on its dataset's validation split; writes metrics.json and metrics.md."""
     import train as T
-    from configs import load_config
+    from configs import load_run_config
     from models.losses import depth_variation
 
     run = Path(run)
-    cfg = load_config(run / "config.yaml")
+    cfg = load_run_config(run)
     rt = T.Runtime(cfg.device, single=True)
     root = T.dataset_root(cfg, rt)
     val = T.build_dataset(cfg, root, "val")
@@ -398,12 +398,12 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
     import cv2
 
     import train as T
-    from configs import from_dict, Config
+    from configs import saved_config
     from data.progress import progress
     from data.visualize import depth_to_rgb
 
     ckpt = load_stage3_checkpoint(checkpoint)
-    cfg = from_dict(Config, ckpt["config"])
+    cfg = saved_config(ckpt["config"])
     dev = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
     depthnet, _ = T.build_depth_pose(cfg)
     depthnet.load_state_dict(ckpt["models"]["depth"])
@@ -468,13 +468,13 @@ def _run_from_checkpoint(checkpoint: Path, data: Path | None, dataset: str | Non
 
     import yaml
 
-    from configs import apply_overrides, from_dict, Config, to_dict
+    from configs import apply_overrides, saved_config, to_dict
 
     if data is None or dataset is None:
         raise SystemExit("error: --checkpoint needs --data DIR and --dataset KIND")
     ckpt = load_stage3_checkpoint(checkpoint)
     cfgd = apply_overrides(ckpt["config"], [f"data.root={data}", f"data.dataset={dataset}"])
-    cfg = from_dict(Config, cfgd)
+    cfg = saved_config(cfgd)
     run = Path(tempfile.mkdtemp(prefix="movingindoor_eval_"))
     (run / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg)))
     shutil.copy(checkpoint, run / "stage3.pt")

@@ -29,7 +29,7 @@ import yaml
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 import kernels
-from configs import Config, ConfigError, load_config, to_dict
+from configs import Config, ConfigError, load_config, load_run_config, to_dict
 from models.losses import depth_pose_loss, depth_variation, sfnet_loss
 
 log = logging.getLogger("train")
@@ -728,7 +728,7 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
         if run.exists() and (run / "config.yaml").exists() and not args.resume:
             raise SystemExit(f"error: run folder {run} already holds a run; pass --resume to continue it or pick another --out")
         if args.resume and (run / "config.yaml").exists():
-            old = load_config(run / "config.yaml")
+            old = load_run_config(run)
             if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):  # every model
                 raise SystemExit(f"error: --resume with a config whose models differ from the run in {run}")
         run.mkdir(parents=True, exist_ok=True)

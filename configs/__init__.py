@@ -17,6 +17,7 @@ depth and poses).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import typing
@@ -319,8 +320,29 @@ def load_config(paths=None, overrides=()) -> Config:
     data: dict = {}
     for p in paths:
         data = _merge(data, _read_yaml(Path(p).resolve()))
-    cfg = from_dict(Config, apply_overrides(data, overrides))
+    return _checked(from_dict(Config, apply_overrides(data, overrides)))
+
+
+def _checked(cfg: Config) -> Config:
+    """Constraints between fields."""
     if cfg.depth.center_logits and cfg.depth.normalize == "none":
         raise ConfigError("depth.center_logits: true needs depth.normalize mean or mean_disp (centred "
                           "logits fix the depth's scale), got depth.normalize none; set one of them")
     return cfg
+
+
+def saved_config(data: dict) -> Config:
+    """The Config of a resolved config a run saved (its ``config.yaml``, a checkpoint's "config").
+    A key added since it was written takes the value that rebuilds that run's models:
+    ``depth.center_logits`` false (runs before it existed had free logits)."""
+    data = copy.deepcopy(data)
+    depth = data.get("depth")
+    if isinstance(depth, dict) and "center_logits" not in depth:
+        depth["center_logits"] = False
+    return _checked(from_dict(Config, data))
+
+
+def load_run_config(path: str | Path) -> Config:
+    """:func:`saved_config` of a run folder's ``config.yaml`` (the file itself, or its folder)."""
+    path = Path(path)
+    return saved_config(_read_yaml((path / "config.yaml" if path.is_dir() else path).resolve()))

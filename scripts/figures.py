@@ -39,7 +39,7 @@ import torch
 
 import eval as evaluate
 import train as T
-from configs import load_config
+from configs import load_run_config
 from data.visualize import depth_to_rgb, draw_seeds, flow_to_rgb, label, plot_curves, save_grid, to_rgb8, zoom
 
 log = logging.getLogger("figures")
@@ -49,7 +49,7 @@ def load_run(run: Path, device: torch.device) -> dict:
     """The config and the trained models of a run folder (``sfnet`` is None without ``stage1.pt``)."""
     if not (run / "config.yaml").exists() or not (run / "stage3.pt").exists():
         raise SystemExit(f"error: {run} is not a trained run folder (needs config.yaml and stage3.pt)")
-    cfg = load_config(run / "config.yaml")
+    cfg = load_run_config(run)
     depthnet, _, sfnet = evaluate._load_models(cfg, run, device)
     return {"run": run, "cfg": cfg, "depth": depthnet, "sfnet": sfnet}
 

@@ -79,3 +79,23 @@ def test_ablation_rows_span_table2():
     assert set(rows.values()) == {
         ("photometric", "rgb", False), ("photometric", "rgb", True), ("flow_noprop", "flow", False),
         ("flow_noprop", "flow", True), ("flow_prop", "rgb", True), ("flow_prop", "flow", True)}
+
+
+def test_saved_run_configs_keep_the_models_they_were_trained_with(tmp_path):
+    """A resolved config.yaml written before depth.center_logits existed rebuilds its run's DepthNet
+    (free logits); one written now keeps what it says; a fresh config gets the current default."""
+    import yaml
+
+    from configs import load_run_config, saved_config
+
+    new = to_dict(load_config(None))
+    assert new["depth"]["center_logits"] is True and new["depth"]["normalize"] == "mean_disp"
+    old = {**new, "depth": {k: v for k, v in new["depth"].items() if k != "center_logits"}}
+    old["depth"]["normalize"] = "mean"
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
+    cfg = load_run_config(tmp_path)
+    assert cfg.depth.center_logits is False and cfg.depth.normalize == "mean"
+    assert saved_config(old).depth.center_logits is False
+    assert saved_config(new).depth.center_logits is True
+    with pytest.raises(ConfigError, match="center_logits"):
+        saved_config({**new, "depth": {**new["depth"], "normalize": "none"}})
