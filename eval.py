@@ -421,9 +421,11 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
         cv2.imwrite(str(out / f"{name}_depth.png"), mm)
         cv2.imwrite(str(out / f"{name}_depth_color.png"), cv2.cvtColor(depth_to_rgb(d), cv2.COLOR_RGB2BGR))
         count += 1
+    unit = {"mean": "the image's mean depth", "mean_disp": "the inverse of the image's mean inverse depth"}
     note = (f"depth in millimetres scaled by the user's factor {scale}" if scale else
-            "depth up to an unknown scale (monocular model, mean-normalised): values are relative, "
-            "1000 = the image's mean depth" if cfg.depth.normalize == "mean" else "depth up to scale")
+            "depth up to an unknown scale (monocular model, scale-normalised): values are relative, "
+            f"1000 = {unit[cfg.depth.normalize]}" if cfg.depth.normalize in unit else
+            "depth in millimetres as the model predicts it (no normalisation; monocular: the scale is the training's)")
     (out / "README.txt").write_text(f"{count} frames from {source}\n{note}\n")
     print(f"wrote {count} depth maps to {out}: {note}")
     return 0

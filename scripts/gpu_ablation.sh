@@ -4,7 +4,9 @@
 #   phase sfnet : render the set, match seeds, train the two SF-Nets (with / without propagation) + filter
 #   phase depth : the six Table-2 rows' stage 3 (concurrently, sharing the SF-Nets), then evaluation
 #   phase figs  : pictures and the summary into $OUT
-# Environment: STEPS1, STEPS3 (training steps), OUT (results folder).
+# Environment: STEPS1, STEPS3 (training steps), OUT (results folder), EXTRA (more train.py arguments
+# for every run, e.g. EXTRA="--set depth.normalize=mean --set depth.center_logits=false": the
+# DepthNet of the runs before 4ab33b1).
 set -uo pipefail
 phase=${1:?phase: sfnet | depth | figs | all}
 if [ "$phase" = all ]; then
@@ -16,7 +18,7 @@ W=$(cat /tmp/wp/WHEEL_NAME)
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MOVINGINDOOR_CACHE=/tmp/mi_cache OMP_NUM_THREADS=2
 OUT=${OUT:-/tmp/out}; R=/tmp/ablation; mkdir -p "$OUT" "$R"
 S1=${STEPS1:-1500}; S3=${STEPS3:-2000}
-common=(--config configs/full.yaml --set data.preset=medium --set data.num_workers=8 --set eval.max_images=200)
+common=(--config configs/full.yaml --set data.preset=medium --set data.num_workers=8 --set eval.max_images=200 ${EXTRA:-})
 rows="1_rgb_rposenet_nofilter 2_rgb_rposenet_filter 3_noprop_fposenet_nofilter 4_noprop_fposenet_filter 5_prop_rposenet_filter 6_prop_fposenet_filter"
 case $phase in
 sfnet)
