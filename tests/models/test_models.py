@@ -1,7 +1,6 @@
 """models: SF-Net, DepthNet, PoseNet and the pose transforms, on the CPU at small sizes."""
 from __future__ import annotations
 
-import importlib.util
 import logging
 import math
 
@@ -14,7 +13,6 @@ from models.depthnet import ResNetEncoder
 from models.transforms import axis_angle_to_matrix
 
 SIZES = ((48, 64), (50, 70))
-HAVE_WARP_CSPN = importlib.util.find_spec("kernels.cspn") is not None
 
 
 def _seeds(B, H, W, density=0.05):
@@ -178,7 +176,6 @@ def test_sfnet_gradients_reach_every_parameter(propagation):
     _assert_all_grads(net)
 
 
-@pytest.mark.skipif(not HAVE_WARP_CSPN, reason="kernels/cspn.py (the Warp op) is not there yet")
 def test_sfnet_warp_backend_matches_torch():
     torch.manual_seed(1)
     net_t = SFNet(base_channels=4, cspn_steps=4, ops="torch")
