@@ -649,9 +649,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
         poses = source_poses(posenet, batch, flows)
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss)
         losses["depth_cv"] = depth_variation(depths[0].detach())
-        # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where their gradient
-        # vanishes: a depth that collapses there cannot come back (a candidate cause of the collapses
-        # seen on the GPU; see RESULTS.md section 1).
+        # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
+        # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).
         disp = out["disp"][0].detach()
         losses["disp_low"] = (disp < 0.01).float().mean()
         losses["disp_high"] = (disp > 0.99).float().mean()
