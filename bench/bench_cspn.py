@@ -4,12 +4,14 @@ Times the forward, the backward (of a forward done beforehand) and both, at the 
 8x192x256, at 32x192x256 and at 4x480x640, C = 2, 16 steps, float32, for
 
 * ``warp``           the Warp op as shipped, eager (on CUDA the ``tiled`` kernels: 4 fused steps
-  per launch in shared memory, 4 + 4 launches);
+  per launch in shared memory, 4 + 4 launches; forward 4 pixels per thread, backward 2);
 * ``warp-step``      the ``step`` kernels (two forward steps per launch, the previous default);
 * ``torch``          ``kernels.reference.cspn_propagate_ref``, eager;
 * on CUDA also ``warp-step1`` (one forward step per launch), ``warp+graph`` /
   ``warp-step+graph`` / ``torch+graph`` (the same call captured once per input set in a CUDA
-  graph and replayed) and ``torch.compile`` (the reference compiled by inductor).
+  graph and replayed) and ``torch.compile`` (the reference compiled by inductor);
+* with ``--tiles`` (CUDA) also the other tile geometries, graph-replayed: ``warp-t22+graph``,
+  ``warp-t44+graph``, ``warp-t24+graph`` (forward / backward pixels per thread; the default is 4 / 2).
 
 Each case first checks every Warp variant against the reference (max relative error of the output
 and of both gradients, in its rows), so a first run on a new device doubles as a smoke test. On
@@ -19,6 +21,7 @@ tiled kernels there too.
     PYTHONPATH=. python bench/bench_cspn.py --tiny           # CPU, tiny size, seconds
     PYTHONPATH=. python bench/bench_cspn.py --out            # GPU, JSON into bench/results/
     PYTHONPATH=. python bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph,warp-step+graph
+    PYTHONPATH=. python bench/bench_cspn.py --sizes 8x192x256 --impls warp+graph --tiles
 """
 from __future__ import annotations
 
@@ -106,8 +109,24 @@ def _variant(variant: str, steps_per_launch: int = 2):
     return run
 
 
-def implementations(device: torch.device) -> dict:
-    """name -> (function, captured in a CUDA graph)."""
+def _geometry(fwd_rows: int, bwd_rows: int):
+    """The Warp op with ``kernels.cspn.FWD_TILE_ROWS`` / ``BWD_TILE_ROWS`` set for the forward call
+    (its backward runs the geometry the forward saw)."""
+    from kernels import cspn
+
+    def run(*args):
+        saved = cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS
+        cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS = fwd_rows, bwd_rows
+        try:
+            return cspn.cspn_propagate(*args)
+        finally:
+            cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS = saved
+
+    return run
+
+
+def implementations(device: torch.device, tiles: bool = False) -> dict:
+    """name -> (function, captured in a CUDA graph); ``tiles``: also the other tile geometries."""
     from kernels.cspn import cspn_propagate
     from kernels.reference import cspn_propagate_ref
 
@@ -124,6 +143,9 @@ def implementations(device: torch.device) -> dict:
         impls["warp-step+graph"] = (step, True)
         impls["torch+graph"] = (cspn_propagate_ref, True)
         impls["torch.compile"] = (torch.compile(cspn_propagate_ref, dynamic=False), False)
+        if tiles:
+            for f, b in ((2, 2), (4, 4), (2, 4)):
+                impls[f"warp-t{f}{b}+graph"] = (_geometry(f, b), True)
     return impls
 
 
@@ -176,6 +198,7 @@ def bench_case(shape, steps, args, impls) -> list[dict]:
 def _add_arguments(p):
     p.add_argument("--impls", default=None, help="comma-separated subset of the implementations (default all)")
     p.add_argument("--sizes", default=None, help="comma-separated BxHxW subset, e.g. 8x192x256 (default all)")
+    p.add_argument("--tiles", action="store_true", help="CUDA: also time the other tile geometries (warp-tFB+graph)")
 
 
 def main(argv=None):
@@ -184,10 +207,11 @@ def main(argv=None):
     if args.sizes:
         wanted = set(args.sizes.split(","))
         cases = [c for c in cases if f"{c[0]}x{c[2]}x{c[3]}" in wanted]
-    impls = implementations(args.device)
+    impls = implementations(args.device, tiles=args.tiles)
     if args.impls:
-        # The check against the reference needs both of these.
+        # The check against the reference needs both of these; --tiles adds its geometries.
         keep = set(args.impls.split(",")) | {"warp", "torch"}
+        keep |= {k for k in impls if args.tiles and k.startswith("warp-t")}
         impls = {k: v for k, v in impls.items() if k in keep}
     rows = []
     for shape in cases:

@@ -11,21 +11,19 @@
 #   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
 #        $TESTS within $TESTS_S, the host time of eager op calls (bench_host.py), then part t
 #        (NO_TILES=1 skips it)
-#   bash bench/gpu_sitting.sh t : the CSPN tile geometries compared (4 and 2 pixels per thread,
-#        $CSPN_SIZES), with SWEEP=1 also the launch-bounds settings (blocks per SM)
+#   bash bench/gpu_sitting.sh t : the CSPN tile geometries compared (forward / backward pixels per
+#        thread, $CSPN_SIZES), with SWEEP=1 also the launch-bounds settings (blocks per SM)
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/card.txt"
-# The tiled CSPN kernels with 4 and 2 pixels per thread (320- / 640-thread blocks), one process each.
+# The tiled CSPN kernels' geometries (forward / backward pixels per thread: the default 4 / 2, and
+# 2 / 2, 4 / 4, 2 / 4), graph-replayed, in one process.
 cspn_tiles() {
-  for tr in 4 2; do
-    MOVINGINDOOR_CSPN_TILE_ROWS=$tr timeout ${CSPN_S:-150} python3 bench/bench_cspn.py --sizes ${CSPN_SIZES:-8x192x256,4x480x640} \
-      --impls warp+graph --reps 40 2>&1 | grep -E "graph|rror" | sed "s/^/[${tr} pixels per thread] /" \
-      | tee -a "$OUT/cspn_tiles.log"
-  done
+  timeout ${CSPN_S:-150} python3 bench/bench_cspn.py --sizes ${CSPN_SIZES:-8x192x256,4x480x640} \
+    --impls warp+graph --tiles --reps 40 2>&1 | grep -E "graph|rror" | tee -a "$OUT/cspn_tiles.log"
 }
 case ${1:?part: a | b | c | t} in
 a)

@@ -30,7 +30,9 @@ Tiled kernels. A block of ``TILE_BLOCK`` threads owns a ``TILE_H`` x ``TILE_COLS
 tile: its ``INNER_H`` x ``INNER_W`` = 24 x 32 output pixels and a halo of ``FUSE`` = 4 pixels. Thread
 ``lane`` owns the ``TILE_ROWS`` pixels of column ``lane % 40`` in rows ``r * TILE_STRIPS + lane // 40``,
 r < TILE_ROWS (described here for TILE_ROWS = 4, 320 threads, rows ``r * 8 + lane // 40``; the
-default is 2 pixels, 640 threads), and keeps their mask and seeds (and in the forward their weights) in registers; only
+other geometry is 2 pixels, 640 threads: ``FWD_TILE_ROWS`` = 4 and ``BWD_TILE_ROWS`` = 2 by default,
+built per geometry by :func:`tiled_kernels`), and keeps their mask and seeds (and in the forward
+their weights) in registers; only
 the field, which the neighbours read, goes through shared memory (and in the backward the staged
 weights, which in registers would spill). A slot (one field tile) is ``TILE_ROWS`` rows of 320
 values, one per lane, which with that row interleaving is the tile in row-major order: a slot is
@@ -68,7 +70,7 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   4-pixel halo. Rejected beyond k = 2.
 * Registers (bench/ptxas_report.py, sm_90, float32): with 4 pixels per thread the forward takes 96
   and the backward 168 (1 block of 10 warps per SM, ncu: 16 % of the warps active, stalled at the
-  barriers); with 2 pixels per thread (640-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=2) 48 and 96:
+  barriers); with 2 pixels per thread (640-thread blocks, ``*_TILE_ROWS = 2``) 48 and 96:
   twice the warps per SM for both kernels, about the same shared memory per block (the two padding
   rows are a block wide: +3 % backward, +20 % forward).
 * ``tiled``: a launch reads affinity, mask, seeds and the state of its tile once (13 floats per
@@ -91,12 +93,13 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   kernels run 4-6x slower than their loads predict, at 30 % (forward) and 16 % (backward) of the
   warps active and stalled mostly at the barriers. 2 pixels per thread (above) doubles the warps:
   graph-replayed on an H100 the backward went 0.632 -> 0.499 ms and the forward 0.156 -> 0.201 ms
-  (16 steps, 8x192x256), fwd + bwd 0.786 -> 0.695 ms, so 2 is the default (a forward with 4 and a
-  backward with 2 would be faster still: the geometry is one module constant for now).
+  (16 steps, 8x192x256), fwd + bwd 0.786 -> 0.695 ms; so the forward runs 4 and the backward 2
+  (estimated 0.655 ms; ``bench/bench_cspn.py --tiles`` times every pairing in one process).
   ``bench/gpu_sitting.sh a`` records ncu's per-instruction stall counters of both kernels.
 """
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import os
@@ -113,37 +116,29 @@ VARIANT = "auto"
 # Forward steps per launch of the ``step`` variant: 2 (cspn_step2) or 1 (cspn_step).
 STEPS_PER_LAUNCH = 2
 
-# Tile geometry of the tiled kernels (compile-time constants of their Warp modules).
+# Tile geometry of the tiled kernels. A tile is TILE_H x TILE_COLS = 32 x 40 pixels: its INNER_H x
+# INNER_W = 24 x 32 output pixels and a halo of FUSE pixels.
 FUSE = 4  # the most steps per tiled launch = the tile halo = the cap of the checkpoint interval
-# Pixels per thread, stacked in one column: 2 (blocks of 640 threads, the default) or 4 (320 threads,
-# twice the registers per thread: sm_90 backward 168 instead of 96, 10 warps per SM instead of 20)
-# over the same 32 x 40 tile; MOVINGINDOOR_CSPN_TILE_ROWS overrides it at import, for benchmarks.
-# H100, 8x192x256, 16 steps, graph-replayed (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels
-# fwd 0.201 / bwd 0.499 / fwd+bwd 0.695 ms, 4 pixels 0.156 / 0.632 / 0.786.
-TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_TILE_ROWS", "2"))
-if TILE_ROWS not in (2, 4):
-    raise ValueError(f"MOVINGINDOOR_CSPN_TILE_ROWS must be 2 or 4, got {TILE_ROWS}")
-TILE_STRIPS = 32 // TILE_ROWS  # threads per tile column
+TILE_H = 32
 TILE_COLS = 40  # tile width = threads per strip
-TILE_BLOCK = TILE_STRIPS * TILE_COLS
-TILE_H = TILE_STRIPS * TILE_ROWS
 INNER_H = TILE_H - 2 * FUSE  # output rows per tile
 INNER_W = TILE_COLS - 2 * FUSE  # output columns per tile
 FWD_SLOTS = 2  # shared-memory slots (one field tile each) of the forward: a ping-pong pair
-# A thread's rows r * TILE_STRIPS + strip that are output rows (FUSE <= tile row < TILE_H - FUSE)
-# are consecutive, from its row first(strip) = ceil((FUSE - strip) / TILE_STRIPS) (0 for strips >=
-# FUSE); OUT_ROWS is the most a thread has (3 at 4 pixels per thread), which cspn_bwd_tiled's
-# weight-gradient accumulators hold.
-OUT_ROWS = max(
-    sum(FUSE <= r * TILE_STRIPS + strip < TILE_H - FUSE for r in range(TILE_ROWS)) for strip in range(TILE_STRIPS)
-)
-assert TILE_H == 32 and INNER_H > 0 and TILE_STRIPS >= FUSE, "tile geometry (first(strip) is 0 or 1)"
 BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (ping-pong)
-_TILED_OPTIONS = {"block_dim": TILE_BLOCK}
+# Pixels per thread, stacked in one column, of the forward and of the backward kernels: 2 (blocks of
+# 640 threads) or 4 (320 threads, twice the registers per thread). Module settings read at call time
+# (each geometry is its own pair of Warp modules, built on first use); the backward takes the
+# geometry the forward call saw. H100, 8x192x256, 16 steps, graph-replayed
+# (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels fwd 0.201 / bwd 0.499 ms, 4 pixels 0.156 /
+# 0.632 ms, so the forward runs 4 and the backward 2.
+FWD_TILE_ROWS = 4
+BWD_TILE_ROWS = 2
+TILE_ROWS_CHOICES = (2, 4)
 # CUDA launch bounds (blocks per SM the compiler must fit in registers): the forward's 2 cap it at
-# 96 registers (float32: no spills in the step loop, checked in the sm_90 SASS); the backward uses
-# 168 at 1. Compile-time constants; the environment overrides them (read at import) so that a
-# benchmark can compare settings in separate processes: MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS.
+# 96 registers with 4 pixels per thread (float32: no spills in the step loop, checked in the sm_90
+# SASS) and 48 with 2; the backward uses 168 / 96 at 1. Compile-time constants; the environment
+# overrides them (read at import) so that a benchmark can compare settings in separate processes:
+# MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS.
 FWD_BLOCKS_PER_SM = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_BLOCKS", "2"))
 BWD_BLOCKS_PER_SM = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_BLOCKS", "1"))
 
@@ -387,21 +382,6 @@ declare_float_overloads(cspn_prepare, cspn_step, cspn_step2, cspn_step_bwd, cspn
 
 
 @wp.func
-def _buf_row(slot: int, flat: int) -> int:
-    """Shared-buffer row of the slot-relative flat index ``flat`` (row-major tile index, allowed up to
-    one buffer row outside the slot: the tile's outer ring reads there, into a neighbouring slot or
-    a padding row, values that never reach the interior)."""
-    return slot + (flat + TILE_BLOCK) // TILE_BLOCK - 1
-
-
-@wp.func
-def _buf_col(slot: int, flat: int, row: int) -> int:
-    """Shared-buffer column of ``flat`` given its row; row * TILE_BLOCK + column = slot * TILE_BLOCK
-    + flat, which the compiler folds, so every tap is one shared load at a constant offset."""
-    return flat - (row - slot) * TILE_BLOCK
-
-
-@wp.func
 def _lands(r: int, d: int, p: int, n: int) -> bool:
     """clamp(q + d, 0, n - 1) == p for the pixel q = p + r, given 0 <= q < n: the tap d of q lands
     on p. Written per case so that it folds to a constant wherever r and d are (unrolled) constants
@@ -411,268 +391,320 @@ def _lands(r: int, d: int, p: int, n: int) -> bool:
     return d == 0 or (d == -1 and p == 0) or (d == 1 and p == n - 1)
 
 
-@wp.kernel(
-    enable_backward=False,
-    module="unique",
-    module_options=_TILED_OPTIONS,
-    launch_bounds=(TILE_BLOCK, FWD_BLOCKS_PER_SM),
-)
-def cspn_fwd_tiled(
-    f_in: wp.array4d(dtype=wp.Float),
-    affinity: wp.array4d(dtype=wp.Float),
-    seeds: wp.array4d(dtype=wp.Float),
-    seed_mask: wp.array4d(dtype=wp.Float),
-    in_b0: int,
-    n_steps: int,
-    seed_input: int,
-    out_b0: int,
-    # outputs
-    f_seeded: wp.array4d(dtype=wp.Float),
-    f_out: wp.array4d(dtype=wp.Float),
-):
-    """``n_steps`` (<= FUSE) steps of one tile, from the seeded state ``f_in[in_b0 + b]`` (or, with
-    ``seed_input``, from flow0, seeding it first and writing the seeded F_0 to ``f_seeded[b]``) to
-    ``f_out[out_b0 + b]``. The batch offsets let all checkpoints be one array (one conversion).
-    Grid (B, tiles_y, tiles_x)."""
-    b, by, bx, lane = wp.tid()
-    H = f_in.shape[2]
-    W = f_in.shape[3]
-    one = f_in.dtype(1.0)
-    oy = by * INNER_H - FUSE  # image coordinates of tile pixel (0, 0)
-    ox = bx * INNER_W - FUSE
-    tx = lane % TILE_COLS
-    lx = wp.clamp(ox + tx, 0, W - 1)
-    out_x = tx >= FUSE and tx < TILE_COLS - FUSE and ox + tx < W
-    # Row r of the thread is tile row r * TILE_STRIPS + lane // TILE_COLS, so that a slot's rows
-    # (TILE_BLOCK values each, one per lane) are the tile in row-major order. A pixel outside the
-    # image computes its clamped image pixel (weights, mask, seeds and taps of that pixel): it
-    # then holds that pixel's value, which is what replicate padding reads there.
-    base = wp.vector(length=TILE_ROWS, dtype=int)  # flat tile index of the clamped pixel
-    w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_in.dtype)
-    m = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
-    for r in range(TILE_ROWS):
-        ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
-        base[r] = (ly - oy) * TILE_COLS + lx - ox
-        wr = _stencil_weights(affinity, b, ly, lx)
-        for k in range(9):
-            w[k, r] = wr[k]
-        m[r] = seed_mask[b, 0, ly, lx]
-    buf = wp.tile_zeros(
-        shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared"
+@functools.cache
+def tiled_kernels(rows: int):
+    """The tiled forward and backward kernels for ``rows`` pixels per thread (blocks of
+    ``tile_block(rows)`` threads): compile-time constants of their own Warp modules, built once."""
+    if rows not in TILE_ROWS_CHOICES:
+        raise ValueError(f"tile rows (pixels per thread) must be one of {TILE_ROWS_CHOICES}, got {rows!r}")
+    TILE_ROWS = rows
+    TILE_STRIPS = TILE_H // rows  # threads per tile column
+    TILE_BLOCK = TILE_STRIPS * TILE_COLS
+    # A thread's rows r * TILE_STRIPS + strip that are output rows (FUSE <= tile row < TILE_H - FUSE)
+    # are consecutive, from its row first(strip) = ceil((FUSE - strip) / TILE_STRIPS) (0 for strips
+    # >= FUSE); OUT_ROWS is the most a thread has (3 at 4 pixels per thread), which cspn_bwd_tiled's
+    # weight-gradient accumulators hold.
+    OUT_ROWS = max(
+        sum(FUSE <= r * TILE_STRIPS + strip < TILE_H - FUSE for r in range(TILE_ROWS)) for strip in range(TILE_STRIPS)
     )
-    for c in range(f_in.shape[1]):
-        s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
-        v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+    assert TILE_STRIPS >= FUSE, "tile geometry (first(strip) is 0 or 1)"
+    options = {"block_dim": TILE_BLOCK}
+
+    @wp.func
+    def _buf_row(slot: int, flat: int) -> int:
+        """Shared-buffer row of the slot-relative flat index ``flat`` (row-major tile index, allowed up to
+        one buffer row outside the slot: the tile's outer ring reads there, into a neighbouring slot or
+        a padding row, values that never reach the interior)."""
+        return slot + (flat + TILE_BLOCK) // TILE_BLOCK - 1
+
+    @wp.func
+    def _buf_col(slot: int, flat: int, row: int) -> int:
+        """Shared-buffer column of ``flat`` given its row; row * TILE_BLOCK + column = slot * TILE_BLOCK
+        + flat, which the compiler folds, so every tap is one shared load at a constant offset."""
+        return flat - (row - slot) * TILE_BLOCK
+
+    @wp.kernel(
+        enable_backward=False,
+        module="unique",
+        module_options=options,
+        launch_bounds=(TILE_BLOCK, FWD_BLOCKS_PER_SM),
+    )
+    def cspn_fwd_tiled(
+        f_in: wp.array4d(dtype=wp.Float),
+        affinity: wp.array4d(dtype=wp.Float),
+        seeds: wp.array4d(dtype=wp.Float),
+        seed_mask: wp.array4d(dtype=wp.Float),
+        in_b0: int,
+        n_steps: int,
+        seed_input: int,
+        out_b0: int,
+        # outputs
+        f_seeded: wp.array4d(dtype=wp.Float),
+        f_out: wp.array4d(dtype=wp.Float),
+    ):
+        """``n_steps`` (<= FUSE) steps of one tile, from the seeded state ``f_in[in_b0 + b]`` (or, with
+        ``seed_input``, from flow0, seeding it first and writing the seeded F_0 to ``f_seeded[b]``) to
+        ``f_out[out_b0 + b]``. The batch offsets let all checkpoints be one array (one conversion).
+        Grid (B, tiles_y, tiles_x)."""
+        b, by, bx, lane = wp.tid()
+        H = f_in.shape[2]
+        W = f_in.shape[3]
+        one = f_in.dtype(1.0)
+        oy = by * INNER_H - FUSE  # image coordinates of tile pixel (0, 0)
+        ox = bx * INNER_W - FUSE
+        tx = lane % TILE_COLS
+        lx = wp.clamp(ox + tx, 0, W - 1)
+        out_x = tx >= FUSE and tx < TILE_COLS - FUSE and ox + tx < W
+        # Row r of the thread is tile row r * TILE_STRIPS + lane // TILE_COLS, so that a slot's rows
+        # (TILE_BLOCK values each, one per lane) are the tile in row-major order. A pixel outside the
+        # image computes its clamped image pixel (weights, mask, seeds and taps of that pixel): it
+        # then holds that pixel's value, which is what replicate padding reads there.
+        base = wp.vector(length=TILE_ROWS, dtype=int)  # flat tile index of the clamped pixel
+        w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_in.dtype)
+        m = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
         for r in range(TILE_ROWS):
             ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
-            s[r] = seeds[b, c, ly, lx]
-            v[r] = f_in[in_b0 + b, c, ly, lx]
-            if seed_input != 0:
-                v[r] = (one - m[r]) * v[r]
-                v[r] = v[r] + m[r] * s[r]
+            base[r] = (ly - oy) * TILE_COLS + lx - ox
+            wr = _stencil_weights(affinity, b, ly, lx)
+            for k in range(9):
+                w[k, r] = wr[k]
+            m[r] = seed_mask[b, 0, ly, lx]
+        buf = wp.tile_zeros(
+            shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared"
+        )
+        for c in range(f_in.shape[1]):
+            s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+            v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+            for r in range(TILE_ROWS):
+                ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
+                s[r] = seeds[b, c, ly, lx]
+                v[r] = f_in[in_b0 + b, c, ly, lx]
+                if seed_input != 0:
+                    v[r] = (one - m[r]) * v[r]
+                    v[r] = v[r] + m[r] * s[r]
+                    ty = r * TILE_STRIPS + lane // TILE_COLS
+                    if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                        f_seeded[b, c, oy + ty, ox + tx] = v[r]
+            wp.tile_assign(buf, wp.tile(v), offset=(1, 0))  # slot 0 (row 0 pads the slots' top)
+            for i in range(n_steps):
+                src = 1 + (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
+                for r in range(TILE_ROWS):
+                    acc = f_in.dtype(0.0)
+                    for k in range(9):
+                        f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(src, f)
+                        acc += w[k, r] * wp.tile_extract(buf, row, _buf_col(src, f, row))
+                    v[r] = (one - m[r]) * acc + m[r] * s[r]
+                wp.tile_assign(buf, wp.tile(v), offset=(2 + TILE_ROWS - src, 0))
+            for r in range(TILE_ROWS):
                 ty = r * TILE_STRIPS + lane // TILE_COLS
                 if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
-                    f_seeded[b, c, oy + ty, ox + tx] = v[r]
-        wp.tile_assign(buf, wp.tile(v), offset=(1, 0))  # slot 0 (row 0 pads the slots' top)
-        for i in range(n_steps):
-            src = 1 + (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
-            for r in range(TILE_ROWS):
-                acc = f_in.dtype(0.0)
-                for k in range(9):
-                    f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
-                    row = _buf_row(src, f)
-                    acc += w[k, r] * wp.tile_extract(buf, row, _buf_col(src, f, row))
-                v[r] = (one - m[r]) * acc + m[r] * s[r]
-            wp.tile_assign(buf, wp.tile(v), offset=(2 + TILE_ROWS - src, 0))
-        for r in range(TILE_ROWS):
-            ty = r * TILE_STRIPS + lane // TILE_COLS
-            if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
-                f_out[out_b0 + b, c, oy + ty, ox + tx] = v[r]
+                    f_out[out_b0 + b, c, oy + ty, ox + tx] = v[r]
 
-
-@wp.kernel(
-    enable_backward=False,
-    module="unique",
-    module_options=_TILED_OPTIONS,
-    launch_bounds=(TILE_BLOCK, BWD_BLOCKS_PER_SM),
-)
-def cspn_bwd_tiled(
-    f_start: wp.array4d(dtype=wp.Float),
-    f_b0: int,
-    u_top: wp.array4d(dtype=wp.Float),
-    u_top_b0: int,
-    affinity: wp.array4d(dtype=wp.Float),
-    seeds: wp.array4d(dtype=wp.Float),
-    seed_mask: wp.array4d(dtype=wp.Float),
-    n_steps: int,
-    top_is_grad: int,
-    accumulate: int,
-    finish: int,
-    u_out_b0: int,
-    # outputs
-    u_out: wp.array4d(dtype=wp.Float),
-    grad_w: wp.array4d(dtype=wp.Float),
-    grad_affinity: wp.array4d(dtype=wp.Float),
-):
-    """The backward of one segment F_s -> F_{s+L} (L = ``n_steps`` <= FUSE) of one tile.
-
-    In: the checkpoint F_s (``f_start[f_b0 + b]``) and U_{s+L} (``u_top[u_top_b0 + b]``; with
-    ``top_is_grad`` the upstream gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out:
-    U_s (``u_out[u_out_b0 + b]``) and the weight
-    gradient of the segment, added to ``grad_w`` (read with ``accumulate``: the later segments' sum,
-    each pixel read and written by its own thread), or with ``finish`` chained through the
-    normalisation into ``grad_affinity`` instead. Same tile layout as ``cspn_fwd_tiled``; the
-    adjoints of pixels outside the image are held at 0 (their gather weights are 0 anyway).
-    """
-    b, by, bx, lane = wp.tid()
-    H = f_start.shape[2]
-    W = f_start.shape[3]
-    zero = f_start.dtype(0.0)
-    one = f_start.dtype(1.0)
-    oy = by * INNER_H - FUSE
-    ox = bx * INNER_W - FUSE
-    tx = lane % TILE_COLS
-    gx = ox + tx
-    lx = wp.clamp(gx, 0, W - 1)
-    out_x = tx >= FUSE and tx < TILE_COLS - FUSE and gx < W
-    # Buffer rows: a padding row, 9 weight slots (read-only once staged; in registers they would
-    # spill), FUSE state slots, the adjoints' ping-pong pair, a padding row.
-    buf = wp.tile_zeros(
-        shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared"
+    @wp.kernel(
+        enable_backward=False,
+        module="unique",
+        module_options=options,
+        launch_bounds=(TILE_BLOCK, BWD_BLOCKS_PER_SM),
     )
-    f0 = 1 + 9 * TILE_ROWS  # the first state slot
-    u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
-    base = wp.vector(length=TILE_ROWS, dtype=int)
-    inside = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)  # 1 for pixels in the image, else 0
-    w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
-    m = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
-    for r in range(TILE_ROWS):
-        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
-        ly = wp.clamp(gy, 0, H - 1)
-        base[r] = (ly - oy) * TILE_COLS + lx - ox
-        if gy == ly and gx == lx:
-            inside[r] = one
-        wr = _stencil_weights(affinity, b, ly, lx)
-        for k in range(9):
-            w[k, r] = wr[k]
-        m[r] = seed_mask[b, 0, ly, lx]
-    for k in range(9):
-        wp.tile_assign(buf, wp.tile(w[k]), offset=(1 + k * TILE_ROWS, 0))
-    # The gather weights A_j(p), j over the neighbours q = p + r_j, from the staged weights of q.
-    wt = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
-    for r in range(TILE_ROWS):
-        gy = oy + r * TILE_STRIPS + lane // TILE_COLS
-        for j in range(9):
-            ry = j // 3 - 1
-            rx = j % 3 - 1
-            acc = zero
-            if gy + ry >= 0 and gy + ry < H and gx + rx >= 0 and gx + rx < W:
-                f = base[r] + ry * TILE_COLS + rx
-                for k in range(9):
-                    if _lands(ry, k // 3 - 1, gy, H) and _lands(rx, k % 3 - 1, gx, W):
-                        row = _buf_row(1 + k * TILE_ROWS, f)
-                        acc += wp.tile_extract(buf, row, _buf_col(1 + k * TILE_ROWS, f, row))
-            wt[j, r] = acc
-    # The thread's output rows (only they need a weight gradient): its rows first + o, o < OUT_ROWS,
-    # where tile row (first + o) * TILE_STRIPS + strip lies in the output range (out_row[o]); rows
-    # past that are clamped into range for indexing, and their sums never written. (first is 0 or
-    # 1, so the register rows are picked with constant indices: a runtime index would put them in
-    # local memory.)
-    strip = lane // TILE_COLS
-    first = wp.where(strip < FUSE, (FUSE - strip + TILE_STRIPS - 1) // TILE_STRIPS, 0)
-    orow = wp.vector(length=OUT_ROWS, dtype=int)
-    out_row = wp.vector(length=OUT_ROWS, dtype=int)
-    obase = wp.vector(length=OUT_ROWS, dtype=int)
-    for o in range(OUT_ROWS):
-        orow[o] = wp.min(first + o, TILE_ROWS - 1)
-        ty = (first + o) * TILE_STRIPS + strip
-        out_row[o] = wp.where(first + o < TILE_ROWS and ty >= FUSE and ty < TILE_H - FUSE, 1, 0)
-        obase[o] = base[orow[o]]
-    g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
-    for c in range(f_start.shape[1]):
-        s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
-        v = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
-        uv = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+    def cspn_bwd_tiled(
+        f_start: wp.array4d(dtype=wp.Float),
+        f_b0: int,
+        u_top: wp.array4d(dtype=wp.Float),
+        u_top_b0: int,
+        affinity: wp.array4d(dtype=wp.Float),
+        seeds: wp.array4d(dtype=wp.Float),
+        seed_mask: wp.array4d(dtype=wp.Float),
+        n_steps: int,
+        top_is_grad: int,
+        accumulate: int,
+        finish: int,
+        u_out_b0: int,
+        # outputs
+        u_out: wp.array4d(dtype=wp.Float),
+        grad_w: wp.array4d(dtype=wp.Float),
+        grad_affinity: wp.array4d(dtype=wp.Float),
+    ):
+        """The backward of one segment F_s -> F_{s+L} (L = ``n_steps`` <= FUSE) of one tile.
+
+        In: the checkpoint F_s (``f_start[f_b0 + b]``) and U_{s+L} (``u_top[u_top_b0 + b]``; with
+        ``top_is_grad`` the upstream gradient dL/dF_S, masked here into U_S = (1 - m) dL/dF_S). Out:
+        U_s (``u_out[u_out_b0 + b]``) and the weight
+        gradient of the segment, added to ``grad_w`` (read with ``accumulate``: the later segments' sum,
+        each pixel read and written by its own thread), or with ``finish`` chained through the
+        normalisation into ``grad_affinity`` instead. Same tile layout as ``cspn_fwd_tiled``; the
+        adjoints of pixels outside the image are held at 0 (their gather weights are 0 anyway).
+        """
+        b, by, bx, lane = wp.tid()
+        H = f_start.shape[2]
+        W = f_start.shape[3]
+        zero = f_start.dtype(0.0)
+        one = f_start.dtype(1.0)
+        oy = by * INNER_H - FUSE
+        ox = bx * INNER_W - FUSE
+        tx = lane % TILE_COLS
+        gx = ox + tx
+        lx = wp.clamp(gx, 0, W - 1)
+        out_x = tx >= FUSE and tx < TILE_COLS - FUSE and gx < W
+        # Buffer rows: a padding row, 9 weight slots (read-only once staged; in registers they would
+        # spill), FUSE state slots, the adjoints' ping-pong pair, a padding row.
+        buf = wp.tile_zeros(
+            shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared"
+        )
+        f0 = 1 + 9 * TILE_ROWS  # the first state slot
+        u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
+        base = wp.vector(length=TILE_ROWS, dtype=int)
+        inside = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)  # 1 for pixels in the image, else 0
+        w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
+        m = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
         for r in range(TILE_ROWS):
-            ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
-            s[r] = seeds[b, c, ly, lx]
-            v[r] = f_start[f_b0 + b, c, ly, lx]
-            uv[r] = inside[r] * u_top[u_top_b0 + b, c, ly, lx]
-            if top_is_grad != 0:
-                uv[r] = (one - m[r]) * uv[r]
-        # State slot j holds F_{s+j}, j < n_steps, recomputed as in cspn_fwd_tiled.
-        wp.tile_assign(buf, wp.tile(v), offset=(f0, 0))
-        for j in range(1, n_steps):
-            src = f0 + (j - 1) * TILE_ROWS
-            for r in range(TILE_ROWS):
-                acc = zero
-                for k in range(9):
-                    f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
-                    row = _buf_row(src, f)
-                    wk = wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane)  # staged weight k of the pixel
-                    acc += wk * wp.tile_extract(buf, row, _buf_col(src, f, row))
-                v[r] = (one - m[r]) * acc + m[r] * s[r]
-            wp.tile_assign(buf, wp.tile(v), offset=(src + TILE_ROWS, 0))
-        wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
-        for i in range(n_steps):
-            # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
-            fs = f0 + (n_steps - 1 - i) * TILE_ROWS
-            us = u0 + (i % 2) * TILE_ROWS
-            for o in range(OUT_ROWS):
-                uo = wp.where(first != 0, uv[wp.min(o + 1, TILE_ROWS - 1)], uv[o])  # uv[orow[o]], registers
-                for k in range(9):
-                    f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
-                    row = _buf_row(fs, f)
-                    g[k, o] = g[k, o] + uo * wp.tile_extract(buf, row, _buf_col(fs, f, row))
-            for r in range(TILE_ROWS):
-                acc = zero
-                for j in range(9):
-                    f = base[r] + (j // 3 - 1) * TILE_COLS + j % 3 - 1
-                    row = _buf_row(us, f)
-                    acc += wt[j, r] * wp.tile_extract(buf, row, _buf_col(us, f, row))
-                uv[r] = inside[r] * ((one - m[r]) * acc)
-            wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + TILE_ROWS - us, 0))
-        for r in range(TILE_ROWS):
-            ty = r * TILE_STRIPS + lane // TILE_COLS
-            if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
-                u_out[u_out_b0 + b, c, oy + ty, gx] = uv[r]
-    for o in range(OUT_ROWS):
-        r = orow[o]
-        gy = oy + r * TILE_STRIPS + strip
-        if out_x and out_row[o] != 0 and gy < H:
-            gk = wp.vector(length=9, dtype=f_start.dtype)
+            gy = oy + r * TILE_STRIPS + lane // TILE_COLS
+            ly = wp.clamp(gy, 0, H - 1)
+            base[r] = (ly - oy) * TILE_COLS + lx - ox
+            if gy == ly and gx == lx:
+                inside[r] = one
+            wr = _stencil_weights(affinity, b, ly, lx)
             for k in range(9):
-                gk[k] = g[k, o]
-                if accumulate != 0:
-                    gk[k] = grad_w[b, k, gy, gx] + gk[k]
-                if finish == 0:
-                    grad_w[b, k, gy, gx] = gk[k]
-            if finish != 0:
-                total = _affinity_total(affinity, b, gy, gx)
-                hw = zero
-                for n in range(8):
-                    wn = wp.tile_extract(buf, 1 + (n + n // 4) * TILE_ROWS + r, lane)  # staged weight
-                    hw += (gk[n + n // 4] - gk[4]) * wn
-                for n in range(8):
-                    h = gk[n + n // 4] - gk[4]
-                    grad_affinity[b, n, gy, gx] = _affinity_grad(
-                        affinity[b, n, gy, gx], h, hw, total, f_start.dtype(CSPN_EPS), zero
-                    )
+                w[k, r] = wr[k]
+            m[r] = seed_mask[b, 0, ly, lx]
+        for k in range(9):
+            wp.tile_assign(buf, wp.tile(w[k]), offset=(1 + k * TILE_ROWS, 0))
+        # The gather weights A_j(p), j over the neighbours q = p + r_j, from the staged weights of q.
+        wt = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
+        for r in range(TILE_ROWS):
+            gy = oy + r * TILE_STRIPS + lane // TILE_COLS
+            for j in range(9):
+                ry = j // 3 - 1
+                rx = j % 3 - 1
+                acc = zero
+                if gy + ry >= 0 and gy + ry < H and gx + rx >= 0 and gx + rx < W:
+                    f = base[r] + ry * TILE_COLS + rx
+                    for k in range(9):
+                        if _lands(ry, k // 3 - 1, gy, H) and _lands(rx, k % 3 - 1, gx, W):
+                            row = _buf_row(1 + k * TILE_ROWS, f)
+                            acc += wp.tile_extract(buf, row, _buf_col(1 + k * TILE_ROWS, f, row))
+                wt[j, r] = acc
+        # The thread's output rows (only they need a weight gradient): its rows first + o, o < OUT_ROWS,
+        # where tile row (first + o) * TILE_STRIPS + strip lies in the output range (out_row[o]); rows
+        # past that are clamped into range for indexing, and their sums never written. (first is 0 or
+        # 1, so the register rows are picked with constant indices: a runtime index would put them in
+        # local memory.)
+        strip = lane // TILE_COLS
+        first = wp.where(strip < FUSE, (FUSE - strip + TILE_STRIPS - 1) // TILE_STRIPS, 0)
+        orow = wp.vector(length=OUT_ROWS, dtype=int)
+        out_row = wp.vector(length=OUT_ROWS, dtype=int)
+        obase = wp.vector(length=OUT_ROWS, dtype=int)
+        for o in range(OUT_ROWS):
+            orow[o] = wp.min(first + o, TILE_ROWS - 1)
+            ty = (first + o) * TILE_STRIPS + strip
+            out_row[o] = wp.where(first + o < TILE_ROWS and ty >= FUSE and ty < TILE_H - FUSE, 1, 0)
+            obase[o] = base[orow[o]]
+        g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
+        for c in range(f_start.shape[1]):
+            s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            v = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            uv = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            for r in range(TILE_ROWS):
+                ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
+                s[r] = seeds[b, c, ly, lx]
+                v[r] = f_start[f_b0 + b, c, ly, lx]
+                uv[r] = inside[r] * u_top[u_top_b0 + b, c, ly, lx]
+                if top_is_grad != 0:
+                    uv[r] = (one - m[r]) * uv[r]
+            # State slot j holds F_{s+j}, j < n_steps, recomputed as in cspn_fwd_tiled.
+            wp.tile_assign(buf, wp.tile(v), offset=(f0, 0))
+            for j in range(1, n_steps):
+                src = f0 + (j - 1) * TILE_ROWS
+                for r in range(TILE_ROWS):
+                    acc = zero
+                    for k in range(9):
+                        f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(src, f)
+                        wk = wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane)  # staged weight k of the pixel
+                        acc += wk * wp.tile_extract(buf, row, _buf_col(src, f, row))
+                    v[r] = (one - m[r]) * acc + m[r] * s[r]
+                wp.tile_assign(buf, wp.tile(v), offset=(src + TILE_ROWS, 0))
+            wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
+            for i in range(n_steps):
+                # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
+                fs = f0 + (n_steps - 1 - i) * TILE_ROWS
+                us = u0 + (i % 2) * TILE_ROWS
+                for o in range(OUT_ROWS):
+                    uo = wp.where(first != 0, uv[wp.min(o + 1, TILE_ROWS - 1)], uv[o])  # uv[orow[o]], registers
+                    for k in range(9):
+                        f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(fs, f)
+                        g[k, o] = g[k, o] + uo * wp.tile_extract(buf, row, _buf_col(fs, f, row))
+                for r in range(TILE_ROWS):
+                    acc = zero
+                    for j in range(9):
+                        f = base[r] + (j // 3 - 1) * TILE_COLS + j % 3 - 1
+                        row = _buf_row(us, f)
+                        acc += wt[j, r] * wp.tile_extract(buf, row, _buf_col(us, f, row))
+                    uv[r] = inside[r] * ((one - m[r]) * acc)
+                wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + TILE_ROWS - us, 0))
+            for r in range(TILE_ROWS):
+                ty = r * TILE_STRIPS + lane // TILE_COLS
+                if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                    u_out[u_out_b0 + b, c, oy + ty, gx] = uv[r]
+        for o in range(OUT_ROWS):
+            r = orow[o]
+            gy = oy + r * TILE_STRIPS + strip
+            if out_x and out_row[o] != 0 and gy < H:
+                gk = wp.vector(length=9, dtype=f_start.dtype)
+                for k in range(9):
+                    gk[k] = g[k, o]
+                    if accumulate != 0:
+                        gk[k] = grad_w[b, k, gy, gx] + gk[k]
+                    if finish == 0:
+                        grad_w[b, k, gy, gx] = gk[k]
+                if finish != 0:
+                    total = _affinity_total(affinity, b, gy, gx)
+                    hw = zero
+                    for n in range(8):
+                        wn = wp.tile_extract(buf, 1 + (n + n // 4) * TILE_ROWS + r, lane)  # staged weight
+                        hw += (gk[n + n // 4] - gk[4]) * wn
+                    for n in range(8):
+                        h = gk[n + n // 4] - gk[4]
+                        grad_affinity[b, n, gy, gx] = _affinity_grad(
+                            affinity[b, n, gy, gx], h, hw, total, f_start.dtype(CSPN_EPS), zero
+                        )
+
+    declare_float_overloads(cspn_fwd_tiled, cspn_bwd_tiled)
+    return cspn_fwd_tiled, cspn_bwd_tiled
 
 
-declare_float_overloads(cspn_fwd_tiled, cspn_bwd_tiled)
+def tile_block(rows: int) -> int:
+    """Threads per block of the tiled kernels with ``rows`` pixels per thread."""
+    return TILE_H // rows * TILE_COLS
 
 
-def tiled_smem_bytes(dtype: torch.dtype) -> int:
-    """Shared memory of the tiled backward block (the larger of the two kernels) for ``dtype``."""
-    return (BWD_SLOTS * TILE_ROWS + 2) * TILE_BLOCK * torch.tensor([], dtype=dtype).element_size()
+def tile_rows() -> tuple[int, int]:
+    """The pixels per thread of the tiled forward and backward (``FWD_TILE_ROWS``, ``BWD_TILE_ROWS``).
+
+    Raises:
+        ValueError: a setting is not one of ``TILE_ROWS_CHOICES``.
+    """
+    for name in ("FWD_TILE_ROWS", "BWD_TILE_ROWS"):
+        v = globals()[name]
+        if isinstance(v, bool) or not isinstance(v, int) or v not in TILE_ROWS_CHOICES:
+            raise ValueError(f"kernels.cspn.{name} must be one of {TILE_ROWS_CHOICES}, got {v!r}")
+    return FWD_TILE_ROWS, BWD_TILE_ROWS
 
 
-def _tiled_runs(t: torch.Tensor) -> tuple[bool, str]:
-    """Whether the tiled kernels can run on ``t``'s device and dtype, and if not why."""
+def tiled_smem_bytes(dtype: torch.dtype, rows: int | None = None) -> int:
+    """Shared memory of the tiled backward block (the larger of the two kernels) for ``dtype`` with
+    ``rows`` pixels per thread (default ``BWD_TILE_ROWS``)."""
+    rows = tile_rows()[1] if rows is None else rows
+    return (BWD_SLOTS * rows + 2) * tile_block(rows) * torch.tensor([], dtype=dtype).element_size()
+
+
+def _tiled_runs(t: torch.Tensor, rows: int | None = None) -> tuple[bool, str]:
+    """Whether the tiled kernels (the backward with ``rows`` pixels per thread, default
+    ``BWD_TILE_ROWS``) can run on ``t``'s device and dtype, and if not why."""
     if t.device.type == "cuda":
         have = wp.get_device(wp_device(t)).max_shared_memory_per_block
-        need = tiled_smem_bytes(t.dtype)
+        need = tiled_smem_bytes(t.dtype, rows)
         return have >= need, f"their blocks need {need} bytes of shared memory, {t.device} has {have}"
     # Without cooperative CPU blocks Warp would run them with one thread per block: wrong results.
     return bool(wp.config.enable_cpu_blocks), "on the CPU they need wp.config.enable_cpu_blocks = True"
@@ -682,24 +714,26 @@ def use_tiled(t: torch.Tensor) -> bool:
     """Whether the op on ``t``'s device and dtype runs the tiled kernels (see ``VARIANT``).
 
     Raises:
-        ValueError: ``VARIANT`` is not "auto", "tiled" or "step".
+        ValueError: ``VARIANT`` is not "auto", "tiled" or "step", or a tile-rows setting is invalid.
         RuntimeError: ``VARIANT`` is "tiled" where the tiled kernels cannot run.
     """
     if VARIANT not in ("auto", "tiled", "step"):
         raise ValueError(f"kernels.cspn.VARIANT must be 'auto', 'tiled' or 'step', got {VARIANT!r}")
     if VARIANT == "step":
         return False
+    tile_rows()
     ok, why = _tiled_runs(t)
     if VARIANT == "tiled" and not ok:
         raise RuntimeError(f"kernels.cspn.VARIANT = 'tiled' cannot run on {t.device} ({t.dtype}): {why}")
     return ok
 
 
-def _launch_tiled(kernel, shape, inputs, device: torch.device, dtype: torch.dtype) -> None:
-    """Launch a tiled kernel over the tiles of a (B, C, H, W) ``shape`` on torch's current stream
-    (``kernels._warp.launch`` with TILE_BLOCK threads per block)."""
+def _launch_tiled(kernel, rows: int, shape, inputs, device: torch.device, dtype: torch.dtype) -> None:
+    """Launch a tiled kernel built for ``rows`` pixels per thread over the tiles of a (B, C, H, W)
+    ``shape`` on torch's current stream (``kernels._warp.launch`` with its block size)."""
     B, _, H, W = shape
-    launch(kernel, (B, -(-H // INNER_H), -(-W // INNER_W)), inputs, device, dtype=dtype, block_dim=TILE_BLOCK)
+    grid = (B, -(-H // INNER_H), -(-W // INNER_W))
+    launch(kernel, grid, inputs, device, dtype=dtype, block_dim=tile_block(rows))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -730,6 +764,8 @@ def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
     # Each tensor is converted once per call (a conversion costs about as much host time as a
     # launch); the checkpoints travel as one (n * B, C, H, W) array with batch offsets.
     B = flow0.shape[0]
+    rows = tile_rows()[0]
+    kernel = tiled_kernels(rows)[0]
     shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
     states = to_wp(ckpt.view(-1, *flow0.shape[1:]))
     segments = _segments(steps)
@@ -737,7 +773,7 @@ def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
         src, src_b0 = (to_wp(flow0), 0) if j == 0 else (states, j * B)
         dst, dst_b0 = (to_wp(out), 0) if j == len(segments) - 1 else (states, (j + 1) * B)
         inputs = [src, *shared, src_b0, n, int(j == 0), dst_b0, states, dst]
-        _launch_tiled(cspn_fwd_tiled, flow0.shape, inputs, flow0.device, flow0.dtype)
+        _launch_tiled(kernel, rows, flow0.shape, inputs, flow0.device, flow0.dtype)
 
 
 def _forward_steps(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
@@ -785,8 +821,9 @@ def _(flow0, affinity, seeds, seed_mask, steps):
     return flow0.new_empty(flow0.shape), flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
 
 
-def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity) -> None:
+def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, rows, grad_flow0, grad_affinity) -> None:
     B, C, H, W = grad_out.shape
+    kernel = tiled_kernels(rows)[1]
     segments = _segments(steps)
     n_seg = len(segments)
     # grad_w carries the weight gradient of the later segments to the earlier ones; with one
@@ -804,7 +841,7 @@ def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow
         u_out, u_out_b0 = (to_wp(grad_flow0), 0) if j == 0 else (u_pair, (i % 2) * B)
         flags = [int(i == 0), int(i > 0), int(j == 0)]  # top_is_grad, accumulate, finish
         inputs = [states, j * B, u_top, u_top_b0, *shared, segments[j][1], *flags, u_out_b0, u_out, *outputs]
-        _launch_tiled(cspn_bwd_tiled, grad_out.shape, inputs, grad_out.device, grad_out.dtype)
+        _launch_tiled(kernel, rows, grad_out.shape, inputs, grad_out.device, grad_out.dtype)
         u_top, u_top_b0 = u_out, u_out_b0
 
 
@@ -846,24 +883,26 @@ def _cspn_backward(
     seed_mask: torch.Tensor,
     ckpt: torch.Tensor,
     steps: int,
-    tiled: bool,
+    tile_rows: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The gradients of flow0 and affinity; ``tiled``: the variant the forward ran (either backward
-    works from either forward's checkpoints, but the one that ran forward is the one benchmarked)."""
+    """The gradients of flow0 and affinity; ``tile_rows``: the tiled backward's pixels per thread
+    when the forward ran the tiled variant (``BWD_TILE_ROWS`` at the forward call), 0 when it ran
+    the step kernels (either backward works from either forward's checkpoints, but the one of the
+    forward's variant is the one benchmarked)."""
     grad_flow0 = torch.empty_like(grad_out)
     grad_affinity = torch.empty_like(affinity)
-    if tiled:
-        ok, why = _tiled_runs(grad_out)
+    if tile_rows:
+        ok, why = _tiled_runs(grad_out, tile_rows)
         if not ok:
             raise RuntimeError(f"the CSPN forward ran the tiled kernels, but its backward cannot: {why}")
-        _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
+        _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows, grad_flow0, grad_affinity)
     else:
         _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
     return grad_flow0, grad_affinity
 
 
 @_cspn_backward.register_fake
-def _(grad_out, affinity, seeds, seed_mask, ckpt, steps, tiled):
+def _(grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows):
     return torch.empty_like(grad_out), torch.empty_like(affinity)
 
 
@@ -873,13 +912,14 @@ def _cspn_setup(ctx, inputs, output):
     ctx.mark_non_differentiable(ckpt)
     ctx.save_for_backward(affinity, seeds, seed_mask, ckpt)
     ctx.steps = steps
-    ctx.tiled = use_tiled(flow0)  # the forward's choice (module settings may change before backward)
+    # the forward's choice (module settings may change before the backward)
+    ctx.tile_rows = tile_rows()[1] if use_tiled(flow0) else 0
 
 
 def _cspn_grad(ctx, grad_out, _grad_ckpt):
     affinity, seeds, seed_mask, ckpt = ctx.saved_tensors
     grad_flow0, grad_affinity = _cspn_backward(
-        grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps, ctx.tiled
+        grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps, ctx.tile_rows
     )
     return grad_flow0, grad_affinity, None, None, None
 

@@ -1,12 +1,15 @@
 """kernels.cspn.cspn_propagate against the plain-torch reference, on the test device.
 
 Both implementations run here: ``step`` (the CPU default) and ``tiled`` (the CUDA default), whose
-320-lane blocks Warp runs on the CPU as cooperative fibers once ``wp.config.enable_cpu_blocks`` is
-set (barriers included, so a missing one shows up as wrong values here too).
+blocks of 320 or 640 lanes Warp runs on the CPU as cooperative fibers once
+``wp.config.enable_cpu_blocks`` is set (barriers included, so a missing one shows up as wrong values
+here too). The tiled variant runs twice: with its default geometry (forward 4 pixels per thread,
+backward 2) and with the other one of each kernel ("tiled-swapped": forward 2, backward 4).
 """
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -19,7 +22,7 @@ from kernels.cspn import cspn_propagate
 from kernels.reference import cspn_propagate_ref
 
 DTYPES = (torch.float32, torch.float64)
-VARIANTS = ("step", "tiled")
+VARIANTS = ("step", "tiled", "tiled-swapped")
 # (H, W) spanning several tiles, with partial tiles at the bottom and right (tiles are 24 x 32).
 MULTI_TILE = (53, 70)
 
@@ -30,9 +33,12 @@ def make_inputs(*args, **kwargs):
 
 
 def _select(monkeypatch, variant: str) -> None:
-    monkeypatch.setattr(cspn, "VARIANT", variant)
-    if variant == "tiled":
+    monkeypatch.setattr(cspn, "VARIANT", variant.split("-")[0])
+    if variant.startswith("tiled"):
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    if variant == "tiled-swapped":
+        monkeypatch.setattr(cspn, "FWD_TILE_ROWS", 2)
+        monkeypatch.setattr(cspn, "BWD_TILE_ROWS", 4)
 
 
 @pytest.fixture(params=VARIANTS)
@@ -132,11 +138,12 @@ def test_tiled_forward_matches_steps_bitwise(dtype, monkeypatch):
     for variant in VARIANTS:
         _select(monkeypatch, variant)
         results[variant] = torch.ops.movingindoor.cspn_propagate(*inputs, 16)
-    for name, a, b in zip(("output", "checkpoints"), results["step"], results["tiled"]):
-        if ON_CUDA:  # the GPU compiler may contract the two kernels' arithmetic differently
-            assert_close(a, b, name=f"tiled vs step {name}")
-        else:
-            assert torch.equal(a, b), name  # bitwise on the CPU backend
+    for variant in VARIANTS[1:]:
+        for name, a, b in zip(("output", "checkpoints"), results["step"], results[variant]):
+            if ON_CUDA:  # the GPU compiler may contract the two kernels' arithmetic differently
+                assert_close(a, b, name=f"{variant} vs step {name}")
+            else:
+                assert torch.equal(a, b), (variant, name)  # bitwise on the CPU backend
 
 
 @pytest.mark.parametrize("steps", [1, 5, 16, 25])
@@ -236,6 +243,31 @@ def test_backward_follows_forward_variant(monkeypatch):
         torch.autograd.grad(out, inputs[:2], grad_out)
 
 
+def test_backward_takes_the_forward_geometry(monkeypatch):
+    """The tiled backward runs with the pixels per thread that BWD_TILE_ROWS had at the forward call:
+    an invalid setting by the time of the backward is never read."""
+    inputs = make_inputs(1, 2, 9, 10, dtype=torch.float64)
+    grad_out = torch.randn(1, 2, 9, 10, dtype=torch.float64).to(DEVICE)
+    _, expected = _fwd_bwd(cspn_propagate_ref, inputs, 5, grad_out)
+    _select(monkeypatch, "tiled-swapped")
+    out = cspn_propagate(*inputs, 5)
+    monkeypatch.setattr(cspn, "BWD_TILE_ROWS", 3)
+    for got, want in zip(torch.autograd.grad(out, inputs[:2], grad_out), expected):
+        assert_close(got, want, name="backward with the forward's geometry")
+
+
+@pytest.mark.parametrize("name", ["FWD_TILE_ROWS", "BWD_TILE_ROWS"])
+@pytest.mark.parametrize("value", [3, 4.0, True, "4"])
+def test_invalid_tile_rows_raise(name, value, monkeypatch):
+    """A tile-rows setting other than 2 or 4 is refused at the call, naming the setting."""
+    _select(monkeypatch, "tiled")
+    monkeypatch.setattr(cspn, name, value)
+    with pytest.raises(ValueError, match=re.escape(f"kernels.cspn.{name} must be one of (2, 4), got {value!r}")):
+        cspn_propagate(*make_inputs(1, 2, 5, 6, dtype=torch.float32), 2)
+    with pytest.raises(ValueError, match="tile rows"):
+        cspn.tiled_kernels(3)
+
+
 def _bad(device=DEVICE, **changes):
     inputs = _make_inputs(1, 2, 4, 5, dtype=torch.float32, device=device, requires_grad=False)
     flow0, affinity, seeds, seed_mask = inputs
@@ -281,25 +313,5 @@ def test_cuda_variants_match_reference(dtype, monkeypatch):
     """On the GPU: both variants against the reference at a size of many tiles, S = 16."""
     inputs = [t.cuda().detach().requires_grad_(t.requires_grad) for t in make_inputs(2, 2, 100, 130, dtype=dtype)]
     for variant in VARIANTS:
-        monkeypatch.setattr(cspn, "VARIANT", variant)
+        _select(monkeypatch, variant)
         _check_against_reference(inputs, 16, dtype)
-
-
-@cpu_only("runs the CPU's cooperative blocks in a fresh process; on a GPU the sitting's benchmark compares them")
-def test_tiled_kernels_with_four_pixels_per_thread(tmp_path):
-    """The tiled kernels built for 4 pixels per thread (320-thread blocks, MOVINGINDOOR_CSPN_TILE_ROWS=4,
-    a compile-time constant; the default is 2) pass every tiled test of this file in a process of their own."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ, MOVINGINDOOR_CSPN_TILE_ROWS="4", PYTHONPATH=str(root),
-               WARP_CACHE_PATH=str(tmp_path / "warp"))  # fmt: skip
-    r = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", "tiled and not four_pixels"],
-        cwd=root, env=env, capture_output=True, text=True, timeout=900,
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
-    assert " passed" in r.stdout and "failed" not in r.stdout
