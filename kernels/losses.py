@@ -1,8 +1,9 @@
 """Losses: reverse Huber (berHu) regression and edge-aware smoothness.
 
 Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) runs in a fixed
-order (per-thread partials in Warp, reduced over the threads by torch), and the backwards are
-written in gather form, so forward and backward are deterministic. Neither op synchronises with
+order (berHu: per thread, then per block with tile reductions, then over the blocks in one block;
+smoothness: per-pixel terms summed by torch), and the backwards are written in gather form, so
+forward and backward are deterministic. Neither op synchronises with
 the host, so both can be captured in a CUDA graph.
 """
 from __future__ import annotations
@@ -26,7 +27,9 @@ def signum(v: wp.Float):
 # berhu
 
 
-BERHU_EPT = 16  # elements per thread of the berHu forward's reductions
+BERHU_BLOCK = 256  # threads per block of the berHu forward's kernels
+BERHU_EPT = 16  # elements per thread of the forward's reading kernels
+BERHU_BLOCK_ELEMS = BERHU_EPT * BERHU_BLOCK  # elements per block
 
 
 @wp.func
@@ -54,7 +57,36 @@ def _berhu_residual(
     return d, inside
 
 
-@wp.kernel(enable_backward=False)
+@wp.func
+def _nan_max(m: wp.Float, d: wp.Float):
+    """max(m, d) where a NaN, once taken, sticks (d > NaN is false), as torch.amax propagates it."""
+    return wp.where(d > m or d != d, d, m)
+
+
+@wp.func
+def _block_nan_max(m: wp.Float):
+    """The block's max of the lanes' ``m``, NaN if any lane's is (tile_max alone need not say)."""
+    nans = wp.tile_sum(wp.tile(wp.where(m != m, 1, 0)))
+    top = wp.tile_max(wp.tile(wp.where(m != m, type(m)(0.0), m)))
+    return wp.where(nans[0] > 0, type(m)(wp.nan), top[0])
+
+
+@wp.func
+def _berhu_totals(part_max: wp.array1d(dtype=wp.Float), part_count: wp.array1d(dtype=wp.int32), lane: int):
+    """(max |d|, masked count) of the whole input from the per-block partials, reduced by the block
+    in a fixed order (the same in every block that calls it)."""
+    m = part_max.dtype(0.0)
+    count = int(0)
+    i = lane
+    while i < part_max.shape[0]:
+        m = _nan_max(m, part_max[i])
+        count += part_count[i]
+        i += wp.block_dim()
+    total = wp.tile_sum(wp.tile(count))
+    return _block_nan_max(m), total[0]
+
+
+@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": BERHU_BLOCK})
 def berhu_max_count(
     pred: wp.array1d(dtype=wp.Float),
     target: wp.array1d(dtype=wp.Float),
@@ -66,25 +98,25 @@ def berhu_max_count(
     part_max: wp.array1d(dtype=wp.Float),
     part_count: wp.array1d(dtype=wp.int32),
 ):
-    """Thread t: the largest masked residual and the masked count of elements t, t + T, t + 2T, ...
-    (T threads, BERHU_EPT elements each: coalesced), for torch to reduce over the threads."""
-    t = wp.tid()
-    T = part_max.shape[0]
+    """Block blk: the largest masked residual and the masked count of its BERHU_BLOCK_ELEMS
+    elements (lane l reads blk * BERHU_BLOCK_ELEMS + k * block_dim + l: coalesced)."""
+    blk, lane = wp.tid()
     m = pred.dtype(0.0)
     count = int(0)
-    for k in range(BERHU_EPT):
-        i = t + k * T
+    for k in range(BERHU_BLOCK_ELEMS / wp.block_dim()):
+        i = blk * BERHU_BLOCK_ELEMS + k * wp.block_dim() + lane
         if i < pred.shape[0]:
             d, inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
-            # A NaN residual is taken and then sticks (d > NaN is false), as torch.amax propagates it.
-            if d > m or d != d:
-                m = d
+            m = _nan_max(m, d)
             count += inside
-    part_max[t] = m
-    part_count[t] = count
+    top = _block_nan_max(m)
+    total = wp.tile_sum(wp.tile(count))
+    if lane == 0:
+        part_max[blk] = top
+        part_count[blk] = total[0]
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": BERHU_BLOCK})
 def berhu_sum(
     pred: wp.array1d(dtype=wp.Float),
     target: wp.array1d(dtype=wp.Float),
@@ -92,23 +124,60 @@ def berhu_sum(
     has_mask: int,
     C: int,
     HW: int,
-    c: wp.array1d(dtype=wp.Float),
+    part_max: wp.array1d(dtype=wp.Float),
+    part_count: wp.array1d(dtype=wp.int32),
+    threshold: wp.Float,
     # outputs
     part_sum: wp.array1d(dtype=wp.Float),
 ):
-    """Thread t: the sum of the per-element losses of its elements (as in berhu_max_count)."""
-    t = wp.tid()
-    T = part_sum.shape[0]
-    cc = c[0]
+    """Block blk: c = threshold * max |d| from all blocks' partials, then the sum of the per-element
+    losses of its elements (as in berhu_max_count)."""
+    blk, lane = wp.tid()
+    top, _count = _berhu_totals(part_max, part_count, lane)
+    cc = threshold * top
     s = pred.dtype(0.0)
     # c == 0: the loss is 0; a NaN c (a NaN residual) falls through and propagates.
     if cc != pred.dtype(0.0):
-        for k in range(BERHU_EPT):
-            i = t + k * T
+        for k in range(BERHU_BLOCK_ELEMS / wp.block_dim()):
+            i = blk * BERHU_BLOCK_ELEMS + k * wp.block_dim() + lane
             if i < pred.shape[0]:
                 d, _inside = _berhu_residual(pred, target, mask, has_mask, C, HW, i)
                 s += wp.where(d <= cc, d, (d * d + cc * cc) / (pred.dtype(2.0) * cc))
-    part_sum[t] = s
+    total = wp.tile_sum(wp.tile(s))
+    if lane == 0:
+        part_sum[blk] = total[0]
+
+
+@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": BERHU_BLOCK})
+def berhu_finish(
+    part_max: wp.array1d(dtype=wp.Float),
+    part_count: wp.array1d(dtype=wp.int32),
+    part_sum: wp.array1d(dtype=wp.Float),
+    threshold: wp.Float,
+    has_mask: int,
+    n: int,
+    # outputs
+    loss: wp.array1d(dtype=wp.Float),
+    c: wp.array1d(dtype=wp.Float),
+    count: wp.array1d(dtype=wp.Float),
+):
+    """One block: the loss (sum / count), c and the count (n without a mask, else the masked count,
+    at least 1), from the blocks' partials."""
+    _blk, lane = wp.tid()
+    top, masked = _berhu_totals(part_max, part_count, lane)
+    s = part_sum.dtype(0.0)
+    i = lane
+    while i < part_sum.shape[0]:
+        s += part_sum[i]
+        i += wp.block_dim()
+    total = wp.tile_sum(wp.tile(s))
+    if lane == 0:
+        cnt = part_sum.dtype(n)
+        if has_mask != 0:
+            cnt = part_sum.dtype(wp.max(masked, 1))
+        loss[0] = total[0] / cnt
+        c[0] = threshold * top
+        count[0] = cnt
 
 
 @wp.kernel(enable_backward=False)
@@ -118,7 +187,8 @@ def berhu_bwd(
     mask: wp.array4d(dtype=wp.Float),
     has_mask: int,
     c: wp.array1d(dtype=wp.Float),
-    scale: wp.array1d(dtype=wp.Float),
+    grad_loss: wp.array1d(dtype=wp.Float),
+    count: wp.array1d(dtype=wp.Float),
     # outputs
     grad_pred: wp.array4d(dtype=wp.Float),
     grad_target: wp.array4d(dtype=wp.Float),
@@ -131,7 +201,7 @@ def berhu_bwd(
     g = zero
     if cc != zero:
         # d/dd of the loss: 1 on the L1 branch, d / c on the L2 branch (c is a constant).
-        g = signum(e) * wp.where(d <= cc, pred.dtype(1.0), d / cc) * scale[0]
+        g = signum(e) * wp.where(d <= cc, pred.dtype(1.0), d / cc) * (grad_loss[0] / count[0])
     if has_mask != 0:
         if not (mask[b, wp.min(ch, mask.shape[1] - 1), y, x] > pred.dtype(0.5)):
             g = zero
@@ -162,19 +232,19 @@ def _berhu(
         )
     m, has_mask = _mask_arg(mask, pred)
     n = pred.numel()
-    T = max(1, -(-n // BERHU_EPT))
+    nb = max(1, -(-n // BERHU_BLOCK_ELEMS))
     flat = [pred.reshape(-1), target.reshape(-1), m.reshape(-1), has_mask, C, H * W]
-    part_max = pred.new_empty((T,))
-    part_count = torch.empty((T,), dtype=torch.int32, device=pred.device)
-    launch(berhu_max_count, (T,), [*flat, part_max, part_count], pred.device, dtype=pred.dtype)
-    c = (threshold * part_max.amax()).reshape(1)
-    if mask is None:
-        count = pred.new_full((1,), float(n))
-    else:  # int32 partial counts summed in int64 (exact), then in pred's dtype (float32: exact to 2^24)
-        count = part_count.sum().to(pred.dtype).clamp_min(1).reshape(1)
-    part_sum = pred.new_empty((T,))
-    launch(berhu_sum, (T,), [*flat, c, part_sum], pred.device)
-    return part_sum.sum() / count[0], c, count
+    part_max = pred.new_empty((nb,))
+    part_count = torch.empty((nb,), dtype=torch.int32, device=pred.device)
+    part_sum = pred.new_empty((nb,))
+    dev, dt = pred.device, pred.dtype
+    t = scalar(threshold, dt)
+    launch(berhu_max_count, (nb,), [*flat, part_max, part_count], dev, dtype=dt, block_dim=BERHU_BLOCK)
+    launch(berhu_sum, (nb,), [*flat, part_max, part_count, t, part_sum], dev, dtype=dt, block_dim=BERHU_BLOCK)
+    loss, c, count = pred.new_empty(()), pred.new_empty((1,)), pred.new_empty((1,))
+    outputs = [loss.view(1), c, count]
+    launch(berhu_finish, (1,), [part_max, part_count, part_sum, t, has_mask, n, *outputs], dev, block_dim=BERHU_BLOCK)
+    return loss, c, count
 
 
 @_berhu.register_fake
@@ -193,10 +263,10 @@ def _berhu_backward(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     B, C, H, W = pred.shape
     m, has_mask = _mask_arg(mask, pred)
-    scale = (grad_loss / count[0]).reshape(1)
     grad_pred = torch.empty_like(pred)
     grad_target = torch.empty_like(pred)
-    launch(berhu_bwd, (B, C, H, W), [pred, target, m, has_mask, c, scale, grad_pred, grad_target], pred.device)
+    inputs = [pred, target, m, has_mask, c, grad_loss.reshape(1), count, grad_pred, grad_target]
+    launch(berhu_bwd, (B, C, H, W), inputs, pred.device)
     return grad_pred, grad_target
 
 
@@ -230,11 +300,12 @@ def berhu(
     loss = mean over masked elements of (d if d <= c else (d^2 + c^2) / (2 c)); 0 when c = 0 or
     nothing is masked.
 
-    Three Warp kernels: the forward's two read pred, target and mask (the largest residual and the
-    masked count, then the loss sum), each thread reducing BERHU_EPT elements, torch reducing the
-    threads' partials; the backward is per element. Every reduction has a fixed order, so the op is
-    deterministic, and it never synchronises with the host (c = 0 and the empty mask are handled on
-    the device), so it can be captured in a CUDA graph.
+    Four Warp kernels and no torch op between them: the forward's two read pred, target and mask
+    (the largest residual and the masked count, then the loss sum; each thread reduces BERHU_EPT
+    elements, each block its threads' with tile reductions), the second and a one-block third
+    reduce the blocks' partials (c, the count, the loss); the backward is per element. Every
+    reduction has a fixed order, so the op is deterministic, and it never synchronises with the
+    host (c = 0 and the empty mask are handled on the device), so it can be captured in a CUDA graph.
 
     Args:
         pred: (B, C, H, W) prediction.
@@ -420,4 +491,4 @@ def edge_aware_smoothness(field: torch.Tensor, image: torch.Tensor) -> torch.Ten
 
 
 # One module build for both float dtypes (instead of one rebuild per first launch of each).
-declare_float_overloads(berhu_max_count, berhu_sum, berhu_bwd, smoothness_fwd, smoothness_bwd)
+declare_float_overloads(berhu_max_count, berhu_sum, berhu_finish, berhu_bwd, smoothness_fwd, smoothness_bwd)

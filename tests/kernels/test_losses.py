@@ -1,6 +1,8 @@
 """kernels.losses (berhu, edge_aware_smoothness) against kernels.reference."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -136,19 +138,30 @@ def test_berhu_propagates_nan():
     _close(berhu(pred, target, mask), berhu_ref(pred, target, mask))
 
 
-@pytest.mark.parametrize("nan_first", [True, False])
-def test_berhu_nan_sticks_within_a_thread(nan_first):
-    """A thread of the forward's reduction reads elements t, t + T, ...: a NaN residual before or
-    after a larger one in the same thread still makes the loss NaN (as torch.amax does)."""
-    from kernels.losses import BERHU_EPT
+# Where the NaN residual and a larger finite one sit, in the flat order the forward reads: the same
+# thread (lane l reads l, l + block, ... of its block), two lanes of one block, two blocks.
+NAN_PLACES = {"same_thread": lambda: (0, losses.BERHU_BLOCK), "same_block": lambda: (0, 1),
+              "other_blocks": lambda: (0, losses.BERHU_BLOCK_ELEMS + 5)}  # fmt: skip
 
-    n = 3 * 5 * 7 * 11
-    T = -(-n // BERHU_EPT)
-    pred, target = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
-    pred[0 if nan_first else T], pred[T if nan_first else 0] = float("nan"), 1e6
-    pred, target = (t.reshape(3, 5, 7, 11).to(DEVICE) for t in (pred, target))
+
+@pytest.mark.parametrize("place", list(NAN_PLACES))
+@pytest.mark.parametrize("nan_first", [True, False])
+@pytest.mark.parametrize("cpu_blocks", [False, True])
+def test_berhu_nan_sticks(place, nan_first, cpu_blocks, monkeypatch):
+    """A NaN residual before or after a larger one, wherever the reduction meets them, makes c and
+    the loss NaN (as torch.amax does). On the CPU, with cooperative blocks the block reductions run
+    over 256 lanes as on a GPU; without, one lane per block reads every element of its block."""
+    from kernels._warp import wp
     from kernels.losses import _berhu
 
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", cpu_blocks or ON_CUDA)
+    shape = (3, 5, 31, 37)  # 17205 elements: 5 blocks of BERHU_BLOCK_ELEMS = 4096
+    n = math.prod(shape)
+    i, j = NAN_PLACES[place]()
+    assert j < n
+    pred, target = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    pred[i if nan_first else j], pred[j if nan_first else i] = float("nan"), 1e6
+    pred, target = (t.reshape(shape).to(DEVICE) for t in (pred, target))
     loss, c, _ = _berhu(pred, target, None, 0.2)
     assert torch.isnan(c).all(), "the threshold c = 0.2 max|d| must be NaN (the sum alone would be NaN anyway)"
     assert torch.isnan(loss) and torch.isnan(berhu_ref(pred, target))
@@ -156,6 +169,32 @@ def test_berhu_nan_sticks_within_a_thread(nan_first):
     g = torch.autograd.grad(berhu(pred.requires_grad_(), target), pred)[0]
     g_ref = torch.autograd.grad(berhu_ref(pred, target), pred)[0]
     assert torch.equal(torch.isnan(g), torch.isnan(g_ref)) and torch.isnan(g).all()
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (2, 3, 13, 17), (3, 2, 61, 67), (1, 2, 64, 64)])
+@pytest.mark.parametrize("masked", [False, True])
+def test_berhu_cooperative_blocks_match_reference(dtype, shape, masked, monkeypatch):
+    """The forward's block reductions over 256 lanes (CPU cooperative blocks, as on a GPU) against
+    the reference and against one lane per block: sizes of one partial block, several blocks with a
+    partial last one (24522 elements) and exactly two blocks (8192), masked or not."""
+    from kernels._warp import wp
+
+    pred, target = make_regression(*shape, dtype=dtype)
+    mask = (torch.rand(shape[0], 1, *shape[2:]) > 0.4).to(DEVICE) if masked else None
+    grad_out = torch.tensor(1.7, dtype=dtype, device=DEVICE)
+    results = {}
+    for blocks in (False, True):
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", blocks or ON_CUDA)
+        p, t = pred.clone().requires_grad_(), target.clone().requires_grad_()
+        out = berhu(p, t, mask)
+        results[blocks] = (out, *_grads(out, (p, t), grad_out))
+    p, t = pred.clone().requires_grad_(), target.clone().requires_grad_()
+    ref = berhu_ref(p, t, mask)
+    expected = (ref, *_grads(ref, (p, t), grad_out))
+    for blocks, got in results.items():
+        for name, a, e in zip(("loss", "grad pred", "grad target"), got, expected):
+            assert_close(a.detach(), e.detach(), dtype, f"{name}, cooperative blocks {blocks}")
 
 
 def test_berhu_compiles_without_graph_breaks():
