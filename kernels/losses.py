@@ -3,8 +3,8 @@
 Per-element / per-pixel Warp kernels; every reduction over elements (max, sums) runs in a fixed
 order (berHu: per thread, then per block with tile reductions, then over the blocks in one block;
 smoothness: per-pixel terms summed by torch), and the backwards are written in gather form, so
-forward and backward are deterministic. Neither op synchronises with
-the host, so both can be captured in a CUDA graph.
+forward and backward are deterministic. Neither op synchronises with the host, so both can be
+captured in a CUDA graph.
 """
 from __future__ import annotations
 
