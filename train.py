@@ -377,7 +377,7 @@ def build_depth_pose(cfg: Config):
         decoder_channels=cfg.depth.decoder_channels,
         center_logits=cfg.depth.center_logits,
     )
-    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels)
+    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
     return depth, pose
 
 

@@ -80,6 +80,7 @@ class DepthConfig:
 class PoseConfig:
     input: str = "flow"  # flow (F-PoseNet) | rgb (R-PoseNet)
     base_channels: int = 16
+    flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
 
 
 @dataclass(frozen=True)
@@ -334,11 +335,15 @@ def _checked(cfg: Config) -> Config:
 def saved_config(data: dict) -> Config:
     """The Config of a resolved config a run saved (its ``config.yaml``, a checkpoint's "config").
     A key added since it was written takes the value that rebuilds that run's models:
-    ``depth.center_logits`` false (runs before it existed had free logits)."""
+    ``depth.center_logits`` false (runs before it existed had free logits), ``pose.flow_scale`` 1
+    (F-PoseNet's flow input before it existed)."""
     data = copy.deepcopy(data)
     depth = data.get("depth")
     if isinstance(depth, dict) and "center_logits" not in depth:
         depth["center_logits"] = False
+    pose = data.get("pose")
+    if isinstance(pose, dict) and "flow_scale" not in pose:
+        pose["flow_scale"] = 1.0
     return _checked(from_dict(Config, data))
 
 

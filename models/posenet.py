@@ -34,7 +34,7 @@ class PoseNet(nn.Module):
 
     ``input="rgb"`` (R-PoseNet): the target and source images stacked, 3 (1 + N) channels, [0, 1] RGB
     shifted by 0.45 and scaled by 1/0.225. ``input="flow"`` (F-PoseNet): each flow_tgt_src in the units
-    of normalised coordinates, (2 fx / (W - 1), 2 fy / (H - 1)), plus the normalised pixel coordinates
+    of normalised coordinates, (2 fx / (W - 1), 2 fy / (H - 1)), times ``flow_scale``, plus the normalised pixel coordinates
     (x, y) in [-1, 1] (2 channels), 2 N + 2 channels: the coordinates tell the net where each flow
     vector is, which a translation- and rotation-induced flow field depends on.
     Encoder: seven stride-2 convs + ReLU (widths base * (1, 2, 4, 8, 16, 16, 16)), a 1x1 conv to 6 N
@@ -46,9 +46,20 @@ class PoseNet(nn.Module):
         num_sources: N, the source views given at once (one pose each).
         base_channels: width of the first conv (16: SfMLearner's 16, 32, ..., 256).
         pose_scale: output multiplier.
+        flow_scale: F-PoseNet's multiplier of the normalised-coordinate flow. Flows of a few pixels
+            are 0.01-0.1 in those units, 10-100x smaller than the coordinate channels beside them,
+            so with 1 the first convolution barely sees them and the pose is learned slowly
+            (RESULTS.md section 0b: with 50 the translation direction is learned, with 1 not).
     """
 
-    def __init__(self, input: str = "rgb", num_sources: int = 1, base_channels: int = 16, pose_scale: float = 0.01):
+    def __init__(
+        self,
+        input: str = "rgb",
+        num_sources: int = 1,
+        base_channels: int = 16,
+        pose_scale: float = 0.01,
+        flow_scale: float = 50.0,
+    ):
         super().__init__()
         if input not in _INPUTS:
             raise ValueError(f"input must be one of {_INPUTS}, got {input!r}")
@@ -57,6 +68,7 @@ class PoseNet(nn.Module):
         self.input = input
         self.num_sources = int(num_sources)
         self.pose_scale = float(pose_scale)
+        self.flow_scale = float(flow_scale)
         cin = 3 * (1 + num_sources) if input == "rgb" else 2 * num_sources + 2
         layers = []
         for m, k in zip(_WIDTHS, _KERNELS):
@@ -96,7 +108,8 @@ class PoseNet(nn.Module):
                 raise ValueError("PoseNet(input='flow') needs flow (SF-Net's flow_tgt_src)")
             f = _stack("flow", flow, 2, self.num_sources, None)
             B, _, H, W = f.shape
-            unit = xy_constant(2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1), f, self.num_sources)
+            s = self.flow_scale
+            unit = xy_constant(2.0 * s / max(W - 1, 1), 2.0 * s / max(H - 1, 1), f, self.num_sources)
             x = torch.cat([f * unit, pixel_coords(B, H, W, f)], 1)
         vec = self.pose_scale * self.head(self.encoder(x)).mean(dim=(2, 3))
         vec = vec.view(-1, self.num_sources, 6)

@@ -5,18 +5,22 @@
 # current default (mean_disp, centred logits). The row-6 runs share one SF-Net and filter (trained
 # once, 400 steps), so they differ in DepthNet/PoseNet only. Every run logs train/disp_low and
 # train/disp_high (the shares of sigmoid disparities at the far / near end) and is evaluated.
+# VARIANTS picks the settings (default "old new"; "fs50": the current default with F-PoseNet's flow
+# input scaled by 50, RESULTS.md section 0b). A run whose metrics.json exists is not run again.
 #   bash scripts/collapse_diagnostic.sh       # runs under ${R:-/tmp/collapse}; the table on stdout
+#   VARIANTS=fs50 bash scripts/collapse_diagnostic.sh
 source "$(dirname "$0")/env.sh"
-R=${R:-/tmp/collapse}; SEEDS=${SEEDS:-0 1 2}; mkdir -p "$R"
+R=${R:-/tmp/collapse}; SEEDS=${SEEDS:-0 1 2}; VARIANTS=${VARIANTS:-old new}; mkdir -p "$R"
 export OMP_NUM_THREADS=1 R
 declare -A scale=([old]="--set depth.normalize=mean --set depth.center_logits=false"
-                  [new]="--set depth.normalize=mean_disp --set depth.center_logits=true")
+                  [new]="--set depth.normalize=mean_disp --set depth.center_logits=true --set pose.flow_scale=1"
+                  [fs50]="--set depth.normalize=mean_disp --set depth.center_logits=true --set pose.flow_scale=50")
 {
-  echo "sfnet --config configs/ablation/6_prop_fposenet_filter.yaml --set stage3.steps=0 --no-eval"
-  for s in $SEEDS; do for v in old new; do
+  [ -f "$R/sfnet/.done" ] || echo "sfnet --config configs/ablation/6_prop_fposenet_filter.yaml --set stage3.steps=0 --no-eval"
+  for s in $SEEDS; do for v in $VARIANTS; do
     echo "oracle_${v}_s$s --config configs/diagnostic/oracle_gtflow_fposenet.yaml --set stage1.steps=0 --set seed=$s ${scale[$v]}"
   done; done
-  for s in $SEEDS; do for v in old new; do
+  for s in $SEEDS; do for v in $VARIANTS; do
     echo "row6_${v}_s$s --config configs/ablation/6_prop_fposenet_filter.yaml --set seed=$s ${scale[$v]}"
   done; done
 } > "$R/jobs.txt"
@@ -25,6 +29,7 @@ python -m data.synthetic --preset quick --seed 0 --no-progress \
 # Two runs at a time; a row-6 run first waits for the shared SF-Net and filter, then copies them.
 xargs -P 2 -L 1 bash -c '
   name=$0
+  [ -f "$R/$name/metrics.json" ] && { echo "done before: $name"; exit 0; }
   if [ "${name#row6}" != "$name" ]; then
     while [ ! -f "$R/sfnet/.done" ]; do sleep 10; done
     [ -f "$R/sfnet/filter.json" ] || { echo "$name skipped: no SF-Net (see $R/sfnet.log)"; exit 0; }

@@ -99,3 +99,19 @@ def test_saved_run_configs_keep_the_models_they_were_trained_with(tmp_path):
     assert saved_config(new).depth.center_logits is True
     with pytest.raises(ConfigError, match="center_logits"):
         saved_config({**new, "depth": {**new["depth"], "normalize": "none"}})
+
+
+def test_saved_run_configs_keep_their_posenet_flow_scale(tmp_path):
+    """A config.yaml written before pose.flow_scale existed rebuilds its F-PoseNet with the flow
+    input it had (scale 1); one written now keeps its value; the default is 50."""
+    import yaml
+
+    from configs import load_run_config, saved_config
+
+    new = to_dict(load_config(None))
+    assert new["pose"]["flow_scale"] == 50.0
+    old = {**new, "pose": {k: v for k, v in new["pose"].items() if k != "flow_scale"}}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
+    assert load_run_config(tmp_path).pose.flow_scale == 1.0
+    assert saved_config({**new, "pose": {**new["pose"], "flow_scale": 7.0}}).pose.flow_scale == 7.0
+    assert saved_config(new).pose.flow_scale == 50.0

@@ -378,17 +378,20 @@ def test_posenet_outputs(size, mode):
     _assert_all_grads(net)
 
 
-def test_posenet_flow_input_normalisation():
+@pytest.mark.parametrize("flow_scale", [1.0, 50.0])
+def test_posenet_flow_input_normalisation(flow_scale):
+    """F-PoseNet's input: the flow in normalised coordinates times flow_scale, then x and y."""
     H, W = 10, 14
-    net = PoseNet(input="flow", base_channels=2)
+    net = PoseNet(input="flow", base_channels=2, flow_scale=flow_scale)
     seen = []
     net.encoder.register_forward_pre_hook(lambda m, args: seen.append(args[0]))
     flow = torch.randn(1, 2, H, W) * 3
     net(flow=flow)
     xs = (torch.arange(W) * 2.0 / (W - 1) - 1).expand(H, W)
     ys = (torch.arange(H) * 2.0 / (H - 1) - 1)[:, None].expand(H, W)
-    expected = torch.stack([flow[0, 0] * 2 / (W - 1), flow[0, 1] * 2 / (H - 1), xs, ys])[None]
-    assert torch.allclose(seen[0], expected, atol=1e-6)
+    fx, fy = flow[0, 0] * 2 / (W - 1) * flow_scale, flow[0, 1] * 2 / (H - 1) * flow_scale
+    expected = torch.stack([fx, fy, xs, ys])[None]
+    assert torch.allclose(seen[0], expected, atol=1e-5)
 
 
 def test_posenet_several_sources_and_bad_input():
