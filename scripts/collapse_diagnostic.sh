@@ -12,7 +12,7 @@
 source "$(dirname "$0")/env.sh"
 R=${R:-/tmp/collapse}; SEEDS=${SEEDS:-0 1 2}; VARIANTS=${VARIANTS:-old new}; mkdir -p "$R"
 export OMP_NUM_THREADS=1 R
-declare -A scale=([old]="--set depth.normalize=mean --set depth.center_logits=false"
+declare -A scale=([old]="--set depth.normalize=mean --set depth.center_logits=false --set pose.flow_scale=1"
                   [new]="--set depth.normalize=mean_disp --set depth.center_logits=true --set pose.flow_scale=1"
                   [fs50]="--set depth.normalize=mean_disp --set depth.center_logits=true --set pose.flow_scale=50")
 {
