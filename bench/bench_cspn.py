@@ -93,34 +93,20 @@ def runners(impl, sets, grads, steps, mode):
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
-def _variant(variant: str, steps_per_launch: int = 2):
-    """The Warp op with ``kernels.cspn.VARIANT`` / ``STEPS_PER_LAUNCH`` set for the call (its
-    backward runs the variant the forward ran)."""
+def _with(**settings):
+    """The Warp op with ``kernels.cspn`` module settings (``VARIANT``, ``STEPS_PER_LAUNCH``,
+    ``FWD_TILE_ROWS``, ...) set for the forward call; its backward runs what the forward saw."""
     from kernels import cspn
 
     def run(*args):
-        saved = cspn.VARIANT, cspn.STEPS_PER_LAUNCH
-        cspn.VARIANT, cspn.STEPS_PER_LAUNCH = variant, steps_per_launch
+        saved = {k: getattr(cspn, k) for k in settings}
+        for k, v in settings.items():
+            setattr(cspn, k, v)
         try:
             return cspn.cspn_propagate(*args)
         finally:
-            cspn.VARIANT, cspn.STEPS_PER_LAUNCH = saved
-
-    return run
-
-
-def _geometry(fwd_rows: int, bwd_rows: int):
-    """The Warp op with ``kernels.cspn.FWD_TILE_ROWS`` / ``BWD_TILE_ROWS`` set for the forward call
-    (its backward runs the geometry the forward saw)."""
-    from kernels import cspn
-
-    def run(*args):
-        saved = cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS
-        cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS = fwd_rows, bwd_rows
-        try:
-            return cspn.cspn_propagate(*args)
-        finally:
-            cspn.FWD_TILE_ROWS, cspn.BWD_TILE_ROWS = saved
+            for k, v in saved.items():
+                setattr(cspn, k, v)
 
     return run
 
@@ -135,17 +121,17 @@ def implementations(device: torch.device, tiles: bool = False) -> dict:
 
         wp.config.enable_cpu_blocks = True  # this process only: lets the tiled kernels run on the CPU
         log.info("CPU: wp.config.enable_cpu_blocks = True, so 'warp' runs the tiled kernels")
-    step = _variant("step")
+    step = _with(VARIANT="step", STEPS_PER_LAUNCH=2)
     impls = {"warp": (cspn_propagate, False), "warp-step": (step, False), "torch": (cspn_propagate_ref, False)}
     if device.type == "cuda":
-        impls["warp-step1"] = (_variant("step", 1), False)
+        impls["warp-step1"] = (_with(VARIANT="step", STEPS_PER_LAUNCH=1), False)
         impls["warp+graph"] = (cspn_propagate, True)
         impls["warp-step+graph"] = (step, True)
         impls["torch+graph"] = (cspn_propagate_ref, True)
         impls["torch.compile"] = (torch.compile(cspn_propagate_ref, dynamic=False), False)
         if tiles:
             for f, b in ((2, 2), (4, 4), (2, 4)):
-                impls[f"warp-t{f}{b}+graph"] = (_geometry(f, b), True)
+                impls[f"warp-t{f}{b}+graph"] = (_with(FWD_TILE_ROWS=f, BWD_TILE_ROWS=b), True)
     return impls
 
 
