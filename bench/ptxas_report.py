@@ -28,11 +28,12 @@ def modules():
     from kernels import cspn, geometry, losses, photometric, warping
     from kernels._warp import wp
 
+    # The tiled CSPN kernels are built per tile geometry, on first use: build every geometry here.
+    built = [k for rows in cspn.TILE_ROWS_CHOICES for k in cspn.tiled_kernels(rows)]
     seen = {}
-    for mod in (cspn, geometry, losses, photometric, warping):
-        for obj in vars(mod).values():
-            if isinstance(obj, wp.Kernel):
-                seen.setdefault(id(obj.module), (obj.module.name, obj.module))
+    for kernel in [obj for mod in (cspn, geometry, losses, photometric, warping) for obj in vars(mod).values()] + built:
+        if isinstance(kernel, wp.Kernel):
+            seen.setdefault(id(kernel.module), (kernel.module.name, kernel.module))
     return list(seen.values())
 
 
