@@ -1,6 +1,7 @@
 """PoseNet: 6-DoF relative pose from an RGB pair (R-PoseNet) or from SF-Net's flow (F-PoseNet), section 3.3."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -34,8 +35,8 @@ class PoseNet(nn.Module):
 
     ``input="rgb"`` (R-PoseNet): the target and source images stacked, 3 (1 + N) channels, [0, 1] RGB
     shifted by 0.45 and scaled by 1/0.225. ``input="flow"`` (F-PoseNet): each flow_tgt_src in the units
-    of normalised coordinates, (2 fx / (W - 1), 2 fy / (H - 1)), times ``flow_scale``, plus the normalised pixel coordinates
-    (x, y) in [-1, 1] (2 channels), 2 N + 2 channels: the coordinates tell the net where each flow
+    of normalised coordinates, (2 fx / (W - 1), 2 fy / (H - 1)), times ``flow_scale``, plus the
+    normalised pixel coordinates (x, y) in [-1, 1] (2 channels), 2 N + 2 channels: the coordinates tell the net where each flow
     vector is, which a translation- and rotation-induced flow field depends on.
     Encoder: seven stride-2 convs + ReLU (widths base * (1, 2, 4, 8, 16, 16, 16)), a 1x1 conv to 6 N
     channels, a global average; the 6-vector (axis-angle, translation) is scaled by ``pose_scale``
@@ -49,7 +50,8 @@ class PoseNet(nn.Module):
         flow_scale: F-PoseNet's multiplier of the normalised-coordinate flow. Flows of a few pixels
             are 0.01-0.1 in those units, 10-100x smaller than the coordinate channels beside them,
             so with 1 the first convolution barely sees them and the pose is learned slowly
-            (RESULTS.md section 0b: with 50 the translation direction is learned, with 1 not).
+            (RESULTS.md section 0b: with 50 the translation direction is learned about twice as
+            fast from the true flow). A finite number > 0.
     """
 
     def __init__(
@@ -63,6 +65,8 @@ class PoseNet(nn.Module):
         super().__init__()
         if input not in _INPUTS:
             raise ValueError(f"input must be one of {_INPUTS}, got {input!r}")
+        if not (math.isfinite(flow_scale) and flow_scale > 0):
+            raise ValueError(f"flow_scale must be a finite number > 0, got {flow_scale!r}")
         if num_sources < 1 or base_channels < 1:
             raise ValueError(f"need num_sources >= 1 and base_channels >= 1, got {num_sources}, {base_channels}")
         self.input = input

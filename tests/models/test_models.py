@@ -400,6 +400,9 @@ def test_posenet_several_sources_and_bad_input():
     out = net(tgt, [s1, s2])
     assert out["T_src_tgt"].shape == (2, 2, 4, 4) and out["pose_vec"].shape == (2, 2, 6)
     assert torch.equal(net(tgt, torch.cat([s1, s2], 1))["pose_vec"], out["pose_vec"])
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="flow_scale must be a finite number > 0"):
+            PoseNet(input="flow", flow_scale=bad)
     with pytest.raises(ValueError, match="num_sources"):
         net(tgt, [s1])
     with pytest.raises(ValueError, match="flow"):
