@@ -29,7 +29,7 @@ import yaml
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 import kernels
-from configs import Config, ConfigError, load_config, load_run_config, to_dict
+from configs import Config, ConfigError, load_config, load_run_config, saved_config, to_dict
 from models.losses import depth_pose_loss, depth_variation, sfnet_loss
 
 log = logging.getLogger("train")
@@ -155,7 +155,10 @@ def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
         raise RuntimeError(f"checkpoint {path} is not a movingindoor checkpoint (no 'models'/'step')")
     if cfg is not None and "config" in ckpt:
         models = tuple(ckpt["models"])
-        mine, theirs = _arch_signature(to_dict(cfg), models), _arch_signature(ckpt["config"], models)
+        # The checkpoint's config read as a saved one: keys added since it was written take the
+        # values its models were built with.
+        theirs = _arch_signature(to_dict(saved_config(ckpt["config"])), models)
+        mine = _arch_signature(to_dict(cfg), models)
         if mine != theirs:
             diff = {k: (theirs.get(k), mine.get(k)) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k)}
             raise RuntimeError(f"checkpoint {path} was made with another model config: {diff} (checkpoint, now)")
@@ -163,12 +166,14 @@ def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
 
 
 def _arch_signature(cfgd: dict, models=("sfnet", "depth", "pose")) -> dict:
-    """The config entries that change the parameter shapes of the named models."""
+    """The config entries that change the parameter shapes of the named models, or what they compute
+    from those parameters (DepthNet's logit centring, F-PoseNet's flow scale)."""
     sig = {}
     if "sfnet" in models:
         sig["sfnet"] = dict(cfgd.get("sfnet", {}), propagation=cfgd.get("supervision") != "flow_noprop")
     if "depth" in models:
-        sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in ("num_layers", "encoder_width", "decoder_channels")}
+        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits")
+        sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in keys}
     if "pose" in models:
         sig["pose"] = cfgd.get("pose")
     return sig

@@ -115,3 +115,24 @@ def test_saved_run_configs_keep_their_posenet_flow_scale(tmp_path):
     assert load_run_config(tmp_path).pose.flow_scale == 1.0
     assert saved_config({**new, "pose": {**new["pose"], "flow_scale": 7.0}}).pose.flow_scale == 7.0
     assert saved_config(new).pose.flow_scale == 50.0
+
+
+def test_old_checkpoints_load_with_their_saved_models(tmp_path):
+    """A checkpoint whose config predates depth.center_logits and pose.flow_scale loads with its run's
+    saved config (the eval path), and is refused against the current defaults (a resume would
+    otherwise switch its DepthNet or F-PoseNet mid-training)."""
+    import copy
+
+    import torch
+
+    import train
+    from configs import saved_config
+
+    old = to_dict(load_config(None))
+    del old["depth"]["center_logits"], old["pose"]["flow_scale"]
+    torch.save({"models": {"depth": {}, "pose": {}}, "step": 1, "config": copy.deepcopy(old)}, tmp_path / "stage3.pt")
+    assert train.load_checkpoint(tmp_path / "stage3.pt", saved_config(old))["step"] == 1
+    # Each current config below differs from the checkpoint's models in one of the two keys only.
+    for differs, override in (("center_logits", "pose.flow_scale=1"), ("flow_scale", "depth.center_logits=false")):
+        with pytest.raises(RuntimeError, match=f"another model config.*{differs}"):
+            train.load_checkpoint(tmp_path / "stage3.pt", load_config(None, [override]))
