@@ -6,7 +6,8 @@
 #   phase figs  : pictures and the summary into $OUT
 # Environment: STEPS1, STEPS3 (training steps), OUT (results folder), EXTRA (more train.py arguments
 # for every run, e.g. EXTRA="--set depth.normalize=mean --set depth.center_logits=false": the
-# DepthNet of the runs before 4ab33b1).
+# DepthNet of the runs before 4ab33b1), VARIANT ("tag|more train.py arguments": rows 5 and 6 once
+# more with those arguments, as runs 5_..._tag and 6_..._tag, sharing the SF-Net).
 set -uo pipefail
 phase=${1:?phase: sfnet | depth | figs | all}
 if [ "$phase" = all ]; then
@@ -20,6 +21,7 @@ OUT=${OUT:-/tmp/out}; R=/tmp/ablation; mkdir -p "$OUT" "$R"
 S1=${STEPS1:-1500}; S3=${STEPS3:-2000}
 common=(--config configs/full.yaml --set data.preset=medium --set data.num_workers=8 --set eval.max_images=200 ${EXTRA:-})
 rows="1_rgb_rposenet_nofilter 2_rgb_rposenet_filter 3_noprop_fposenet_nofilter 4_noprop_fposenet_filter 5_prop_rposenet_filter 6_prop_fposenet_filter"
+tag=${VARIANT%%|*}; vargs=(${VARIANT#*|}); variants=${VARIANT:+"5_prop_rposenet_filter_$tag 6_prop_fposenet_filter_$tag"}
 case $phase in
 sfnet)
   python3 -m data.synthetic --preset medium --seed 0 --out /tmp/mi_cache/synthetic/medium_seed0 --device cuda 2>&1 | tail -2
@@ -31,22 +33,24 @@ sfnet)
   wait; tail -n 3 $R/sfnet_*.log; grep -h dropped $R/sfnet_*.log
   ;;
 depth)
-  for row in $rows; do
+  for row in $rows $variants; do
     mkdir -p $R/$row
     case $row in
       2_*|5_*|6_*) cp $R/sfnet_prop/stage1.pt $R/sfnet_prop/filter.json $R/$row/ ;;
       4_*) cp $R/sfnet_noprop/stage1.pt $R/sfnet_noprop/filter.json $R/$row/ ;;
       3_*) cp $R/sfnet_noprop/stage1.pt $R/$row/ ;;
     esac
-    python3 train.py "${common[@]}" --config configs/ablation/$row.yaml --out $R/$row \
-      --set stage1.steps=$S1 --set stage3.steps=$S3 --set name=$row > $R/$row.log 2>&1 &
+    extra=(); cfg=$row
+    if [ -n "$variants" ] && [ "${row%_$tag}" != "$row" ]; then extra=("${vargs[@]}"); cfg=${row%_$tag}; fi
+    python3 train.py "${common[@]}" --config configs/ablation/$cfg.yaml --out $R/$row \
+      --set stage1.steps=$S1 --set stage3.steps=$S3 --set name=$row "${extra[@]}" > $R/$row.log 2>&1 &
   done
   wait
-  for row in $rows; do echo "== $row"; tail -n 12 $R/$row.log | grep -v "it/s"; done
+  for row in $rows $variants; do echo "== $row"; tail -n 12 $R/$row.log | grep -v "it/s"; done
   ;;
 figs)
   python3 scripts/figures.py --baseline $R/1_rgb_rposenet_nofilter --ours $R/6_prop_fposenet_filter \
-    --noprop $R/4_noprop_fposenet_filter --runs $(for r in $rows; do echo $R/$r; done) --out "$OUT" 2>&1 | tail -3
+    --noprop $R/4_noprop_fposenet_filter --runs $(for r in $rows $variants; do echo $R/$r; done) --out "$OUT" 2>&1 | tail -3
   ;;
 esac
 # One file for all rows' metrics (a call brings back at most 8 files).
