@@ -18,6 +18,7 @@ W=$(cat /tmp/wp/WHEEL_NAME)
 [ -d /tmp/site/warp ] || { cat /tmp/wp/part0? > /tmp/$W && python3 -m pip install -q --no-index --no-deps --target /tmp/site /tmp/$W; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MOVINGINDOOR_CACHE=/tmp/mi_cache OMP_NUM_THREADS=2
 OUT=${OUT:-/tmp/out}; R=/tmp/ablation; mkdir -p "$OUT" "$R"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$OUT/card.txt" 2>/dev/null
 S1=${STEPS1:-1500}; S3=${STEPS3:-2000}
 common=(--config configs/full.yaml --set data.preset=medium --set data.num_workers=8 --set eval.max_images=200 ${EXTRA:-})
 rows="1_rgb_rposenet_nofilter 2_rgb_rposenet_filter 3_noprop_fposenet_nofilter 4_noprop_fposenet_filter 5_prop_rposenet_filter 6_prop_fposenet_filter"
