@@ -36,8 +36,9 @@ class PoseNet(nn.Module):
     ``input="rgb"`` (R-PoseNet): the target and source images stacked, 3 (1 + N) channels, [0, 1] RGB
     shifted by 0.45 and scaled by 1/0.225. ``input="flow"`` (F-PoseNet): each flow_tgt_src in the units
     of normalised coordinates, (2 fx / (W - 1), 2 fy / (H - 1)), times ``flow_scale``, plus the
-    normalised pixel coordinates (x, y) in [-1, 1] (2 channels), 2 N + 2 channels: the coordinates tell the net where each flow
-    vector is, which a translation- and rotation-induced flow field depends on.
+    normalised pixel coordinates (x, y) in [-1, 1] (2 channels), 2 N + 2 channels: the coordinates
+    tell the net where each flow vector is, which a translation- and rotation-induced flow field
+    depends on.
     Encoder: seven stride-2 convs + ReLU (widths base * (1, 2, 4, 8, 16, 16, 16)), a 1x1 conv to 6 N
     channels, a global average; the 6-vector (axis-angle, translation) is scaled by ``pose_scale``
     (monodepth2's 0.01), so the initial pose is near the identity.
