@@ -52,6 +52,14 @@ steps of the segment: no atomics anywhere. Shared memory per block: forward 2 sl
 float32), backward 9 weight + 4 state + 2 adjoint slots (77.5 KiB float32, 155 KiB float64; CUDA
 devices with less per block run the ``step`` kernels).
 
+Channels per pass (``FWD_CHANNELS``, ``BWD_CHANNELS``: 1 or 2, built per setting as the geometry):
+with 2, a pass steps two channels together, a state slot holding both channels' tiles one above
+the other (channel q in rows q * TILE_ROWS ..), so one ``tile_assign`` and its barrier serve both,
+each thread has twice the independent loads between barriers, and the backward's recompute reads
+each staged weight once for both channels. A pass past the last channel (an odd channel count)
+repeats the last channel with its adjoint held at 0 and writes nothing. The state and adjoint slots
+double: the backward's 9 + 2 x 6 slots take 110 KiB float32 (220 KiB float64) at 2 pixels per thread.
+
 On the CPU, tiles run one thread per block unless ``wp.config.enable_cpu_blocks`` lets Warp run
 the 320 lanes of a block as cooperative fibers; the tiled kernels need the real block (each lane
 owns its pixels), so without it the CPU uses the ``step`` kernels. The tests turn it on to run the
@@ -130,15 +138,16 @@ BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (
 # (each geometry is its own pair of Warp modules, built on first use); the backward takes the
 # geometry the forward call saw. H100, 8x192x256, 16 steps, graph-replayed
 # (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels fwd 0.201 / bwd 0.499 ms, 4 pixels 0.156 /
-# 0.632 ms, so the forward runs 4 and the backward 2.
-FWD_TILE_ROWS = 4
-BWD_TILE_ROWS = 2
+# 0.632 ms, so the forward runs 4 and the backward 2. The environment sets them at import (for a
+# benchmark run of other settings): MOVINGINDOOR_CSPN_{FWD,BWD}_ROWS.
+FWD_TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_ROWS", "4"))
+BWD_TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_ROWS", "2"))
 TILE_ROWS_CHOICES = (2, 4)
 # Channels per pass of the tiled forward and backward: 1 (the channels one after another) or 2 (two
 # channels stepped together: two tiles per slot, one barrier per step for both, and in the backward's
 # recompute each staged weight read once for both). Module settings read at call time, as the tile
-# rows; the backward takes the forward call's. The environment sets them at import (for a benchmark
-# run of other settings): MOVINGINDOOR_CSPN_{FWD,BWD}_CHANNELS.
+# rows; the backward takes the forward call's. The environment as for the rows:
+# MOVINGINDOOR_CSPN_{FWD,BWD}_CHANNELS.
 FWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_CHANNELS", "1"))
 BWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_CHANNELS", "1"))
 CHANNELS_CHOICES = (1, 2)
