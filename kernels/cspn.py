@@ -147,7 +147,9 @@ TILE_ROWS_CHOICES = (2, 4)
 # channels stepped together: two tiles per slot, one barrier per step for both, and in the backward's
 # recompute each staged weight read once for both). Module settings read at call time, as the tile
 # rows; the backward takes the forward call's. The environment as for the rows:
-# MOVINGINDOOR_CSPN_{FWD,BWD}_CHANNELS.
+# MOVINGINDOOR_CSPN_{FWD,BWD}_CHANNELS. H200, 8x192x256, 16 steps, graph-replayed, default rows
+# (results/gpu_sitting_h200_s7/cspn_tiles.log): 1 channel fwd 0.149 / bwd 0.466 ms, 2 channels
+# 0.190 / 0.489 ms, so both run 1.
 FWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_CHANNELS", "1"))
 BWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_CHANNELS", "1"))
 CHANNELS_CHOICES = (1, 2)
