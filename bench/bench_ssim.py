@@ -7,14 +7,10 @@ at 8x192x256, 32x192x256 and 4x480x640, C = 3, float32, for each op and
   backward in two kernels through a statistics buffer);
 * ``warp-rows``      the Warp op with ``kernels.photometric.VARIANT = "rows"`` (one thread per 8 rows
   of a column, the backward in one kernel), eager;
-* ``warp-tiled``     the Warp op with ``VARIANT = "tiled"`` (the pixel forward; the backward in one
-  kernel, the window statistics' gradients of a 16 x 32 tile in shared memory), eager (on the CPU
-  with Warp's cooperative blocks turned on);
 * ``torch``          ``kernels.reference.ssim_ref`` / ``photometric_error_ref`` (monodepth2's
   avg_pool2d formulation), eager;
-* on CUDA also ``warp+graph`` / ``warp-rows+graph`` / ``warp-tiled+graph`` / ``torch+graph``
-  (captured once per input set in a CUDA graph and replayed) and ``torch.compile`` (the reference
-  compiled by inductor).
+* on CUDA also ``warp+graph`` / ``warp-rows+graph`` / ``torch+graph`` (captured once per input set in a CUDA graph and
+  replayed) and ``torch.compile`` (the reference compiled by inductor).
 
 Each case first checks the Warp ops against the references (max relative error of the output and of
 both gradients), so a first run on a new device doubles as a smoke test. Both ops' input sets of a
@@ -95,14 +91,11 @@ def implementations(op: str, device: torch.device) -> dict:
     import kernels.photometric as ssim
 
     impl, ref = getattr(ssim, op), getattr(reference, f"{op}_ref")
-    if device.type == "cpu":
-        ssim.wp.config.enable_cpu_blocks = True  # this process only: lets the tiled kernel run on the CPU
-    rows, tiled = _variant(op, "rows"), _variant(op, "tiled")
-    impls = {"warp": (impl, False), "warp-rows": (rows, False), "warp-tiled": (tiled, False), "torch": (ref, False)}
+    rows = _variant(op, "rows")
+    impls = {"warp": (impl, False), "warp-rows": (rows, False), "torch": (ref, False)}
     if device.type == "cuda":
         impls["warp+graph"] = (impl, True)
         impls["warp-rows+graph"] = (rows, True)
-        impls["warp-tiled+graph"] = (tiled, True)
         impls["torch+graph"] = (ref, True)
         impls["torch.compile"] = (torch.compile(ref, dynamic=False), False)
     return impls
@@ -128,11 +121,10 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
     B, C, H, W = shape
     sets, grads, n_sets = prepared or prepare(shape, device, impls)
     base = {"op": op, "B": B, "C": C, "H": H, "W": W, "dtype": "float32", "n_sets": n_sets}
-    errs = {}  # per Warp variant (the name before "+graph"): its max rel. errors against the reference
-    for name in ("warp", "warp-rows", "warp-tiled"):
-        errs[name] = check_case(impls[name][0], impls["torch"][0], sets[0])
-        log.info("%s %s: %s vs reference max rel. error %s", op, shape, name,
-                 {k: f"{v:.1e}" for k, v in errs[name].items()})  # fmt: skip
+    errs = check_case(impls["warp"][0], impls["torch"][0], sets[0])
+    log.info("%s %s: warp vs reference max rel. error %s", op, shape, {k: f"{v:.1e}" for k, v in errs.items()})
+    errs_rows = check_case(impls["warp-rows"][0], impls["torch"][0], sets[0])
+    log.info("%s %s: warp-rows vs reference %s", op, shape, {k: f"{v:.1e}" for k, v in errs_rows.items()})
     rows = []
     for name, (impl, graphed) in impls.items():
         for mode in MODES:
@@ -166,7 +158,7 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
             if ref_ms.get(r["mode"]):
                 r["speedup_vs_torch"] = ref_ms[r["mode"]] / r["median_ms"]
             r["speedup_vs_best_torch"] = best_torch[r["mode"]] / r["median_ms"]
-        r.update(errs.get(r["impl"].split("+")[0], {}))
+        r.update(errs_rows if r["impl"].startswith("warp-rows") else errs)
     return rows
 
 

@@ -1,12 +1,12 @@
 """SSIM dissimilarity and the photometric error of view synthesis (monodepth2's definitions).
 
-Three implementations of each op, chosen per call by the module setting ``VARIANT``; they evaluate
-the same per-window expressions in the same order (bitwise-equal results on the CPU backend):
-``pixel`` (the default), ``rows`` and ``tiled``. Measured on an H100
-(``bench/results/nvidia-h100-80gb-hbm3_20261212-170809.json``, 8x192x256, CUDA-graph replayed):
-the ``rows`` forward is faster (0.022 vs 0.028 ms), its backward 4.8x slower (0.536 vs 0.111 ms:
-each thread runs 8 rows one after the other and recomputes three columns of statistics, 93
-registers), so ``pixel`` runs both passes by default.
+Two implementations of each op, chosen per call by the module setting ``VARIANT``; they evaluate the
+same per-window expressions in the same order (bitwise-equal results on the CPU backend):
+
+``pixel`` (the default) and ``rows``. Measured on an H100 (``bench/results/nvidia-h100-80gb-hbm3_20261212-170809.json``,
+8x192x256, CUDA-graph replayed): the ``rows`` forward is faster (0.022 vs 0.028 ms), its backward
+4.8x slower (0.536 vs 0.111 ms: each thread runs 8 rows one after the other and recomputes three
+columns of statistics, 93 registers), so ``pixel`` runs both passes by default.
 
 ``rows``: one thread per column of ``ROWS`` = 8 output rows, sliding the 3x3 window
 down the column with the last rows' pixels in registers: the forward loads 3 (ROWS + 2) / ROWS =
@@ -26,16 +26,8 @@ upstream gradients) instead of the statistics buffer's 36 and the images' 9.
   dL/dE[x^2] = dL/dE[y^2], so 4 numbers per pixel and channel, into a (B, 4C, H, W) buffer.
 * ``ssim_bwd_gather``: every input pixel q sums the contributions of the 3x3 windows that read it.
 
-``tiled`` (not yet measured on a GPU): the ``pixel`` forward and a one-kernel backward,
-``ssim_bwd_tiled``: a block of 16 x 32 threads computes the stat gradients of the windows centred
-on its tile into shared memory, and the tile's inner 14 x 30 pixels gather them from there, so the
-(B, 4C, H, W) statistics buffer of ``ssim_bwd_stats`` / ``ssim_bwd_gather`` is never written or
-read back, and one launch replaces two. It recomputes the windows of the tile's 1-pixel ring (1.22x
-the windows). On the CPU it runs only with ``wp.config.enable_cpu_blocks`` (Warp's cooperative
-blocks; the tests turn it on).
-
-All the backwards are gather form and use no atomics: every input pixel sums the contributions of
-the 3x3 windows that read it, counting a window twice where reflection padding makes it read q twice,
+Both backwards are gather form and use no atomics: every input pixel sums the contributions of the
+3x3 windows that read it, counting a window twice where reflection padding makes it read q twice,
 plus (photometric error) the L1 term of q itself; gradients are bit-reproducible on every device.
 """
 from __future__ import annotations
@@ -446,119 +438,29 @@ def ssim_bwd_rows(
             grad_y[b, c, qy, qx] = gy
 
 
-# ----------------------------------------------------------------------------------------------
-# tiled backward
-
-TILE_COLS = 32  # a block's tile of window centres: TILE_ROWS x TILE_COLS, one thread each, whose
-TILE_ROWS = 16  # inner (TILE_ROWS - 2) x (TILE_COLS - 2) pixels get their gradients
-TILE_BLOCK = TILE_ROWS * TILE_COLS
-
-
-@wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": TILE_BLOCK})
-def ssim_bwd_tiled(
-    grad: wp.array4d(dtype=wp.Float),
-    x: wp.array4d(dtype=wp.Float),
-    y: wp.array4d(dtype=wp.Float),
-    c1: wp.Float,
-    c2: wp.Float,
-    scale: wp.Float,
-    l1_scale: wp.Float,
-    # outputs
-    grad_x: wp.array4d(dtype=wp.Float),
-    grad_y: wp.array4d(dtype=wp.Float),
-):
-    """What ``ssim_bwd_stats`` then ``ssim_bwd_gather`` compute, in one launch and without the
-    statistics buffer: thread ``lane`` of block (b, by, bx) computes the stat gradients of the window
-    centred at its tile pixel (zero outside the image) into shared memory, and the tile's inner
-    pixels gather them from there (the same sums in the same order). The channels take turns in two
-    shared slots (ping-pong: a slot is rewritten only after the barrier that follows the next
-    channel's write, which every thread reaches after its reads). Grid (B, tiles_y, tiles_x)."""
-    b, by, bx, lane = wp.tid()
-    H = x.shape[2]
-    W = x.shape[3]
-    zero = x.dtype(0.0)
-    ty = lane // TILE_COLS
-    tx = lane % TILE_COLS
-    py = by * (TILE_ROWS - 2) - 1 + ty
-    px = bx * (TILE_COLS - 2) - 1 + tx
-    inside = py >= 0 and py < H and px >= 0 and px < W
-    inner = inside and ty >= 1 and ty < TILE_ROWS - 1 and tx >= 1 and tx < TILE_COLS - 1
-    buf = wp.tile_zeros(shape=(8, TILE_BLOCK), dtype=x.dtype, storage="shared")
-    for c in range(x.shape[1]):
-        cg = c % grad.shape[1]
-        st = wp.vector(length=4, dtype=x.dtype)
-        if inside:
-            mx, my, exx, eyy, exy = _window_stats(x, y, b, c, py, px)
-            g_mx, g_my, g_e, g_xy = _stat_grads(mx, my, exx, eyy, exy, scale * grad[b, cg, py, px], c1, c2)
-            st = wp.vector(g_mx, g_my, g_e, g_xy)
-        slot = (c % 2) * 4
-        wp.tile_assign(buf, wp.tile(st), offset=(slot, 0))
-        if inner:
-            a_mx = zero
-            a_my = zero
-            a_e = zero
-            a_xy = zero
-            for dy in range(-1, 2):
-                if py + dy >= 0 and py + dy < H:
-                    wy = _reads(py, dy, H)
-                    for dx in range(-1, 2):
-                        if px + dx >= 0 and px + dx < W:
-                            m = x.dtype(wy * _reads(px, dx, W))
-                            j = lane + dy * TILE_COLS + dx
-                            a_mx += m * wp.tile_extract(buf, slot + 0, j)
-                            a_my += m * wp.tile_extract(buf, slot + 1, j)
-                            a_e += m * wp.tile_extract(buf, slot + 2, j)
-                            a_xy += m * wp.tile_extract(buf, slot + 3, j)
-            xq = x[b, c, py, px]
-            yq = y[b, c, py, px]
-            gx, gy = _pixel_grads(a_mx, a_my, a_e, a_xy, xq, yq, l1_scale, grad, b, cg, py, px)
-            grad_x[b, c, py, px] = gx
-            grad_y[b, c, py, px] = gy
-
-
-# Which kernels run the ops: "pixel" (the default, the faster fwd+bwd on an H100), "rows", or
-# "tiled" (the pixel forward, the tiled backward; CUDA, or the CPU with wp.config.enable_cpu_blocks).
-# A module setting read at call time, so tests and benchmarks can compare; they agree to rounding.
+# Which kernels run the ops: "pixel" (the default, the faster fwd+bwd on an H100) or "rows". A module
+# setting read at call time, so tests and benchmarks can compare; the two agree to rounding.
 VARIANT = "pixel"
-VARIANTS = ("pixel", "rows", "tiled")  # the op argument ``variant`` is an index into this
 
 
-def _variant(t: torch.Tensor) -> int:
-    """The index of ``VARIANT`` in ``VARIANTS`` for inputs like ``t``.
-
-    Raises:
-        ValueError: ``VARIANT`` is none of ``VARIANTS``.
-        RuntimeError: "tiled" on the CPU without ``wp.config.enable_cpu_blocks`` (Warp would run its
-            blocks as one thread each: wrong results).
-    """
-    if VARIANT not in VARIANTS:
-        raise ValueError(f"kernels.photometric.VARIANT must be one of {VARIANTS}, got {VARIANT!r}")
-    if VARIANT == "tiled" and t.device.type == "cpu" and not wp.config.enable_cpu_blocks:
-        raise RuntimeError(
-            "kernels.photometric.VARIANT = 'tiled' needs CUDA or, on the CPU, wp.config.enable_cpu_blocks"
-        )
-    return VARIANTS.index(VARIANT)
+def _use_rows() -> bool:
+    if VARIANT not in ("rows", "pixel"):
+        raise ValueError(f"kernels.photometric.VARIANT must be 'rows' or 'pixel', got {VARIANT!r}")
+    return VARIANT == "rows"
 
 
 def _backward(
-    grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, scale: float, l1_scale: float, variant: int
+    grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, scale: float, l1_scale: float, rows: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The gradients of both images, by the ``rows`` kernel, the ``pixel`` pair or the ``tiled``
-    kernel (``variant``: the forward op's own argument, so the backward runs the forward's variant)."""
+    """The gradients of both images, by the ``rows`` kernel or the ``pixel`` pair (``rows``: the
+    forward op's own argument, so the backward runs the forward's variant)."""
     B, C, H, W = x.shape
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
     grad_x = torch.empty_like(x)
     grad_y = torch.empty_like(y)
-    if VARIANTS[variant] != "pixel":
+    if rows:
         args = [grad, x, y, c1, c2, scalar(scale, x.dtype), scalar(l1_scale, x.dtype), grad_x, grad_y]
-        if VARIANTS[variant] == "rows":
-            launch(ssim_bwd_rows, (B, C, -(-H // ROWS), W), args, x.device)
-        else:
-            if x.device.type == "cpu" and not wp.config.enable_cpu_blocks:
-                raise RuntimeError("the forward ran VARIANT 'tiled', but its backward cannot: on the CPU it "
-                                   "needs wp.config.enable_cpu_blocks")  # fmt: skip
-            grid = (B, -(-H // (TILE_ROWS - 2)), -(-W // (TILE_COLS - 2)))
-            launch(ssim_bwd_tiled, grid, args, x.device, block_dim=TILE_BLOCK)
+        launch(ssim_bwd_rows, (B, C, -(-H // ROWS), W), args, x.device)
         return grad_x, grad_y
     gstat = x.new_empty((B, 4 * C, H, W))
     launch(ssim_bwd_stats, (B, C, H, W), [grad, x, y, c1, c2, scalar(scale, x.dtype), gstat], x.device)
@@ -573,14 +475,13 @@ def _backward(
 
 
 @warp_op("ssim")
-def _ssim(x: torch.Tensor, y: torch.Tensor, variant: int) -> torch.Tensor:
-    """``variant``: the index of the kernels' variant in ``VARIANTS`` (the ``rows`` forward, or the
-    ``pixel`` one), an argument so that the forward and its backward run one variant, eagerly and as
-    traced by torch.compile alike."""
+def _ssim(x: torch.Tensor, y: torch.Tensor, rows: bool) -> torch.Tensor:
+    """``rows``: the ``rows`` kernels (else ``pixel``), an argument so that the forward and its
+    backward run one variant, eagerly and as traced by torch.compile alike."""
     B, C, H, W = x.shape
     out = torch.empty_like(x)
     c1, c2 = scalar(SSIM_C1, x.dtype), scalar(SSIM_C2, x.dtype)
-    if VARIANTS[variant] == "rows":
+    if rows:
         launch(ssim_fwd_rows, (B, C, -(-H // ROWS), W), [x, y, c1, c2, out], x.device)
     else:
         launch(ssim_fwd, (B, C, H, W), [x, y, c1, c2, out], x.device)
@@ -588,31 +489,31 @@ def _ssim(x: torch.Tensor, y: torch.Tensor, variant: int) -> torch.Tensor:
 
 
 @_ssim.register_fake
-def _(x, y, variant):
+def _(x, y, rows):
     return torch.empty_like(x)
 
 
 @warp_op("ssim_bwd")
 def _ssim_backward(
-    grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, variant: int
+    grad: torch.Tensor, x: torch.Tensor, y: torch.Tensor, rows: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    return _backward(grad, x, y, 1.0, 0.0, variant)
+    return _backward(grad, x, y, 1.0, 0.0, rows)
 
 
 @_ssim_backward.register_fake
-def _(grad, x, y, variant):
+def _(grad, x, y, rows):
     return torch.empty_like(x), torch.empty_like(y)
 
 
 def _ssim_setup(ctx, inputs, output):
-    x, y, variant = inputs
+    x, y, rows = inputs
     ctx.save_for_backward(x, y)
-    ctx.variant = variant
+    ctx.rows = rows
 
 
 def _ssim_grad(ctx, grad):
     x, y = ctx.saved_tensors
-    return *_ssim_backward(grad.contiguous(), x, y, ctx.variant), None
+    return *_ssim_backward(grad.contiguous(), x, y, ctx.rows), None
 
 
 _ssim.register_autograd(_ssim_grad, setup_context=_ssim_setup)
@@ -642,7 +543,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         bit-reproducible.
     """
     x, y = _check_pair("x", x, "y", y)
-    return _ssim(x, y, _variant(x))
+    return _ssim(x, y, _use_rows())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -650,12 +551,12 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 @warp_op("photometric_error")
-def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float, variant: int) -> torch.Tensor:
+def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float, rows: bool) -> torch.Tensor:
     B, C, H, W = target.shape
     out = target.new_empty((B, 1, H, W))
     dt = target.dtype
     args = [target, warped, scalar(SSIM_C1, dt), scalar(SSIM_C2, dt), scalar(alpha, dt), scalar(1 - alpha, dt), out]
-    if VARIANTS[variant] == "rows":
+    if rows:
         launch(photometric_fwd_rows, (B, -(-H // ROWS), W), args, target.device)
     else:
         launch(photometric_fwd, (B, H, W), args, target.device)
@@ -663,34 +564,34 @@ def _photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float,
 
 
 @_photometric_error.register_fake
-def _(target, warped, alpha, variant):
+def _(target, warped, alpha, rows):
     B, C, H, W = target.shape
     return target.new_empty((B, 1, H, W))
 
 
 @warp_op("photometric_error_bwd")
 def _photometric_error_backward(
-    grad: torch.Tensor, target: torch.Tensor, warped: torch.Tensor, alpha: float, variant: int
+    grad: torch.Tensor, target: torch.Tensor, warped: torch.Tensor, alpha: float, rows: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
     C = target.shape[1]
-    return _backward(grad, target, warped, alpha / C, (1 - alpha) / C, variant)
+    return _backward(grad, target, warped, alpha / C, (1 - alpha) / C, rows)
 
 
 @_photometric_error_backward.register_fake
-def _(grad, target, warped, alpha, variant):
+def _(grad, target, warped, alpha, rows):
     return torch.empty_like(target), torch.empty_like(warped)
 
 
 def _photometric_setup(ctx, inputs, output):
-    target, warped, alpha, variant = inputs
+    target, warped, alpha, rows = inputs
     ctx.save_for_backward(target, warped)
     ctx.alpha = alpha
-    ctx.variant = variant
+    ctx.rows = rows
 
 
 def _photometric_grad(ctx, grad):
     target, warped = ctx.saved_tensors
-    grad_target, grad_warped = _photometric_error_backward(grad.contiguous(), target, warped, ctx.alpha, ctx.variant)
+    grad_target, grad_warped = _photometric_error_backward(grad.contiguous(), target, warped, ctx.alpha, ctx.rows)
     return grad_target, grad_warped, None, None
 
 
@@ -718,11 +619,10 @@ def photometric_error(target: torch.Tensor, warped: torch.Tensor, alpha: float =
         isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha)
     ):
         raise TypeError(f"alpha must be a finite float, got {alpha!r} ({type(alpha).__name__})")
-    return _photometric_error(target, warped, float(alpha), _variant(target))
+    return _photometric_error(target, warped, float(alpha), _use_rows())
 
 
 # One module build for both float dtypes (instead of one rebuild per first launch of each).
 declare_float_overloads(
-    ssim_fwd, photometric_fwd, ssim_bwd_stats, ssim_bwd_gather, ssim_fwd_rows, photometric_fwd_rows, ssim_bwd_rows,
-    ssim_bwd_tiled,
+    ssim_fwd, photometric_fwd, ssim_bwd_stats, ssim_bwd_gather, ssim_fwd_rows, photometric_fwd_rows, ssim_bwd_rows
 )

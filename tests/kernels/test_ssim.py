@@ -1,8 +1,7 @@
 """kernels.photometric (ssim, photometric_error) against the plain-torch references, on the test device.
 
-Every test runs once per implementation (``kernels.photometric.VARIANT``: ``pixel``, the default,
-``rows``, and ``tiled``, whose blocks Warp runs on the CPU as cooperative fibers once
-``wp.config.enable_cpu_blocks`` is set, barriers included)."""
+Every test runs once per implementation (``kernels.photometric.VARIANT``: ``pixel``, the default, and
+``rows``)."""
 from __future__ import annotations
 
 import functools
@@ -25,7 +24,7 @@ from kernels.photometric import (
 )
 
 DTYPES = (torch.float32, torch.float64)
-VARIANTS = ("rows", "pixel", "tiled")
+VARIANTS = ("rows", "pixel")
 OPS = {"ssim": (ssim, ssim_ref), "photometric_error": (photometric_error, photometric_error_ref)}
 
 
@@ -33,8 +32,6 @@ OPS = {"ssim": (ssim, ssim_ref), "photometric_error": (photometric_error, photom
 def variant(request, monkeypatch):
     """Runs every test once per implementation."""
     monkeypatch.setattr(photometric, "VARIANT", request.param)
-    if request.param == "tiled":
-        monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", True)
     return request.param
 
 
@@ -87,23 +84,11 @@ def test_row_blocks(op, hw, dtype):
     _check_against_reference(op, noncontig(a.detach()).requires_grad_(), b, dtype)
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("hw", [(14, 30), (15, 31), (29, 61), (45, 95)])
-@pytest.mark.parametrize("op", OPS)
-def test_tiles(op, hw, dtype):
-    """Sizes around and across the ``tiled`` backward's tiles of 14 x 30 inner pixels (one whole tile,
-    one pixel more each way, several with partial last tiles): each tile reads its neighbours' windows."""
-    a, b = make_inputs(1, 3, *hw, dtype=dtype)
-    _check_against_reference(op, noncontig(a.detach()).requires_grad_(), b, dtype)
-
-
-@cpu_only("bitwise agreement of the variants holds where no compiler contracts their sums differently")
+@cpu_only("bitwise agreement of the two variants holds where no compiler contracts their sums differently")
 @pytest.mark.parametrize("op", OPS)
 def test_variants_bitwise_equal(op, monkeypatch):
-    """Every implementation sums every window and every gather in the same order (a size of several
-    row blocks and tiles)."""
-    monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", True)
-    a, b = make_inputs(2, 3, 33, 37)
+    """Both implementations sum every window and every gather in the same order."""
+    a, b = make_inputs(2, 3, 19, 11)
     fn = OPS[op][0]
     grad_out = torch.randn_like(fn(a, b))
     results = []
@@ -111,30 +96,13 @@ def test_variants_bitwise_equal(op, monkeypatch):
         monkeypatch.setattr(photometric, "VARIANT", v)
         out, grads = _fwd_bwd(fn, a, b, grad_out)
         results.append((out, *grads))
-    for v, result in zip(VARIANTS[1:], results[1:]):
-        assert all(torch.equal(r, p) for r, p in zip(results[0], result)), (VARIANTS[0], v)
+    assert all(torch.equal(r, p) for r, p in zip(*results))
 
 
 def test_variant_setting_checked(monkeypatch):
     monkeypatch.setattr(photometric, "VARIANT", "fast")
-    with pytest.raises(ValueError, match=r"VARIANT must be one of \('pixel', 'rows', 'tiled'\), got 'fast'"):
+    with pytest.raises(ValueError, match="VARIANT must be 'rows' or 'pixel'"):
         ssim(*make_inputs(1, 1, 4, 4))
-
-
-@cpu_only("only on the CPU can the tiled kernel be unable to run (enable_cpu_blocks off)")
-@pytest.mark.parametrize("op", OPS)
-def test_tiled_needs_cpu_blocks(op, monkeypatch):
-    """Without cooperative CPU blocks the tiled backward would run one thread per block: refused."""
-    monkeypatch.setattr(photometric, "VARIANT", "tiled")
-    monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", False)
-    a, b = make_inputs(1, 3, 5, 6)
-    with pytest.raises(RuntimeError, match="'tiled' needs CUDA or, on the CPU, wp.config.enable_cpu_blocks"):
-        OPS[op][0](a, b)
-    monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", True)
-    out = OPS[op][0](a, b)
-    monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", False)
-    with pytest.raises(RuntimeError, match="its backward cannot"):
-        torch.autograd.grad(out, (a, b), torch.ones_like(out))
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -227,13 +195,13 @@ def test_backward_bitwise_reproducible(op):
 def test_custom_op_registration(variant):
     """Schema, fake (meta) kernels, autograd registration and AOT dispatch of the four custom ops."""
     a, b = make_inputs(2, 3, 4, 5, dtype=torch.float64)
-    v = photometric.VARIANTS.index(variant)
-    torch.library.opcheck(_ssim.op, (a, b, v))
-    torch.library.opcheck(_photometric_error.op, (a, b, 0.85, v))
+    rows = variant == "rows"
+    torch.library.opcheck(_ssim.op, (a, b, rows))
+    torch.library.opcheck(_photometric_error.op, (a, b, 0.85, rows))
     a, b = a.detach(), b.detach()
-    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b, v))
+    torch.library.opcheck(_ssim_backward.op, (torch.randn_like(a), a, b, rows))
     grad = torch.randn(2, 1, 4, 5, dtype=a.dtype).to(DEVICE)
-    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85, v))
+    torch.library.opcheck(_photometric_error_backward.op, (grad, a, b, 0.85, rows))
 
 
 def _bad_inputs():
@@ -281,17 +249,12 @@ def test_backward_runs_the_forward_variant(op, monkeypatch):
         return real_launch(kernel, *args, **kwargs)
 
     monkeypatch.setattr(photometric, "launch", spy)
-    monkeypatch.setattr(photometric.wp.config, "enable_cpu_blocks", True)
     a, b = make_inputs(1, 3, 9, 7)
-    expected = {
-        "rows": [photometric.ssim_bwd_rows],
-        "pixel": [photometric.ssim_bwd_stats, photometric.ssim_bwd_gather],
-        "tiled": [photometric.ssim_bwd_tiled],
-    }
-    for fwd, other in (("rows", "pixel"), ("pixel", "tiled"), ("tiled", "rows")):
+    for fwd, other in (("rows", "pixel"), ("pixel", "rows")):
         monkeypatch.setattr(photometric, "VARIANT", fwd)
         out = OPS[op][0](a, b)
         monkeypatch.setattr(photometric, "VARIANT", other)
         launched.clear()
         torch.autograd.grad(out, (a, b), torch.ones_like(out))
-        assert launched == expected[fwd], (fwd, other)
+        pixel = [photometric.ssim_bwd_stats, photometric.ssim_bwd_gather]
+        assert launched == ([photometric.ssim_bwd_rows] if fwd == "rows" else pixel)
