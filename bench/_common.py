@@ -283,10 +283,10 @@ def environment(device: torch.device) -> dict:
         )
     else:
         env["card"] = "cpu"
-    from kernels import cspn  # its module settings, some of which the environment sets
+    from kernels import cspn  # its module settings (the blocks per SM come from the environment)
 
-    names = ("VARIANT", "FWD_TILE_ROWS", "BWD_TILE_ROWS", "FWD_CHANNELS", "BWD_CHANNELS")
-    env["cspn_settings"] = {k: getattr(cspn, k) for k in names + ("FWD_BLOCKS_PER_SM", "BWD_BLOCKS_PER_SM")}
+    names = ("VARIANT", "FWD_TILE_ROWS", "BWD_TILE_ROWS", "FWD_BLOCKS_PER_SM", "BWD_BLOCKS_PER_SM")
+    env["cspn_settings"] = {k: getattr(cspn, k) for k in names}
     return env
 
 

@@ -11,9 +11,7 @@ Times the forward, the backward (of a forward done beforehand) and both, at the 
   ``warp-step+graph`` / ``torch+graph`` (the same call captured once per input set in a CUDA
   graph and replayed) and ``torch.compile`` (the reference compiled by inductor);
 * with ``--tiles`` (CUDA) also the other tile geometries, graph-replayed: ``warp-t22+graph``,
-  ``warp-t44+graph``, ``warp-t24+graph`` (forward / backward pixels per thread; the default is 4 / 2)
-  and the same with two channels per pass in both kernels, ``warp-t42c2+graph`` (the default rows),
-  ``warp-t22c2+graph``, ``warp-t44c2+graph``, ``warp-t24c2+graph``.
+  ``warp-t44+graph``, ``warp-t24+graph`` (forward / backward pixels per thread; the default is 4 / 2).
 
 Each case first checks every Warp variant against the reference (max relative error of the output
 and of both gradients, in its rows), so a first run on a new device doubles as a smoke test. On
@@ -134,9 +132,6 @@ def implementations(device: torch.device, tiles: bool = False) -> dict:
         if tiles:
             for f, b in ((2, 2), (4, 4), (2, 4)):
                 impls[f"warp-t{f}{b}+graph"] = (_with(FWD_TILE_ROWS=f, BWD_TILE_ROWS=b), True)
-            for f, b in ((4, 2), (2, 2), (4, 4), (2, 4)):
-                pairs = _with(FWD_TILE_ROWS=f, BWD_TILE_ROWS=b, FWD_CHANNELS=2, BWD_CHANNELS=2)
-                impls[f"warp-t{f}{b}c2+graph"] = (pairs, True)
     return impls
 
 

@@ -7,8 +7,7 @@
 #        ncu counters of every Warp kernel, and ncu's full sections and per-instruction stall
 #        counters of the tiled CSPN kernels
 #   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
-#        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_{BLOCKS,ROWS,CHANNELS} pass
-#        through to it
+#        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
 #   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
 #        $TESTS within $TESTS_S, the host time of eager op calls (bench_host.py), then part t
 #        (NO_TILES=1 skips it)

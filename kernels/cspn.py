@@ -52,14 +52,6 @@ steps of the segment: no atomics anywhere. Shared memory per block: forward 2 sl
 float32), backward 9 weight + 4 state + 2 adjoint slots (77.5 KiB float32, 155 KiB float64; CUDA
 devices with less per block run the ``step`` kernels).
 
-Channels per pass (``FWD_CHANNELS``, ``BWD_CHANNELS``: 1 or 2, built per setting as the geometry):
-with 2, a pass steps two channels together, a state slot holding both channels' tiles one above
-the other (channel q in rows q * TILE_ROWS ..), so one ``tile_assign`` and its barrier serve both,
-each thread has twice the independent loads between barriers, and the backward's recompute reads
-each staged weight once for both channels. A pass past the last channel (an odd channel count)
-repeats the last channel with its adjoint held at 0 and writes nothing. The state and adjoint slots
-double: the backward's 9 + 2 x 6 slots take 110 KiB float32 (220 KiB float64) at 2 pixels per thread.
-
 On the CPU, tiles run one thread per block unless ``wp.config.enable_cpu_blocks`` lets Warp run
 the 320 lanes of a block as cooperative fibers; the tiled kernels need the real block (each lane
 owns its pixels), so without it the CPU uses the ``step`` kernels. The tests turn it on to run the
@@ -138,21 +130,12 @@ BWD_SLOTS = 9 + FUSE + 2  # the backward's: 9 weights, FUSE states, 2 adjoints (
 # (each geometry is its own pair of Warp modules, built on first use); the backward takes the
 # geometry the forward call saw. H100, 8x192x256, 16 steps, graph-replayed
 # (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels fwd 0.201 / bwd 0.499 ms, 4 pixels 0.156 /
-# 0.632 ms, so the forward runs 4 and the backward 2. The environment sets them at import (for a
-# benchmark run of other settings): MOVINGINDOOR_CSPN_{FWD,BWD}_ROWS.
-FWD_TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_ROWS", "4"))
-BWD_TILE_ROWS = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_ROWS", "2"))
+# 0.632 ms, so the forward runs 4 and the backward 2. (Stepping two channels per pass, one barrier
+# per step for both, was measured slower on an H200 and reverted: fwd 0.149 -> 0.190, bwd 0.466 ->
+# 0.489 ms; BENCHMARKS.md, results/gpu_sitting_h200_s7/cspn_tiles.log, the code in 5ca9863.)
+FWD_TILE_ROWS = 4
+BWD_TILE_ROWS = 2
 TILE_ROWS_CHOICES = (2, 4)
-# Channels per pass of the tiled forward and backward: 1 (the channels one after another) or 2 (two
-# channels stepped together: two tiles per slot, one barrier per step for both, and in the backward's
-# recompute each staged weight read once for both). Module settings read at call time, as the tile
-# rows; the backward takes the forward call's. The environment as for the rows:
-# MOVINGINDOOR_CSPN_{FWD,BWD}_CHANNELS. H200, 8x192x256, 16 steps, graph-replayed, default rows
-# (results/gpu_sitting_h200_s7/cspn_tiles.log): 1 channel fwd 0.149 / bwd 0.466 ms, 2 channels
-# 0.190 / 0.489 ms, so both run 1.
-FWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_FWD_CHANNELS", "1"))
-BWD_CHANNELS = int(os.environ.get("MOVINGINDOOR_CSPN_BWD_CHANNELS", "1"))
-CHANNELS_CHOICES = (1, 2)
 # CUDA launch bounds (blocks per SM the compiler must fit in registers): the forward's 2 cap it at
 # 96 registers with 4 pixels per thread (float32: no spills in the step loop, checked in the sm_90
 # SASS) and 48 with 2; the backward uses 168 / 96 at 1. Compile-time constants; the environment
@@ -411,17 +394,12 @@ def _lands(r: int, d: int, p: int, n: int) -> bool:
 
 
 @functools.cache
-def tiled_kernels(rows: int, chans: int = 1):
+def tiled_kernels(rows: int):
     """The tiled forward and backward kernels for ``rows`` pixels per thread (blocks of
-    ``tile_block(rows)`` threads) and ``chans`` channels per pass: compile-time constants of their
-    own Warp modules, built once."""
+    ``tile_block(rows)`` threads): compile-time constants of their own Warp modules, built once."""
     if rows not in TILE_ROWS_CHOICES:
         raise ValueError(f"tile rows (pixels per thread) must be one of {TILE_ROWS_CHOICES}, got {rows!r}")
-    if chans not in CHANNELS_CHOICES:
-        raise ValueError(f"channels per pass must be one of {CHANNELS_CHOICES}, got {chans!r}")
     TILE_ROWS = rows
-    CH = chans  # channels per pass: channel q of a pass is rows q * TILE_ROWS .. of each state slot
-    CR = CH * TILE_ROWS  # rows of a state slot, and the length of a thread's per-pass state vectors
     TILE_STRIPS = TILE_H // rows  # threads per tile column
     TILE_BLOCK = TILE_STRIPS * TILE_COLS
     # A thread's rows r * TILE_STRIPS + strip that are output rows (FUSE <= tile row < TILE_H - FUSE)
@@ -493,41 +471,37 @@ def tiled_kernels(rows: int, chans: int = 1):
             for k in range(9):
                 w[k, r] = wr[k]
             m[r] = seed_mask[b, 0, ly, lx]
-        buf = wp.tile_zeros(shape=(wp.static(FWD_SLOTS * CR + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared")
-        C = f_in.shape[1]
-        for c0 in range(0, C, CH):
-            # The pass's channels c0 + q, q < CH (past the last channel: the last one again, not written).
-            s = wp.vector(length=CR, dtype=f_in.dtype)
-            v = wp.vector(length=CR, dtype=f_in.dtype)
-            for q in range(CH):
-                c = wp.min(c0 + q, C - 1)
-                for r in range(TILE_ROWS):
-                    ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
-                    s[q * TILE_ROWS + r] = seeds[b, c, ly, lx]
-                    v[q * TILE_ROWS + r] = f_in[in_b0 + b, c, ly, lx]
-                    if seed_input != 0:
-                        v[q * TILE_ROWS + r] = (one - m[r]) * v[q * TILE_ROWS + r]
-                        v[q * TILE_ROWS + r] = v[q * TILE_ROWS + r] + m[r] * s[q * TILE_ROWS + r]
-                        ty = r * TILE_STRIPS + lane // TILE_COLS
-                        if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H and c0 + q < C:
-                            f_seeded[b, c, oy + ty, ox + tx] = v[q * TILE_ROWS + r]
+        buf = wp.tile_zeros(
+            shape=(wp.static(FWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_in.dtype, storage="shared"
+        )
+        for c in range(f_in.shape[1]):
+            s = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+            v = wp.vector(length=TILE_ROWS, dtype=f_in.dtype)
+            for r in range(TILE_ROWS):
+                ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
+                s[r] = seeds[b, c, ly, lx]
+                v[r] = f_in[in_b0 + b, c, ly, lx]
+                if seed_input != 0:
+                    v[r] = (one - m[r]) * v[r]
+                    v[r] = v[r] + m[r] * s[r]
+                    ty = r * TILE_STRIPS + lane // TILE_COLS
+                    if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                        f_seeded[b, c, oy + ty, ox + tx] = v[r]
             wp.tile_assign(buf, wp.tile(v), offset=(1, 0))  # slot 0 (row 0 pads the slots' top)
             for i in range(n_steps):
-                src = 1 + (i % 2) * CR  # slot i % 2 holds the state, the step writes the other
-                for q in range(CH):
-                    for r in range(TILE_ROWS):
-                        acc = f_in.dtype(0.0)
-                        for k in range(9):
-                            f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
-                            row = _buf_row(src + q * TILE_ROWS, f)
-                            acc += w[k, r] * wp.tile_extract(buf, row, _buf_col(src + q * TILE_ROWS, f, row))
-                        v[q * TILE_ROWS + r] = (one - m[r]) * acc + m[r] * s[q * TILE_ROWS + r]
-                wp.tile_assign(buf, wp.tile(v), offset=(2 + CR - src, 0))
-            for q in range(CH):
+                src = 1 + (i % 2) * TILE_ROWS  # slot i % 2 holds the state, the step writes the other
                 for r in range(TILE_ROWS):
-                    ty = r * TILE_STRIPS + lane // TILE_COLS
-                    if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H and c0 + q < C:
-                        f_out[out_b0 + b, c0 + q, oy + ty, ox + tx] = v[q * TILE_ROWS + r]
+                    acc = f_in.dtype(0.0)
+                    for k in range(9):
+                        f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(src, f)
+                        acc += w[k, r] * wp.tile_extract(buf, row, _buf_col(src, f, row))
+                    v[r] = (one - m[r]) * acc + m[r] * s[r]
+                wp.tile_assign(buf, wp.tile(v), offset=(2 + TILE_ROWS - src, 0))
+            for r in range(TILE_ROWS):
+                ty = r * TILE_STRIPS + lane // TILE_COLS
+                if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                    f_out[out_b0 + b, c, oy + ty, ox + tx] = v[r]
 
     @wp.kernel(
         enable_backward=False,
@@ -577,12 +551,10 @@ def tiled_kernels(rows: int, chans: int = 1):
         # Buffer rows: a padding row, 9 weight slots (read-only once staged; in registers they would
         # spill), FUSE state slots, the adjoints' ping-pong pair, a padding row.
         buf = wp.tile_zeros(
-            shape=(wp.static((9 + (BWD_SLOTS - 9) * CH) * TILE_ROWS + 2), TILE_BLOCK),
-            dtype=f_start.dtype,
-            storage="shared",
+            shape=(wp.static(BWD_SLOTS * TILE_ROWS + 2), TILE_BLOCK), dtype=f_start.dtype, storage="shared"
         )
-        f0 = 1 + 9 * TILE_ROWS  # the first state slot (a state or adjoint slot is CR rows)
-        u0 = f0 + FUSE * CR  # the first adjoint slot
+        f0 = 1 + 9 * TILE_ROWS  # the first state slot
+        u0 = f0 + FUSE * TILE_ROWS  # the first adjoint slot
         base = wp.vector(length=TILE_ROWS, dtype=int)
         inside = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)  # 1 for pixels in the image, else 0
         w = wp.matrix(shape=(9, TILE_ROWS), dtype=f_start.dtype)
@@ -630,68 +602,53 @@ def tiled_kernels(rows: int, chans: int = 1):
             out_row[o] = wp.where(first + o < TILE_ROWS and ty >= FUSE and ty < TILE_H - FUSE, 1, 0)
             obase[o] = base[orow[o]]
         g = wp.matrix(shape=(9, OUT_ROWS), dtype=f_start.dtype)
-        C = f_start.shape[1]
-        for c0 in range(0, C, CH):
-            # The pass's channels c0 + q, q < CH; past the last channel the last one again with its
-            # adjoint held at 0, so that it adds nothing to the weight gradient, and not written.
-            s = wp.vector(length=CR, dtype=f_start.dtype)
-            v = wp.vector(length=CR, dtype=f_start.dtype)
-            uv = wp.vector(length=CR, dtype=f_start.dtype)
-            for q in range(CH):
-                c = wp.min(c0 + q, C - 1)
-                for r in range(TILE_ROWS):
-                    ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
-                    s[q * TILE_ROWS + r] = seeds[b, c, ly, lx]
-                    v[q * TILE_ROWS + r] = f_start[f_b0 + b, c, ly, lx]
-                    uv[q * TILE_ROWS + r] = inside[r] * u_top[u_top_b0 + b, c, ly, lx]
-                    if top_is_grad != 0:
-                        uv[q * TILE_ROWS + r] = (one - m[r]) * uv[q * TILE_ROWS + r]
-                    if c0 + q >= C:
-                        uv[q * TILE_ROWS + r] = zero
+        for c in range(f_start.shape[1]):
+            s = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            v = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            uv = wp.vector(length=TILE_ROWS, dtype=f_start.dtype)
+            for r in range(TILE_ROWS):
+                ly = wp.clamp(oy + r * TILE_STRIPS + lane // TILE_COLS, 0, H - 1)
+                s[r] = seeds[b, c, ly, lx]
+                v[r] = f_start[f_b0 + b, c, ly, lx]
+                uv[r] = inside[r] * u_top[u_top_b0 + b, c, ly, lx]
+                if top_is_grad != 0:
+                    uv[r] = (one - m[r]) * uv[r]
             # State slot j holds F_{s+j}, j < n_steps, recomputed as in cspn_fwd_tiled.
             wp.tile_assign(buf, wp.tile(v), offset=(f0, 0))
             for j in range(1, n_steps):
-                src = f0 + (j - 1) * CR
+                src = f0 + (j - 1) * TILE_ROWS
                 for r in range(TILE_ROWS):
-                    accq = wp.vector(length=CH, dtype=f_start.dtype)
+                    acc = zero
                     for k in range(9):
                         f = base[r] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(src, f)
                         wk = wp.tile_extract(buf, 1 + k * TILE_ROWS + r, lane)  # staged weight k of the pixel
-                        for q in range(CH):
-                            row = _buf_row(src + q * TILE_ROWS, f)
-                            accq[q] = accq[q] + wk * wp.tile_extract(buf, row, _buf_col(src + q * TILE_ROWS, f, row))
-                    for q in range(CH):
-                        v[q * TILE_ROWS + r] = (one - m[r]) * accq[q] + m[r] * s[q * TILE_ROWS + r]
-                wp.tile_assign(buf, wp.tile(v), offset=(src + CR, 0))
+                        acc += wk * wp.tile_extract(buf, row, _buf_col(src, f, row))
+                    v[r] = (one - m[r]) * acc + m[r] * s[r]
+                wp.tile_assign(buf, wp.tile(v), offset=(src + TILE_ROWS, 0))
             wp.tile_assign(buf, wp.tile(uv), offset=(u0, 0))
             for i in range(n_steps):
                 # Step t = s + n_steps - 1 - i: uv and slot us hold U_{t+1}, slot fs holds F_t.
-                fs = f0 + (n_steps - 1 - i) * CR
-                us = u0 + (i % 2) * CR
-                for q in range(CH):
-                    for o in range(OUT_ROWS):
-                        # uv[orow[o]] of the channel, from registers
-                        uo = wp.where(
-                            first != 0, uv[q * TILE_ROWS + wp.min(o + 1, TILE_ROWS - 1)], uv[q * TILE_ROWS + o]
-                        )
-                        for k in range(9):
-                            f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
-                            row = _buf_row(fs + q * TILE_ROWS, f)
-                            g[k, o] = g[k, o] + uo * wp.tile_extract(buf, row, _buf_col(fs + q * TILE_ROWS, f, row))
-                for q in range(CH):
-                    for r in range(TILE_ROWS):
-                        acc = zero
-                        for j in range(9):
-                            f = base[r] + (j // 3 - 1) * TILE_COLS + j % 3 - 1
-                            row = _buf_row(us + q * TILE_ROWS, f)
-                            acc += wt[j, r] * wp.tile_extract(buf, row, _buf_col(us + q * TILE_ROWS, f, row))
-                        uv[q * TILE_ROWS + r] = inside[r] * ((one - m[r]) * acc)
-                wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + CR - us, 0))
-            for q in range(CH):
+                fs = f0 + (n_steps - 1 - i) * TILE_ROWS
+                us = u0 + (i % 2) * TILE_ROWS
+                for o in range(OUT_ROWS):
+                    uo = wp.where(first != 0, uv[wp.min(o + 1, TILE_ROWS - 1)], uv[o])  # uv[orow[o]], registers
+                    for k in range(9):
+                        f = obase[o] + (k // 3 - 1) * TILE_COLS + k % 3 - 1
+                        row = _buf_row(fs, f)
+                        g[k, o] = g[k, o] + uo * wp.tile_extract(buf, row, _buf_col(fs, f, row))
                 for r in range(TILE_ROWS):
-                    ty = r * TILE_STRIPS + lane // TILE_COLS
-                    if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H and c0 + q < C:
-                        u_out[u_out_b0 + b, c0 + q, oy + ty, gx] = uv[q * TILE_ROWS + r]
+                    acc = zero
+                    for j in range(9):
+                        f = base[r] + (j // 3 - 1) * TILE_COLS + j % 3 - 1
+                        row = _buf_row(us, f)
+                        acc += wt[j, r] * wp.tile_extract(buf, row, _buf_col(us, f, row))
+                    uv[r] = inside[r] * ((one - m[r]) * acc)
+                wp.tile_assign(buf, wp.tile(uv), offset=(2 * u0 + TILE_ROWS - us, 0))
+            for r in range(TILE_ROWS):
+                ty = r * TILE_STRIPS + lane // TILE_COLS
+                if out_x and ty >= FUSE and ty < TILE_H - FUSE and oy + ty < H:
+                    u_out[u_out_b0 + b, c, oy + ty, gx] = uv[r]
         for o in range(OUT_ROWS):
             r = orow[o]
             gy = oy + r * TILE_STRIPS + strip
@@ -737,36 +694,19 @@ def tile_rows() -> tuple[int, int]:
     return FWD_TILE_ROWS, BWD_TILE_ROWS
 
 
-def tile_channels() -> tuple[int, int]:
-    """The channels per pass of the tiled forward and backward (``FWD_CHANNELS``, ``BWD_CHANNELS``).
-
-    Raises:
-        ValueError: a setting is not one of ``CHANNELS_CHOICES``.
-    """
-    for name in ("FWD_CHANNELS", "BWD_CHANNELS"):
-        v = globals()[name]
-        if isinstance(v, bool) or not isinstance(v, int) or v not in CHANNELS_CHOICES:
-            raise ValueError(f"kernels.cspn.{name} must be one of {CHANNELS_CHOICES}, got {v!r}")
-    return FWD_CHANNELS, BWD_CHANNELS
-
-
-def tiled_smem_bytes(dtype: torch.dtype, rows: int | None = None, chans: int | None = None) -> int:
+def tiled_smem_bytes(dtype: torch.dtype, rows: int | None = None) -> int:
     """Shared memory of the tiled backward block (the larger of the two kernels) for ``dtype`` with
-    ``rows`` pixels per thread and ``chans`` channels per pass (defaults ``BWD_TILE_ROWS``,
-    ``BWD_CHANNELS``)."""
+    ``rows`` pixels per thread (default ``BWD_TILE_ROWS``)."""
     rows = tile_rows()[1] if rows is None else rows
-    chans = tile_channels()[1] if chans is None else chans
-    slots = 9 + (BWD_SLOTS - 9) * chans  # the weights, and the states and adjoints of each channel
-    return (slots * rows + 2) * tile_block(rows) * torch.tensor([], dtype=dtype).element_size()
+    return (BWD_SLOTS * rows + 2) * tile_block(rows) * torch.tensor([], dtype=dtype).element_size()
 
 
-def _tiled_runs(t: torch.Tensor, rows: int | None = None, chans: int | None = None) -> tuple[bool, str]:
-    """Whether the tiled kernels (the backward with ``rows`` pixels per thread and ``chans`` channels
-    per pass, defaults ``BWD_TILE_ROWS``, ``BWD_CHANNELS``) can run on ``t``'s device and dtype, and
-    if not why."""
+def _tiled_runs(t: torch.Tensor, rows: int | None = None) -> tuple[bool, str]:
+    """Whether the tiled kernels (the backward with ``rows`` pixels per thread, default
+    ``BWD_TILE_ROWS``) can run on ``t``'s device and dtype, and if not why."""
     if t.device.type == "cuda":
         have = wp.get_device(wp_device(t)).max_shared_memory_per_block
-        need = tiled_smem_bytes(t.dtype, rows, chans)
+        need = tiled_smem_bytes(t.dtype, rows)
         return have >= need, f"their blocks need {need} bytes of shared memory, {t.device} has {have}"
     # Without cooperative CPU blocks Warp would run them with one thread per block: wrong results.
     return bool(wp.config.enable_cpu_blocks), "on the CPU they need wp.config.enable_cpu_blocks = True"
@@ -776,8 +716,7 @@ def use_tiled(t: torch.Tensor) -> bool:
     """Whether the op on ``t``'s device and dtype runs the tiled kernels (see ``VARIANT``).
 
     Raises:
-        ValueError: ``VARIANT`` is not "auto", "tiled" or "step", or a tile-rows or channels setting
-            is invalid.
+        ValueError: ``VARIANT`` is not "auto", "tiled" or "step", or a tile-rows setting is invalid.
         RuntimeError: ``VARIANT`` is "tiled" where the tiled kernels cannot run.
     """
     if VARIANT not in ("auto", "tiled", "step"):
@@ -785,7 +724,6 @@ def use_tiled(t: torch.Tensor) -> bool:
     if VARIANT == "step":
         return False
     tile_rows()
-    tile_channels()
     ok, why = _tiled_runs(t)
     if VARIANT == "tiled" and not ok:
         raise RuntimeError(f"kernels.cspn.VARIANT = 'tiled' cannot run on {t.device} ({t.dtype}): {why}")
@@ -829,7 +767,7 @@ def _forward_tiled(flow0, affinity, seeds, seed_mask, steps, out, ckpt) -> None:
     # launch); the checkpoints travel as one (n * B, C, H, W) array with batch offsets.
     B = flow0.shape[0]
     rows = tile_rows()[0]
-    kernel = tiled_kernels(rows, tile_channels()[0])[0]
+    kernel = tiled_kernels(rows)[0]
     shared = [to_wp(t) for t in (affinity, seeds, seed_mask)]
     states = to_wp(ckpt.view(-1, *flow0.shape[1:]))
     segments = _segments(steps)
@@ -885,9 +823,9 @@ def _(flow0, affinity, seeds, seed_mask, steps):
     return flow0.new_empty(flow0.shape), flow0.new_empty((_n_checkpoints(steps), B, C, H, W))
 
 
-def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, rows, chans, grad_flow0, grad_affinity):
+def _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, rows, grad_flow0, grad_affinity) -> None:
     B, C, H, W = grad_out.shape
-    kernel = tiled_kernels(rows, chans)[1]
+    kernel = tiled_kernels(rows)[1]
     segments = _segments(steps)
     n_seg = len(segments)
     # grad_w carries the weight gradient of the later segments to the earlier ones; with one
@@ -948,28 +886,25 @@ def _cspn_backward(
     ckpt: torch.Tensor,
     steps: int,
     tile_rows: int,
-    tile_chans: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The gradients of flow0 and affinity; ``tile_rows``, ``tile_chans``: the tiled backward's
-    pixels per thread and channels per pass when the forward ran the tiled variant (``BWD_TILE_ROWS``
-    and ``BWD_CHANNELS`` at the forward call), 0 when it ran the step kernels (either backward works
-    from either forward's checkpoints, but the one of the forward's variant is the one benchmarked)."""
+    """The gradients of flow0 and affinity; ``tile_rows``: the tiled backward's pixels per thread
+    when the forward ran the tiled variant (``BWD_TILE_ROWS`` at the forward call), 0 when it ran
+    the step kernels (either backward works from either forward's checkpoints, but the one of the
+    forward's variant is the one benchmarked)."""
     grad_flow0 = torch.empty_like(grad_out)
     grad_affinity = torch.empty_like(affinity)
     if tile_rows:
-        ok, why = _tiled_runs(grad_out, tile_rows, tile_chans)
+        ok, why = _tiled_runs(grad_out, tile_rows)
         if not ok:
             raise RuntimeError(f"the CSPN forward ran the tiled kernels, but its backward cannot: {why}")
-        _backward_tiled(
-            grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows, tile_chans, grad_flow0, grad_affinity
-        )
+        _backward_tiled(grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows, grad_flow0, grad_affinity)
     else:
         _backward_steps(grad_out, affinity, seeds, seed_mask, ckpt, steps, grad_flow0, grad_affinity)
     return grad_flow0, grad_affinity
 
 
 @_cspn_backward.register_fake
-def _(grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows, tile_chans):
+def _(grad_out, affinity, seeds, seed_mask, ckpt, steps, tile_rows):
     return torch.empty_like(grad_out), torch.empty_like(affinity)
 
 
@@ -980,15 +915,13 @@ def _cspn_setup(ctx, inputs, output):
     ctx.save_for_backward(affinity, seeds, seed_mask, ckpt)
     ctx.steps = steps
     # the forward's choice (module settings may change before the backward)
-    tiled = use_tiled(flow0)
-    ctx.tile_rows = tile_rows()[1] if tiled else 0
-    ctx.tile_chans = tile_channels()[1] if tiled else 0
+    ctx.tile_rows = tile_rows()[1] if use_tiled(flow0) else 0
 
 
 def _cspn_grad(ctx, grad_out, _grad_ckpt):
     affinity, seeds, seed_mask, ckpt = ctx.saved_tensors
     grad_flow0, grad_affinity = _cspn_backward(
-        grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps, ctx.tile_rows, ctx.tile_chans
+        grad_out.contiguous(), affinity, seeds, seed_mask, ckpt, ctx.steps, ctx.tile_rows
     )
     return grad_flow0, grad_affinity, None, None, None
 

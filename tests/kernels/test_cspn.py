@@ -4,9 +4,7 @@ Both implementations run here: ``step`` (the CPU default) and ``tiled`` (the CUD
 blocks of 320 or 640 lanes Warp runs on the CPU as cooperative fibers once
 ``wp.config.enable_cpu_blocks`` is set (barriers included, so a missing one shows up as wrong values
 here too). The tiled variant runs twice: with its default geometry (forward 4 pixels per thread,
-backward 2) and with the other one of each kernel ("tiled-swapped": forward 2, backward 4), and
-once with two channels per pass in both kernels ("tiled-pairs"; the shapes with 1 and 3 channels
-have a pass past the last channel).
+backward 2) and with the other one of each kernel ("tiled-swapped": forward 2, backward 4).
 """
 from __future__ import annotations
 
@@ -24,7 +22,7 @@ from kernels.cspn import cspn_propagate
 from kernels.reference import cspn_propagate_ref
 
 DTYPES = (torch.float32, torch.float64)
-VARIANTS = ("step", "tiled", "tiled-swapped", "tiled-pairs")
+VARIANTS = ("step", "tiled", "tiled-swapped")
 # (H, W) spanning several tiles, with partial tiles at the bottom and right (tiles are 24 x 32).
 MULTI_TILE = (53, 70)
 
@@ -41,9 +39,6 @@ def _select(monkeypatch, variant: str) -> None:
     if variant == "tiled-swapped":
         monkeypatch.setattr(cspn, "FWD_TILE_ROWS", 2)
         monkeypatch.setattr(cspn, "BWD_TILE_ROWS", 4)
-    if variant == "tiled-pairs":
-        monkeypatch.setattr(cspn, "FWD_CHANNELS", 2)
-        monkeypatch.setattr(cspn, "BWD_CHANNELS", 2)
 
 
 @pytest.fixture(params=VARIANTS)
@@ -248,17 +243,15 @@ def test_backward_follows_forward_variant(monkeypatch):
         torch.autograd.grad(out, inputs[:2], grad_out)
 
 
-@pytest.mark.parametrize("variant_name, setting", [("tiled-swapped", "BWD_TILE_ROWS"), ("tiled-pairs", "BWD_CHANNELS")])
-def test_backward_takes_the_forward_geometry(variant_name, setting, monkeypatch):
-    """The tiled backward runs with the pixels per thread and channels per pass that BWD_TILE_ROWS
-    and BWD_CHANNELS had at the forward call: an invalid setting by the time of the backward is
-    never read."""
-    inputs = make_inputs(1, 3, 9, 10, dtype=torch.float64)
-    grad_out = torch.randn(1, 3, 9, 10, dtype=torch.float64).to(DEVICE)
+def test_backward_takes_the_forward_geometry(monkeypatch):
+    """The tiled backward runs with the pixels per thread that BWD_TILE_ROWS had at the forward call:
+    an invalid setting by the time of the backward is never read."""
+    inputs = make_inputs(1, 2, 9, 10, dtype=torch.float64)
+    grad_out = torch.randn(1, 2, 9, 10, dtype=torch.float64).to(DEVICE)
     _, expected = _fwd_bwd(cspn_propagate_ref, inputs, 5, grad_out)
-    _select(monkeypatch, variant_name)
+    _select(monkeypatch, "tiled-swapped")
     out = cspn_propagate(*inputs, 5)
-    monkeypatch.setattr(cspn, setting, 3)
+    monkeypatch.setattr(cspn, "BWD_TILE_ROWS", 3)
     for got, want in zip(torch.autograd.grad(out, inputs[:2], grad_out), expected):
         assert_close(got, want, name="backward with the forward's geometry")
 
@@ -273,18 +266,6 @@ def test_invalid_tile_rows_raise(name, value, monkeypatch):
         cspn_propagate(*make_inputs(1, 2, 5, 6, dtype=torch.float32), 2)
     with pytest.raises(ValueError, match="tile rows"):
         cspn.tiled_kernels(3)
-
-
-@pytest.mark.parametrize("name", ["FWD_CHANNELS", "BWD_CHANNELS"])
-@pytest.mark.parametrize("value", [3, 0, 2.0, True])
-def test_invalid_channels_raise(name, value, monkeypatch):
-    """A channels-per-pass setting other than 1 or 2 is refused at the call, naming the setting."""
-    _select(monkeypatch, "tiled")
-    monkeypatch.setattr(cspn, name, value)
-    with pytest.raises(ValueError, match=re.escape(f"kernels.cspn.{name} must be one of (1, 2), got {value!r}")):
-        cspn_propagate(*make_inputs(1, 2, 5, 6, dtype=torch.float32), 2)
-    with pytest.raises(ValueError, match="channels per pass"):
-        cspn.tiled_kernels(2, 3)
 
 
 def _bad(device=DEVICE, **changes):
