@@ -22,7 +22,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > 
 S1=${STEPS1:-1500}; S3=${STEPS3:-2000}
 common=(--config configs/full.yaml --set data.preset=medium --set data.num_workers=8 --set eval.max_images=200 ${EXTRA:-})
 rows="1_rgb_rposenet_nofilter 2_rgb_rposenet_filter 3_noprop_fposenet_nofilter 4_noprop_fposenet_filter 5_prop_rposenet_filter 6_prop_fposenet_filter"
-tag=${VARIANT%%|*}; vargs=(${VARIANT#*|}); variants=${VARIANT:+"5_prop_rposenet_filter_$tag 6_prop_fposenet_filter_$tag"}
+V=${VARIANT:-}; tag=${V%%|*}; vargs=(${V#*|}); variants=${V:+"5_prop_rposenet_filter_$tag 6_prop_fposenet_filter_$tag"}
 case $phase in
 sfnet)
   python3 -m data.synthetic --preset medium --seed 0 --out /tmp/mi_cache/synthetic/medium_seed0 --device cuda 2>&1 | tail -2
