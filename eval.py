@@ -189,6 +189,34 @@ def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
     return out
 
 
+def pure_rotation_labels(dataset) -> dict[str, bool] | None:
+    """Per item key of a synthetic dataset: whether the camera centre stays put over all the item's
+    frames (target and sources lie in one ``pure_rotation`` segment); None for a dataset without
+    segments (the real formats)."""
+    segments = getattr(dataset, "segments", None)
+    if not segments:
+        return None
+    labels = {}
+    for key in dataset.keys:
+        name, fid = key.rsplit("/", 1)
+        frames = [int(fid) + o for o in (0, *dataset.offsets)]
+        labels[key] = any(kind == "pure_rotation" and all(a <= f <= b for f in frames)
+                          for a, b, kind in segments[name])
+    return labels
+
+
+def filter_scores(kept: list[str], labels: dict[str, bool]) -> dict:
+    """Precision and recall of the pure-rotation filter's dropped samples against the labels of
+    :func:`pure_rotation_labels` (over the samples the filter saw)."""
+    kept = set(kept)
+    dropped = {k for k in labels if k not in kept}
+    pure = {k for k, v in labels.items() if v}
+    tp = len(dropped & pure)
+    return {"samples": len(labels), "pure_rotation": len(pure), "dropped": len(dropped),
+            "precision": tp / len(dropped) if dropped else float("nan"),
+            "recall": tp / len(pure) if pure else float("nan")}
+
+
 def markdown_table(result: dict) -> str:
     """The depth (and flow / pose) results of ``evaluate_run`` as a markdown table."""
     lines = []
@@ -213,6 +241,12 @@ def markdown_table(result: dict) -> str:
             if isinstance(v, dict):
                 lines.append(f"| {name} | {v.get('all', float('nan')):.3f} | {v.get('textured', float('nan')):.3f} | "
                              f"{v.get('textureless', float('nan')):.3f} |")
+    flt = result.get("filter", {})
+    if flt:
+        lines.append("")
+        lines.append(f"pure-rotation filter: dropped {flt['dropped']} of {flt['samples']} training samples; "
+                     f"{flt['pure_rotation']} are pure rotations by the set's poses: precision "
+                     f"{flt['precision']:.2f}, recall {flt['recall']:.2f}")
     p = result.get("pose", {})
     if p:
         lines.append("")
@@ -303,8 +337,8 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             # What a collapsed model (one constant depth, median-scaled) scores on the same image.
             const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
                                             ecfg.crop, True))
-        flows = T.teacher_flows(cfg, ops, sfnet, batch)
-        poses = T.source_poses(posenet, batch, flows) if "T_src_tgt" in batch else None
+        flows, _ = T.teacher_flows(cfg, ops, sfnet, batch)
+        poses = T.stage3_poses(cfg, posenet, batch, flows) if "T_src_tgt" in batch else None
         for s in range(batch["images_src"].shape[1]):
             src = batch["images_src"][:, s]
             if poses is not None:
@@ -338,6 +372,10 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     }
     if T_pred:
         result["pose"] = pose_errors(torch.cat(T_pred), torch.cat(T_true))
+    if (run / "filter.json").exists():
+        labels = pure_rotation_labels(T.build_dataset(cfg, root, "train"))
+        if labels is not None:
+            result["filter"] = filter_scores(json.loads((run / "filter.json").read_text())["kept"], labels)
     out = Path(out) if out else run / "metrics.json"
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result) + "\n")

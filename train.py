@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 import kernels
 from configs import Config, ConfigError, load_config, load_run_config, saved_config, to_dict
+from models.augment import color_jitter, flip_batch
 from models.losses import depth_pose_loss, depth_variation, sfnet_loss
 
 log = logging.getLogger("train")
@@ -172,7 +173,7 @@ def _arch_signature(cfgd: dict, models=("sfnet", "depth", "pose")) -> dict:
     if "sfnet" in models:
         sig["sfnet"] = dict(cfgd.get("sfnet", {}), propagation=cfgd.get("supervision") != "flow_noprop")
     if "depth" in models:
-        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits")
+        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits", "coords")
         sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in keys}
     if "pose" in models:
         sig["pose"] = cfgd.get("pose")
@@ -381,6 +382,7 @@ def build_depth_pose(cfg: Config):
         encoder_width=cfg.depth.encoder_width,
         decoder_channels=cfg.depth.decoder_channels,
         center_logits=cfg.depth.center_logits,
+        coords=cfg.depth.coords,
     )
     pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
     return depth, pose
@@ -404,27 +406,26 @@ def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
     return list(flow.chunk(S))
 
 
-def teacher_flows(cfg, ops, sfnet, batch: dict) -> list[torch.Tensor] | None:
-    """The flow_tgt_src per source that supervises stage 3 and feeds F-PoseNet: SF-Net's (no
-    gradient), or with ``supervision: flow_gt`` (a diagnostic) the rigid flow of the ground-truth
-    depth and pose; None when there is neither."""
+def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | None, list[torch.Tensor] | None]:
+    """The flow_tgt_src per source that supervises stage 3 and feeds F-PoseNet, and where it is
+    defined: SF-Net's (no gradient; defined everywhere, masks None), or with ``supervision: flow_gt``
+    (a diagnostic) the rigid flow of the ground-truth depth and pose, defined where the depth is
+    (> 0; a hole would backproject to the camera centre), zero elsewhere. (None, None) when there
+    is neither."""
     if cfg.supervision == "flow_gt":
         missing = [k for k in ("depth_tgt", "T_src_tgt") if k not in batch]
         if missing:
             raise ValueError(f"supervision: flow_gt needs a dataset with ground-truth depth and poses; the "
                              f"batch has no {', '.join(missing)}")
-        # A hole (depth 0) would backproject to the camera centre and give a large, wrong "flow"
-        # that the loss has no mask for: the diagnostic needs dense depth (the synthetic sets).
-        if not bool((batch["depth_tgt"] > 0).all()):
-            raise ValueError("supervision: flow_gt needs dense ground-truth depth (no holes, depth > 0 "
-                             "everywhere), as the synthetic sets have; this batch's depth_tgt has holes")
+        valid = (batch["depth_tgt"] > 0).to(batch["depth_tgt"].dtype)
         S = batch["images_src"].shape[1]
-        return [ops.rigid_flow(batch["depth_tgt"], batch["K"], batch["T_src_tgt"][:, s])[0].detach()
-                for s in range(S)]
+        flows = [ops.rigid_flow(batch["depth_tgt"], batch["K"], batch["T_src_tgt"][:, s])[0].detach() * valid
+                 for s in range(S)]
+        return flows, [valid] * S
     if sfnet is None:
-        return None
+        return None, None
     with torch.no_grad():
-        return [f.detach() for f in sfnet_flows(sfnet, batch)]
+        return [f.detach() for f in sfnet_flows(sfnet, batch)], None
 
 
 def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
@@ -433,6 +434,38 @@ def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list
     tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
     flow = torch.cat(flows) if flows is not None else None
     return list(posenet(tgt, _stack_sources(batch, "images_src"), flow)["T_src_tgt"].chunk(S))
+
+
+def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
+    """The ground-truth T_src_tgt per source with its translation in the units of DepthNet's
+    normalised depth (a diagnostic, ``pose.source: gt``): a depth proportional to the truth z is
+    normalised to z * mean(1/z) (``mean_disp``) or z / mean(z) (``mean``), so the translation is
+    scaled by the same factor, taken over the pixels with depth, and the rigid flow is the true one."""
+    for k in ("depth_tgt", "T_src_tgt"):
+        if k not in batch:
+            raise ValueError(f"pose.source: gt needs a dataset with ground-truth depth and poses; the batch has no {k}")
+    depth = batch["depth_tgt"]
+    valid = (depth > 0).to(depth.dtype)
+    n = valid.sum(dim=(1, 2, 3)).clamp(min=1)
+    if normalize == "mean_disp":
+        scale = (valid / depth.clamp(min=1e-6)).sum(dim=(1, 2, 3)) / n
+    elif normalize == "mean":
+        scale = n / (depth * valid).sum(dim=(1, 2, 3)).clamp(min=1e-6)
+    else:
+        scale = torch.ones_like(n)
+    out = []
+    for s in range(batch["T_src_tgt"].shape[1]):
+        T = batch["T_src_tgt"][:, s].clone()
+        T[:, :3, 3] = T[:, :3, 3] * scale[:, None]
+        out.append(T)
+    return out
+
+
+def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
+    """The T_src_tgt per source that stage 3 trains with: PoseNet's, or the truth (``pose.source: gt``)."""
+    if cfg.pose.source == "gt":
+        return true_poses(batch, cfg.depth.normalize)
+    return source_poses(posenet, batch, flows)
 
 
 def full_res_depths(out: dict, size) -> list[torch.Tensor]:
@@ -646,13 +679,16 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     use_flow = cfg.supervision != "photometric"
 
     def step(batch):
+        flows, valid = teacher_flows(cfg, ops, sfnet, batch)
+        if cfg.augment.flip:
+            batch, flows, valid = flip_batch(batch, flows, valid)
         tgt = batch["image_tgt"]
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
-        flows = teacher_flows(cfg, ops, sfnet, batch)
-        out = depthnet(tgt)
+        out = depthnet(color_jitter(tgt, cfg.augment.color))
         depths = full_res_depths(out, tgt.shape[-2:])
-        poses = source_poses(posenet, batch, flows)
-        losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss)
+        poses = stage3_poses(cfg, posenet, batch, flows)
+        losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
+                                 valid if use_flow else None)
         losses["depth_cv"] = depth_variation(depths[0].detach())
         # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
         # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).

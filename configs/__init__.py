@@ -73,6 +73,7 @@ class DepthConfig:
     encoder_width: int = 64  # ResNet stem width; < 64 for small CPU models (pretrained weights need 64)
     decoder_channels: int = 16
     center_logits: bool = True  # centre the disparity logits per image (no offset to saturate the sigmoid)
+    coords: bool = False  # decoder stages also see the normalised pixel coordinates (CoordConv)
     pretrained_path: str = ""  # torchvision-format ResNet weights
 
 
@@ -81,6 +82,7 @@ class PoseConfig:
     input: str = "flow"  # flow (F-PoseNet) | rgb (R-PoseNet)
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
+    source: str = "net"  # net: PoseNet's pose | gt: the true pose (a diagnostic; needs poses and depth)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,14 @@ class FilterConfig:
 
 
 @dataclass(frozen=True)
+class AugmentConfig:
+    """Stage-3 training augmentation (beyond the paper; models/augment.py)."""
+
+    flip: bool = False  # mirror samples left-right (images, teacher flow, K, poses) with probability 0.5
+    color: float = 0.0  # colour-jitter strength of DepthNet's input (0.2 = monodepth2's)
+
+
+@dataclass(frozen=True)
 class EvalConfig:
     min_depth: float = 0.1
     max_depth: float = 10.0
@@ -140,6 +150,7 @@ class Config:
     stage3: StageConfig = field(default_factory=StageConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     @property
@@ -159,6 +170,7 @@ CHOICES = {
     "depth.normalize": ("mean", "mean_disp", "none"),
     "depth.num_layers": (18, 34),
     "pose.input": ("flow", "rgb"),
+    "pose.source": ("net", "gt"),
     "eval.crop": ("none", "nyu", "garg"),
 }
 

@@ -6,7 +6,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .layers import ConvAct, check_image, load_state, upsample_to
+from .layers import ConvAct, check_image, load_state, pixel_coords, upsample_to
 
 __all__ = ["BasicBlock", "ResNetEncoder", "DepthNet", "disp_to_depth"]
 
@@ -113,6 +113,11 @@ class DepthNet(nn.Module):
             (16 is monodepth2's 16, 32, 64, 128, 256).
         upsample: return every scale at the input resolution (True) or at its own (False).
         center_logits: centre the disparity logits per image and scale (needs a normalisation).
+        coords: give every decoder stage the normalised pixel coordinates (x, y) in [-1, 1] as two
+            more input channels (CoordConv). A convolutional net otherwise has to infer where in the
+            image it is from the padding; indoors the depth depends strongly on that (the floor is
+            near at the bottom, the ceiling at the top): a fixed per-pixel template of the training
+            depths beats the net without coordinates on held-out rooms (RESULTS.md).
     """
 
     def __init__(
@@ -127,6 +132,7 @@ class DepthNet(nn.Module):
         decoder_channels: int = 16,
         upsample: bool = True,
         center_logits: bool = True,
+        coords: bool = False,
     ):
         super().__init__()
         if not 0 < min_depth < max_depth:
@@ -143,6 +149,7 @@ class DepthNet(nn.Module):
             raise ValueError("center_logits=True needs normalize='mean' or 'mean_disp' (centred logits "
                              "fix the depth's scale), got normalize='none'")
         self.center_logits = bool(center_logits)
+        self.coords = bool(coords)
         self.register_buffer("img_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("img_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -153,7 +160,8 @@ class DepthNet(nn.Module):
             [ConvAct(enc[4] if i == 4 else dec[i + 1], dec[i], pad="replicate") for i in range(5)]
         )
         self.upconv1 = nn.ModuleList(
-            [ConvAct(dec[i] + (enc[i - 1] if i > 0 else 0), dec[i], pad="replicate") for i in range(5)]
+            [ConvAct(dec[i] + (enc[i - 1] if i > 0 else 0) + 2 * self.coords, dec[i], pad="replicate")
+             for i in range(5)]
         )
         self.dispconv = nn.ModuleDict(
             {str(s): nn.Conv2d(dec[s], 1, 3, padding=1, padding_mode="replicate") for s in self.scales}
@@ -181,7 +189,10 @@ class DepthNet(nn.Module):
         disps = {}
         for i in range(4, -1, -1):
             x = upsample_to(self.upconv0[i](x), feats[i - 1].shape[-2:] if i > 0 else (H, W))
-            x = self.upconv1[i](torch.cat([x, feats[i - 1]], 1) if i > 0 else x)
+            parts = [x, feats[i - 1]] if i > 0 else [x]
+            if self.coords:
+                parts.append(pixel_coords(x.shape[0], *x.shape[-2:], x))
+            x = self.upconv1[i](torch.cat(parts, 1) if len(parts) > 1 else x)
             if str(i) in self.dispconv:
                 logit = self.dispconv[str(i)](x)
                 if self.center_logits:  # per image: no common offset to run the sigmoid into an end

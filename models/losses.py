@@ -51,6 +51,7 @@ def depth_pose_loss(
     K: torch.Tensor,
     teacher_flows: list[torch.Tensor] | None,
     weights,
+    teacher_valid: list[torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Stage-3 loss over the depth scales (each upsampled to full resolution) and sources.
 
@@ -60,6 +61,8 @@ def depth_pose_loss(
         K: (B, 3, 3) intrinsics at full resolution.
         teacher_flows: per source, SF-Net's flow (B, 2, H, W), or None for photometric-only training.
         weights: a LossConfig (flow, photo, depth_smooth, normal_smooth, ssim_alpha, berhu_threshold).
+        teacher_valid: per source, (B, 1, H, W) where the teacher's flow is defined (> 0.5), or None
+            (everywhere).
     """
     K_inv = torch.linalg.inv_ex(K).inverse  # inv_ex: no host sync, so the step can be graph-captured
     terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
@@ -67,7 +70,8 @@ def depth_pose_loss(
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
         if teacher_flows is not None and weights.flow > 0:
             terms["flow"] = terms["flow"] + sum(
-                ops.berhu(r, f, None, weights.berhu_threshold) for r, f in zip(rigid, teacher_flows)
+                ops.berhu(r, f, None if teacher_valid is None else v, weights.berhu_threshold)
+                for r, f, v in zip(rigid, teacher_flows, teacher_valid or [None] * len(rigid))
             ) / len(rigid)
         if weights.photo > 0:
             warped = [ops.bilinear_warp(src, r, "border")[0] for src, r in zip(images_src, rigid)]

@@ -103,15 +103,55 @@ def test_ground_truth_teacher_diagnostic(tiny_set, tmp_path):
     cfg = load_config(["configs/tiny.yaml", "configs/diagnostic/oracle_gtflow_fposenet.yaml"], [f"data.root={tiny_set}"])
     item = train.build_dataset(cfg, tiny_set, "train")[0]
     batch = {k: v.unsqueeze(0) for k, v in item.items() if torch.is_tensor(v)}
-    flows = train.teacher_flows(cfg, train.kernels.ops("warp"), None, batch)
-    assert len(flows) == batch["images_src"].shape[1]
+    flows, valid = train.teacher_flows(cfg, train.kernels.ops("warp"), None, batch)
+    assert len(flows) == len(valid) == batch["images_src"].shape[1]
     for s, f in enumerate(flows):
         ref = rigid_flow_ref(batch["depth_tgt"].double(), batch["K"].double(), batch["T_src_tgt"][:, s].double())[0]
         torch.testing.assert_close(f.double(), ref, rtol=1e-4, atol=1e-3)
         assert f.abs().max() > 0.05  # the pairs move
+        assert bool((valid[s] == 1).all())  # dense synthetic depth: defined everywhere
     with pytest.raises(ValueError, match="flow_gt needs a dataset with ground-truth depth and poses"):
         train.teacher_flows(cfg, train.kernels.ops("warp"), None, {k: v for k, v in batch.items() if k != "depth_tgt"})
     holed = dict(batch, depth_tgt=batch["depth_tgt"].clone())
-    holed["depth_tgt"][0, 0, 2, 3] = 0.0  # a hole would backproject to the camera centre
-    with pytest.raises(ValueError, match="flow_gt needs dense ground-truth depth"):
-        train.teacher_flows(cfg, train.kernels.ops("warp"), None, holed)
+    holed["depth_tgt"][0, 0, 2, 3] = 0.0  # a hole (real sensors) would backproject to the camera centre
+    flows_h, valid_h = train.teacher_flows(cfg, train.kernels.ops("warp"), None, holed)
+    for s in range(len(flows_h)):
+        assert valid_h[s][0, 0, 2, 3] == 0 and valid_h[s].sum() == valid_h[s].numel() - 1
+        assert bool((flows_h[s][0, :, 2, 3] == 0).all())
+        torch.testing.assert_close(flows_h[s] * valid_h[s], flows[s] * valid_h[s])
+
+
+@pytest.mark.parametrize("normalize", ["mean_disp", "mean", "none"])
+def test_true_poses_match_normalised_depth(normalize):
+    """pose.source: gt scales the true translation into the units of DepthNet's normalised depth, so
+    the rigid flow of a depth proportional to the truth, normalised as DepthNet normalises it, with
+    those poses is the true rigid flow (plain-torch reference)."""
+    from kernels.reference import rigid_flow_ref
+    from models.transforms import pose_vec_to_mat
+
+    g = torch.Generator().manual_seed(0)
+    B, H, W = 2, 9, 13
+    depth = 1.0 + 3.0 * torch.rand(B, 1, H, W, generator=g, dtype=torch.float64)
+    depth[0, 0, 1, 2] = 0.0  # a hole: left out of the scale
+    K = torch.tensor([[12.0, 0, 6.0], [0, 12.0, 4.0], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+    T = pose_vec_to_mat(0.02 * torch.randn(B, 2, 3, generator=g, dtype=torch.float64),
+                        0.1 * torch.randn(B, 2, 3, generator=g, dtype=torch.float64))
+    batch = {"depth_tgt": depth, "T_src_tgt": T}
+    poses = train.true_poses(batch, normalize)
+    valid = depth > 0
+    # A prediction proportional to the truth (any scale), normalised over the pixels with depth
+    filled = torch.where(valid, depth, depth[valid].mean())
+    pred = 7.0 * filled
+    if normalize == "mean_disp":
+        m = torch.stack([(1 / pred[b][valid[b]]).mean() for b in range(B)]).view(B, 1, 1, 1)
+        pred_n = pred * m
+    elif normalize == "mean":
+        m = torch.stack([pred[b][valid[b]].mean() for b in range(B)]).view(B, 1, 1, 1)
+        pred_n = pred / m
+    else:
+        pred_n = filled  # no normalisation: the depth is metric and the translation unchanged
+    for s in range(2):
+        ref = rigid_flow_ref(filled, K, T[:, s])[0]
+        got = rigid_flow_ref(pred_n, K, poses[s])[0]
+        torch.testing.assert_close(got * valid, ref * valid)
+        torch.testing.assert_close(poses[s][:, :3, :3], T[:, s, :3, :3])

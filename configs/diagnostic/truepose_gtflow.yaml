@@ -1,0 +1,6 @@
+# Diagnostic, not a row of Table 2: DepthNet taught by the rigid flow of the true depth and pose, with
+# the true pose: what DepthNet learns when both the teacher and the pose are perfect (the student's
+# ceiling under these losses and steps). Needs a dataset with depth and poses.
+supervision: flow_gt
+pose: {input: flow, source: gt}
+filter: {enabled: false}
