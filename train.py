@@ -173,7 +173,7 @@ def _arch_signature(cfgd: dict, models=("sfnet", "depth", "pose")) -> dict:
     if "sfnet" in models:
         sig["sfnet"] = dict(cfgd.get("sfnet", {}), propagation=cfgd.get("supervision") != "flow_noprop")
     if "depth" in models:
-        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits", "coords")
+        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits", "coords", "scales")
         sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in keys}
     if "pose" in models:
         sig["pose"] = cfgd.get("pose")
@@ -383,6 +383,7 @@ def build_depth_pose(cfg: Config):
         decoder_channels=cfg.depth.decoder_channels,
         center_logits=cfg.depth.center_logits,
         coords=cfg.depth.coords,
+        scales=cfg.depth.scales,
     )
     pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
     return depth, pose
@@ -426,6 +427,27 @@ def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | No
         return None, None
     with torch.no_grad():
         return [f.detach() for f in sfnet_flows(sfnet, batch)], None
+
+
+class TeacherCache:
+    """SF-Net's flows of each training sample, kept after their first computation (SF-Net is frozen
+    in stage 3 and the flow of a sample depends on its frames and seeds alone): from the second
+    epoch on, a step runs no SF-Net. Per sample (S, 2, H, W) on the training device."""
+
+    def __init__(self):
+        self.flows: dict[str, torch.Tensor] = {}
+
+    def __call__(self, cfg, ops, sfnet, batch: dict):
+        keys = batch.get("key")
+        if cfg.supervision == "flow_gt" or sfnet is None or keys is None or not all(k in self.flows for k in keys):
+            flows, valid = teacher_flows(cfg, ops, sfnet, batch)
+            if flows is not None and cfg.supervision != "flow_gt" and keys is not None:
+                stacked = torch.stack(flows, 1)
+                for b, k in enumerate(keys):
+                    self.flows[k] = stacked[b].clone()
+            return flows, valid
+        stacked = torch.stack([self.flows[k] for k in keys])
+        return list(stacked.unbind(1)), None
 
 
 def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
@@ -677,9 +699,10 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt)
     stage.try_resume()
     use_flow = cfg.supervision != "photometric"
+    teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
 
     def step(batch):
-        flows, valid = teacher_flows(cfg, ops, sfnet, batch)
+        flows, valid = teacher(cfg, ops, sfnet, batch)
         if cfg.augment.flip:
             batch, flows, valid = flip_batch(batch, flows, valid)
         tgt = batch["image_tgt"]

@@ -74,6 +74,7 @@ class DepthConfig:
     decoder_channels: int = 16
     center_logits: bool = True  # centre the disparity logits per image (no offset to saturate the sigmoid)
     coords: bool = False  # decoder stages also see the normalised pixel coordinates (CoordConv)
+    scales: tuple[int, ...] = (0, 1, 2, 3)  # output scales the stage-3 loss is taken at (0 = full resolution)
     pretrained_path: str = ""  # torchvision-format ResNet weights
 
 
@@ -91,6 +92,7 @@ class StageConfig:
     lr: float = 1e-4
     weight_decay: float = 0.0
     grad_clip: float = 10.0
+    cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use
     log_every: int = 20
     ckpt_every: int = 200
     vis_every: int = 500

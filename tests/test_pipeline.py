@@ -155,3 +155,31 @@ def test_true_poses_match_normalised_depth(normalize):
         got = rigid_flow_ref(pred_n, K, poses[s])[0]
         torch.testing.assert_close(got * valid, ref * valid)
         torch.testing.assert_close(poses[s][:, :3, :3], T[:, s, :3, :3])
+
+
+def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
+    """The stage-3 teacher cache gives, for a sample seen before, exactly SF-Net's flow of it (and
+    runs SF-Net only for batches with a sample it has not seen)."""
+    from configs import load_config
+
+    cfg = load_config("configs/tiny.yaml", [f"data.root={tiny_set}", f"data.cache_dir={tmp_path / 'c'}"])
+    rt = train.Runtime("cpu", single=True)
+    ds = train.build_dataset(cfg, tiny_set, "train")
+    ds = train.WithSeeds(ds, train.compute_seeds(cfg, ds, tiny_set, rt))
+    torch.manual_seed(0)
+    sfnet = train.build_sfnet(cfg).eval()
+    ops = train.kernels.ops("warp")
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
+    want, _ = train.teacher_flows(cfg, ops, sfnet, batch)
+    cache = train.TeacherCache()
+    first, _ = cache(cfg, ops, sfnet, batch)
+    calls = []
+    sfnet.register_forward_hook(lambda *a: calls.append(1))
+    second, valid = cache(cfg, ops, sfnet, batch)
+    assert not calls and valid is None and len(second) == len(want)
+    for a, b, c in zip(want, first, second):
+        torch.testing.assert_close(b, a, rtol=0, atol=0)
+        torch.testing.assert_close(c, a, rtol=0, atol=0)
+    swapped = {k: (v.flip(0) if torch.is_tensor(v) else v[::-1]) for k, v in batch.items()}
+    for a, c in zip(want, cache(cfg, ops, sfnet, swapped)[0]):
+        torch.testing.assert_close(c, a.flip(0), rtol=0, atol=0)
