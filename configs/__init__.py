@@ -112,6 +112,9 @@ class LossConfig:
 @dataclass(frozen=True)
 class FilterConfig:
     enabled: bool = True
+    method: str = "parallax"  # parallax: residual of a rotation fit on refined matches of the widest pair
+    #                         # (data/rotation.py) | homography: the paper's outlier ratio on SF-Net's flow
+    parallax_px: float = 0.25  # parallax (median residual, px at the training size) under which a sample is a rotation
     threshold: float = 0.2  # outlier ratio under which a pair is a pure rotation (paper: 20%)
     use_intrinsics: bool = True  # also require a rotation-like homography (K^-1 H K); false = paper's test alone
     rotation_tol: float = 0.005  # largest s_max / s_min - 1 of K^-1 H K for a rotation
@@ -157,10 +160,12 @@ class Config:
 
     @property
     def needs_sfnet(self) -> bool:
-        """SF-Net is trained when it supervises, feeds F-PoseNet, or drives the rotation filter."""
+        """SF-Net is trained when it supervises, feeds F-PoseNet, or drives the rotation filter (its
+        homography method; the parallax method uses feature matches)."""
+        sfnet_filter = self.filter.enabled and self.filter.method == "homography"
         if self.supervision == "flow_gt":  # the ground truth teaches and feeds F-PoseNet
-            return self.filter.enabled
-        return self.supervision != "photometric" or self.pose.input == "flow" or self.filter.enabled
+            return sfnet_filter
+        return self.supervision != "photometric" or self.pose.input == "flow" or sfnet_filter
 
 
 CHOICES = {
@@ -173,6 +178,7 @@ CHOICES = {
     "depth.num_layers": (18, 34),
     "pose.input": ("flow", "rgb"),
     "pose.source": ("net", "gt"),
+    "filter.method": ("parallax", "homography"),
     "eval.crop": ("none", "nyu", "garg"),
 }
 

@@ -28,6 +28,16 @@ The inlier threshold tau (pixels) is::
   ``static`` so the two cases can be told apart.
 * Fewer than ``min_samples`` valid pixels give no decision: the ratio is nan and the pair is kept.
 
+**The parallax test** (``filter.method: parallax``, the default in training, beyond the paper). At
+the training resolution of the CPU main job (96x128) a translation between adjacent frames moves
+points by about a pixel against each other, SF-Net's flow errs by about half a pixel, and neither
+the homography test nor one on SF-Net's flow separates pure rotations from translations there
+(RESULTS.md). The parallax test looks at a sample's widest pair of frames (its two outermost
+frames: twice the baseline of a target-source pair at offsets -1, +1), matches them with the
+project's refined SIFT matches (:mod:`data.seeds`, about 0.15 px of error), fits the best rotation
+to the matches (:func:`fit_rotation`) and calls the sample a pure rotation when the median
+residual (:func:`parallax_px`) is under ``filter.parallax_px``.
+
 A plane seen under a translation also maps by one homography, ``H = K (R + t n^T / d) K^-1``, so a
 view filled by one wall or floor passes the paper's test although it does carry depth (on the
 synthetic ``quick`` set 38% of the translating pairs do, even at tau = 0.03 px). When the intrinsics ``K`` are given, a pair
@@ -64,7 +74,8 @@ import torch
 
 log = logging.getLogger(__name__)
 
-__all__ = ["rotation_stats", "is_pure_rotation", "filter_pure_rotation", "evaluate_rotation"]
+__all__ = ["rotation_stats", "is_pure_rotation", "filter_pure_rotation", "evaluate_rotation", "fit_rotation",
+           "parallax_px"]
 
 REFERENCE_SIZE = 128  # inlier_px defaults to 1 px per REFERENCE_SIZE pixels of the longer side
 
@@ -175,6 +186,48 @@ def is_pure_rotation(
     r = st["outlier_ratio"]
     rot = r < threshold and (K is None or st["rotation_dev"] < rotation_tol)
     return bool(rot), r
+
+
+def _bearings(p: np.ndarray, K_inv: np.ndarray) -> np.ndarray:
+    b = np.concatenate([p, np.ones((len(p), 1))], 1) @ K_inv.T
+    return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+
+def _rotation_residual(R: np.ndarray, p: np.ndarray, q: np.ndarray, K: np.ndarray) -> np.ndarray:
+    h = np.concatenate([p, np.ones((len(p), 1))], 1) @ (K @ R @ np.linalg.inv(K)).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.linalg.norm(h[:, :2] / h[:, 2:] - q, axis=1)
+
+
+def fit_rotation(p, q, K, keep: float = 0.7, iters: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation R that best maps the target points ``p`` onto the source points ``q`` (both
+    (N, 2) pixels, ``q ~ K R K^-1 p``), and every point's residual ||q - pi(K R K^-1 p)|| in pixels.
+
+    Kabsch on the unit bearing vectors K^-1 [p, 1], refitted ``iters`` times on the ``keep``
+    fraction of the points with the smallest residuals, so a few wrong matches do not bend R.
+    """
+    p, q = np.asarray(p, np.float64), np.asarray(q, np.float64)
+    K = np.asarray(K, np.float64)
+    K_inv = np.linalg.inv(K)
+    a, b = _bearings(p, K_inv), _bearings(q, K_inv)
+    sel = np.ones(len(p), bool)
+    for _ in range(max(1, iters)):
+        U, _, Vt = np.linalg.svd(b[sel].T @ a[sel])
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        res = _rotation_residual(R, p, q, K)
+        sel = res <= np.quantile(res, keep)
+    return R, res
+
+
+def parallax_px(p, q, K, min_points: int = 8) -> float:
+    """The parallax of a pair of frames: the median residual (pixels) of matched points ``p`` ->
+    ``q`` (target -> source, (N, 2)) after the best rotation (:func:`fit_rotation`). A camera that
+    only rotates maps every point by ``K R K^-1`` and leaves only the matching noise (about 0.2 px
+    for the project's refined SIFT matches); a translation t leaves about f |t| / z of parallax.
+    NaN with fewer than ``min_points`` matches."""
+    if len(p) < min_points:
+        return float("nan")
+    return float(np.median(fit_rotation(p, q, K)[1]))
 
 
 def filter_pure_rotation(

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A sweep of train.py configurations on one GPU (scripts/sweep.py), after the Warp wheel's parts are in
-# place (README of the device tool: .wpx1 copied to /tmp/wp, .wpx2 carried with this call).
-#   bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
+# place (README of the device tool: .wpx1 copied to /tmp/wp, .wpx2 carried with this call). Runs live
+# in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep.
+#   PRESETS="quick medium" bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail
 jobs=${1:?jobs file}; par=${2:-8}; budget=${3:-420}
 [ -d /tmp/site/warp ] || { mkdir -p /tmp/site && cat /tmp/wp/part0 .wpx2/part1 | xz -dc | tar -x -C /tmp/site; }
@@ -9,12 +10,8 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MOVINGINDOOR_CACHE=/tmp/mi_c
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$OUT/card.txt" 2>/dev/null
 cat "$OUT/card.txt"
-python3 -m data.synthetic --preset quick --seed 0 --out /tmp/mi_cache/synthetic/quick_seed0 --device cuda --no-progress | tail -1
-# the 24-room variant of `quick` (same frame count, more rooms), for the rooms24 jobs
-python3 - <<'PY'
-from data import synthetic
-synthetic.PRESETS["rooms24"] = synthetic.Preset(height=96, width=128, n_sequences=24, n_frames=20, n_val=4)
-synthetic.generate("rooms24", 0, "/tmp/rooms24", device="cuda", progress=False)
-PY
+for p in ${PRESETS:-quick}; do
+  python3 -m data.synthetic --preset "$p" --seed 0 --out "/tmp/mi_cache/synthetic/${p}_seed0" --device cuda --no-progress | tail -1
+done
 python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT"
-tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl 2>/dev/null) 2>/dev/null
+tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */filter.json 2>/dev/null) 2>/dev/null

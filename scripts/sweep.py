@@ -7,7 +7,8 @@ Jobs file: one job per line, ``NAME SHARE ARGS...`` ('#' starts a comment). ``AR
 arguments without ``--out``. ``SHARE`` is ``-`` or the name of an earlier job whose SF-Net this job
 reuses: it waits for that job, then copies its ``stage1.pt`` (and ``filter.json``, when there is
 one) into its own run folder, so jobs that differ only in stage 3 share one stage 1 and one filter.
-A job whose ``metrics.json`` exists is not run again. No new job starts after ``--budget-s``
+A job whose ``metrics.json`` exists is not run again; one that was cut off (its folder holds a
+``config.yaml``) resumes from its last checkpoint. No new job starts after ``--budget-s``
 seconds; the table covers what finished. ``--out`` receives ``sweep.json`` (every run's metrics and
 arguments) and ``sweep.md`` (the table).
 """
@@ -102,6 +103,8 @@ def main(argv=None) -> int:
                 return
             t = time.time()
             cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out), "--set", f"name={name}"]
+            if (out / "config.yaml").exists():  # a run cut off by an earlier call's time limit: continue it
+                cmd.append("--resume")
             with open(a.runs / f"{name}.log", "w") as log:
                 rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
             status[name] = f"rc {rc}, {time.time() - t:.0f} s"
