@@ -246,13 +246,14 @@ def dataset_root(cfg: Config, rt: Runtime) -> Path:
 
 
 def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
-    """The configured dataset at training resolution. Only the synthetic set has train/val splits;
-    for the real formats ``split`` is ignored (point ``data.root`` at the part you want)."""
+    """The configured dataset at training resolution, its ``split`` part: the synthetic set's sequences
+    from its splits.txt, the first / last frames of each real sequence (``data.val_fraction``,
+    ``data.val_gap``; :func:`data.registry.split_kwargs`), all of nyu_labeled (a test set)."""
     from data.registry import build_dataset as build
+    from data.registry import split_kwargs
 
-    kwargs = {"split": split} if cfg.data.dataset == "synthetic" else {}
     return build(cfg.data.dataset, root, size=(cfg.data.height, cfg.data.width), offsets=tuple(cfg.data.offsets),
-                 keep=keep, **kwargs)
+                 keep=keep, **split_kwargs(cfg.data, split))
 
 
 class WithSeeds(Dataset):

@@ -2,7 +2,7 @@
 
 ``load_config(path, overrides)`` reads a YAML file with ``yaml.safe_load``, applies ``--set a.b=v``
 overrides, and builds the dataclasses. Unknown keys, values of the wrong type and counts, sizes or
-rates out of range (``BOUNDS``) raise ``ConfigError`` naming the key; YAML syntax errors and tags
+rates out of range (``BOUNDS``, ``UPPER_BOUNDS``) raise ``ConfigError`` naming the key; YAML syntax errors and tags
 (``!!python/...``) raise it naming the file or the ``--set`` item. A YAML file may name a ``base:``
 file (relative to itself) whose values it overrides. Modules receive the part of the config they
 need, never the whole thing.
@@ -35,7 +35,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class DataConfig:
-    dataset: str = "synthetic"  # synthetic | nyu_raw | scannet | kitti | tum
+    dataset: str = "synthetic"  # synthetic | nyu_raw | scannet | kitti | tum (configs.CHOICES)
     root: str = ""  # dataset folder; "" with dataset=synthetic: generate `preset` into the cache
     preset: str = "quick"  # synthetic preset generated when root is ""
     generate_seed: int = 0  # seed of the generated synthetic set
@@ -46,6 +46,11 @@ class DataConfig:
     batch_size: int = 4
     num_workers: int = 0
     cache_dir: str = ""  # seeds and generated data; "" -> ~/.cache/movingindoor
+    # Held-out frames of the real datasets: val = the last val_fraction of each sequence's frames (at
+    # least one item's worth), train = the first ones, val_gap frames between them unused (-1 = the largest
+    # |offset|). A root with splits.txt holds out whole sequences instead; synthetic always does.
+    val_fraction: float = 0.2
+    val_gap: int = -1
 
 
 @dataclass(frozen=True)
@@ -168,14 +173,19 @@ CHOICES = {
 BOUNDS = {
     StageConfig: {"steps": (0, True), "lr": (0, False), "weight_decay": (0, True), "grad_clip": (0, False),
                   "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True)},
-    DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True)},
+    DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
+                 "val_fraction": (0, False), "val_gap": (-1, True)},
 }
+# Upper bounds, in the same form.
+UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False)}}
 
 
-def _check_bound(value, bound: tuple, key: str) -> None:
-    lo, inclusive = bound
-    if not (math.isfinite(value) and (value >= lo if inclusive else value > lo)):
-        raise ConfigError(f"{key}: must be {'>=' if inclusive else '>'} {lo}, got {value!r}")
+def _check_bound(value, bound: tuple, key: str, upper: bool = False) -> None:
+    lim, inclusive = bound
+    inside = (value <= lim if inclusive else value < lim) if upper else (value >= lim if inclusive else value > lim)
+    if not (math.isfinite(value) and inside):
+        op = ("<=" if inclusive else "<") if upper else (">=" if inclusive else ">")
+        raise ConfigError(f"{key}: must be {op} {lim}, got {value!r}")
 
 
 def _coerce(value, tp, key: str):
@@ -234,6 +244,8 @@ def from_dict(cls, data: dict, prefix: str = ""):
             kwargs[name] = _coerce(value, tp, key)
             if name in BOUNDS.get(cls, {}):
                 _check_bound(kwargs[name], BOUNDS[cls][name], key)
+            if name in UPPER_BOUNDS.get(cls, {}):
+                _check_bound(kwargs[name], UPPER_BOUNDS[cls][name], key, upper=True)
             allowed = CHOICES.get(key)
             if allowed and kwargs[name] not in allowed:
                 raise ConfigError(f"{key}: must be one of {', '.join(map(str, allowed))}, got {value!r}")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from data.image_io import UnreadableFileError
-from data.sequences import Frame, Sequence, SequenceDataset, require_root, select_split
+from data.sequences import Frame, Sequence, SequenceDataset, require_root, sequence_split
 
 log = logging.getLogger(__name__)
 
@@ -109,18 +109,22 @@ class KITTIRawDataset(SequenceDataset):
         root: raw-data folder (date folders inside) or one date folder.
         size: training (H, W), or None for the native size.
         offsets: source offsets in frames.
-        split: None, "train" or "val" (drive names, e.g. 2011_09_26_drive_0001_sync, from ``ROOT/splits.txt``).
+        split: None, "train" or "val": whole drives (names such as 2011_09_26_drive_0001_sync) per
+            ``ROOT/splits.txt`` when it exists, else the first / last frames of each drive
+            (:func:`data.sequences.frame_split`).
         keep: keys to keep, or None.
+        val_fraction, val_gap: the frame split's held-out share and gap (see ``frame_split``).
         depth: project velodyne depth into ``depth_tgt``.
     """
 
-    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, depth: bool = True):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, val_fraction: float = 0.2,
+                 val_gap: int = -1, depth: bool = True):
         root = require_root(root, "KITTI raw", KITTI_LAYOUT)
         drives = sorted(root.glob("*_drive_*_sync")) + sorted(root.glob("*/*_drive_*_sync"))
         drives = [d for d in drives if (d / "image_02" / "data").is_dir()]
         if not drives:
             raise ValueError(f"KITTI raw root {root} holds no drive with image_02/data; expected {KITTI_LAYOUT}")
-        chosen = set(select_split(root, [d.name for d in drives], split))
+        chosen, frame_part = sequence_split(root, [d.name for d in drives], split)
         drives = [d for d in drives if d.name in chosen]
         self.root = root
         sequences = []
@@ -130,7 +134,8 @@ class KITTIRawDataset(SequenceDataset):
             frames = [Frame(p.stem, p, None, extra={"velo": d / "velodyne_points" / "data" / f"{p.stem}.bin"})
                       for p in images]
             sequences.append(Sequence(d.name, frames, P_rect[:, :3].copy(), extra={"P_velo": P_velo}))
-        super().__init__(sequences, size, offsets, keep, has_poses=False, has_depth=depth, where=root)
+        super().__init__(sequences, size, offsets, keep, has_poses=False, has_depth=depth, where=root,
+                         split=frame_part, val_fraction=val_fraction, val_gap=val_gap)
 
     def _read_depth(self, seq, frame, hw, K):
         # P at the output size is A P with A = K K_native^-1 (the same map that scaled K).

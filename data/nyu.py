@@ -35,10 +35,10 @@ from data.sequences import (
     SkippingDataset,
     check_size,
     require_root,
-    select_split,
     resize_depth_nearest,
     resize_image,
     scale_intrinsics,
+    sequence_split,
 )
 from data.tum import associate_nearest
 
@@ -108,14 +108,16 @@ class NYURawDataset(SequenceDataset):
         root: raw dataset folder or one scene folder.
         size: training (H, W), or None for 480x640.
         offsets: source offsets in RGB frames; the paper uses +-10 on the 30 Hz video.
-        split: None, "train" or "val" (scene folder names from ``ROOT/splits.txt``).
+        split: None, "train" or "val": whole scenes per ``ROOT/splits.txt`` when it exists, else the
+            first / last frames of each scene (:func:`data.sequences.frame_split`).
         keep: keys to keep, or None.
+        val_fraction, val_gap: the frame split's held-out share and gap (see ``frame_split``).
         depth: load ``depth_tgt`` (raw, unregistered; see the module docstring).
         byte_order: of the PGM samples, see :func:`read_nyu_raw_depth`.
     """
 
-    def __init__(self, root, size=None, offsets=(-10, 10), split=None, keep=None, depth: bool = True,
-                 byte_order: str = "auto"):
+    def __init__(self, root, size=None, offsets=(-10, 10), split=None, keep=None, val_fraction: float = 0.2,
+                 val_gap: int = -1, depth: bool = True, byte_order: str = "auto"):
         root = require_root(root, "NYU Depth V2 raw", NYU_RAW_LAYOUT)
         if byte_order not in ("auto", "big", "little"):
             raise ValueError(f"byte_order must be 'auto', 'big' or 'little', got {byte_order!r}")
@@ -128,11 +130,8 @@ class NYURawDataset(SequenceDataset):
         names = [d.name for d in scenes]
         if len(set(names)) != len(names):
             raise ValueError(f"NYU raw root {root}: scene folder names repeat ({sorted(names)}); keys would clash")
-        if scenes != [root]:
-            chosen = set(select_split(root, names, split))
-            scenes = [d for d in scenes if d.name in chosen]
-        elif split is not None:
-            raise ValueError(f"split={split!r}: {root} is a single NYU scene; pass split=None or its parent folder")
+        chosen, frame_part = sequence_split(root, names, split)
+        scenes = [d for d in scenes if d.name in chosen]
         K = nyu_K()
         sequences = []
         for d in scenes:
@@ -153,7 +152,8 @@ class NYURawDataset(SequenceDataset):
             for (_, stamp, name), j in zip(rgb, jd):
                 frames.append(Frame(stamp, d / name, d / dep[j][2] if depth else None))
             sequences.append(Sequence(d.name, frames, K))
-        super().__init__(sequences, size, offsets, keep, has_poses=False, has_depth=depth, where=root)
+        super().__init__(sequences, size, offsets, keep, has_poses=False, has_depth=depth, where=root,
+                         split=frame_part, val_fraction=val_fraction, val_gap=val_gap)
 
     def _read_rgb(self, seq, frame, size):
         img = read_pnm(frame.rgb)

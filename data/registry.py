@@ -11,7 +11,7 @@ from data.scannet import ScanNetDataset
 from data.sequences import SyntheticSequences
 from data.tum import TUMDataset
 
-__all__ = ["DATASETS", "build_dataset"]
+__all__ = ["DATASETS", "build_dataset", "split_kwargs"]
 
 DATASETS: dict[str, type[Dataset]] = {
     "synthetic": SyntheticSequences,
@@ -31,3 +31,21 @@ def build_dataset(kind: str, root: str | Path, **kwargs) -> Dataset:
     if kind not in DATASETS:
         raise ValueError(f"unknown dataset kind {kind!r}; expected one of {sorted(DATASETS)}")
     return DATASETS[kind](root, **kwargs)
+
+
+def split_kwargs(data, split: str | None) -> dict:
+    """The held-out-split kwargs of dataset ``data.dataset`` for a run's data settings ``data``.
+
+    ``synthetic`` takes ``split`` alone (whole sequences from its ``splits.txt``), ``nyu_labeled``
+    none (it is a test set), every other kind ``split``, ``val_fraction`` and ``val_gap`` (the first /
+    last frames of each sequence, see :func:`data.sequences.frame_split`).
+
+    Args:
+        data: a ``configs.DataConfig``.
+        split: "train", "val" or None.
+    """
+    if data.dataset == "nyu_labeled":
+        return {}
+    if data.dataset == "synthetic":
+        return {"split": split}
+    return {"split": split, "val_fraction": data.val_fraction, "val_gap": data.val_gap}

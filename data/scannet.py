@@ -26,9 +26,9 @@ from data.sequences import (
     check_intrinsics,
     check_pose,
     require_root,
-    select_split,
     resize_image,
     scale_intrinsics,
+    sequence_split,
 )
 
 log = logging.getLogger(__name__)
@@ -71,23 +71,23 @@ class ScanNetDataset(SequenceDataset):
         root: a scene folder or a folder of scene folders.
         size: output (H, W), or None for the depth size.
         offsets: source offsets in stored frames.
-        split: None, "train" or "val" (scene names from ``ROOT/splits.txt``).
+        split: None, "train" or "val": whole scenes per ``ROOT/splits.txt`` when it exists, else the
+            first / last frames of each scene (:func:`data.sequences.frame_split`).
         keep: keys to keep, or None.
+        val_fraction, val_gap: the frame split's held-out share and gap (see ``frame_split``).
     """
 
     depth_units_per_metre = 1000.0
 
-    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, val_fraction: float = 0.2,
+                 val_gap: int = -1):
         root = require_root(root, "ScanNet", SCANNET_LAYOUT)
         is_scene = lambda d: (d / "color").is_dir() and (d / "pose").is_dir()  # noqa: E731
         scenes = [root] if is_scene(root) else sorted(d for d in root.iterdir() if d.is_dir() and is_scene(d))
         if not scenes:
             raise ValueError(f"ScanNet root {root} holds no scene with color/ and pose/; expected {SCANNET_LAYOUT}")
-        if scenes != [root]:
-            chosen = set(select_split(root, [d.name for d in scenes], split))
-            scenes = [d for d in scenes if d.name in chosen]
-        elif split is not None:
-            raise ValueError(f"split={split!r}: {root} is a single ScanNet scene; pass split=None or its parent folder")
+        chosen, frame_part = sequence_split(root, [d.name for d in scenes], split)
+        scenes = [d for d in scenes if d.name in chosen]
         self.root = root
         self.invalid_poses = 0
         sequences = []
@@ -109,7 +109,8 @@ class ScanNetDataset(SequenceDataset):
                                       extra={"K_color": K_color, "depth_hw": depth_hw}))
         if self.invalid_poses:
             log.info("ScanNet %s: %d frames with invalid (-inf) poses excluded from items", root, self.invalid_poses)
-        super().__init__(sequences, size, offsets, keep, has_poses=True, has_depth=True, where=root)
+        super().__init__(sequences, size, offsets, keep, has_poses=True, has_depth=True, where=root,
+                         split=frame_part, val_fraction=val_fraction, val_gap=val_gap)
 
     def _read_rgb(self, seq, frame, size):
         img = read_rgb(frame.rgb)

@@ -13,7 +13,11 @@ Every dataset yields dicts (shapes for a training resolution ``size = (H, W)``):
 Conventions: OpenCV cameras (x right, y down, z forward); a pixel's centre is at integer
 coordinates; ``offsets`` count the stored frames of a sequence (after any association), and an item
 exists only where every source frame exists in the same sequence (and has a pose, where the dataset
-has poses). Images are resized with area averaging when shrinking and bilinearly otherwise; depth
+has poses).
+
+Held-out frames (``split``, :func:`frame_split`): "val" takes the last frames of each sequence,
+"train" its first frames, with a gap between them that neither uses; items are formed inside one part
+only (target and every source), so the two never share a frame. ``split=None`` takes every frame. Images are resized with area averaging when shrinking and bilinearly otherwise; depth
 only with nearest neighbour, so no value is ever interpolated across an invalid pixel.
 
 Unreadable files: a frame whose file is missing, truncated or corrupt is never zero-filled. The item
@@ -50,6 +54,8 @@ __all__ = [
     "SyntheticSequences",
     "SEGMENT_KINDS",
     "select_split",
+    "sequence_split",
+    "frame_split",
 ]
 
 SEGMENT_KINDS = ("general", "pure_rotation")
@@ -145,16 +151,21 @@ def require_root(root: str | Path, name: str, layout: str) -> Path:
     return root
 
 
+def check_split(split) -> str | None:
+    """``split`` if it is None, "train" or "val", else ValueError."""
+    if split not in (None, "train", "val"):
+        raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
+    return split
+
+
 def select_split(root: Path, names: list[str], split: str | None) -> list[str]:
     """The sequence ``names`` of ``split`` per ``root/splits.txt`` (lines '<sequence> train|val').
 
     ``split=None`` keeps every name. A requested split without the file, a file naming unknown
     sequences, or an empty split is a clear error (training on an unintended split would not be).
     """
-    if split is None:
+    if check_split(split) is None:
         return names
-    if split not in ("train", "val"):
-        raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
     split_file = root / "splits.txt"
     if not split_file.is_file():
         raise FileNotFoundError(
@@ -169,6 +180,62 @@ def select_split(root: Path, names: list[str], split: str | None) -> list[str]:
     if not chosen:
         raise ValueError(f"{split_file} lists no {split!r} sequence")
     return chosen
+
+
+def sequence_split(root: Path, names: list[str], split: str | None) -> tuple[list[str], str | None]:
+    """How a real dataset's ``split`` applies: (sequence names to load, split left for the frames).
+
+    With ``root/splits.txt`` whole sequences are held out (:func:`select_split`) and every frame of a
+    chosen sequence is used; without it every sequence is split by frames (:func:`frame_split`).
+    """
+    if check_split(split) is not None and (root / "splits.txt").is_file():
+        return select_split(root, names, split), None
+    return names, split
+
+
+def frame_split(n: int, offsets: Seq[int], split: str | None, val_fraction: float = 0.2, val_gap: int = -1,
+                name: str = "") -> range:
+    """The frames of a sequence of ``n`` stored frames that ``split`` uses.
+
+    An item spans ``w = max([0, *offsets]) - min([0, *offsets]) + 1`` frames. "val" is the last
+    ``n_val = max(floor(val_fraction n + 1/2), w)`` frames, "train" the first ``n - n_val - gap`` frames, with
+    ``gap = val_gap``, or ``max |offset|`` when ``val_gap`` is -1: then every validation frame is more
+    than ``max |offset|`` frames from every training frame, so no frame of one part could be a source
+    of a target in the other.
+
+    Args:
+        n: frames in the sequence.
+        offsets: source offsets of the items.
+        split: None (``range(n)``), "train" or "val".
+        val_fraction: share of the frames held out, in (0, 1).
+        val_gap: frames between the parts used by neither, or -1 for the largest |offset|.
+        name: the sequence, for the error message.
+
+    Returns:
+        The frame indices of the part.
+
+    Raises:
+        ValueError: a bad argument, or a sequence too short for both parts.
+    """
+    if check_split(split) is None:
+        return range(n)
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction must lie in (0, 1), got {val_fraction!r}")
+    if isinstance(val_gap, bool) or not isinstance(val_gap, (int, np.integer)) or val_gap < -1:
+        raise ValueError(f"val_gap must be an int >= 0, or -1 for the largest |offset|, got {val_gap!r}")
+    offsets = tuple(offsets)
+    w = max([0, *offsets]) - min([0, *offsets]) + 1
+    gap = max((abs(o) for o in offsets), default=0) if val_gap == -1 else int(val_gap)
+    n_val = max(int(val_fraction * n + 0.5), w)
+    n_train = n - n_val - gap
+    if n_train < w:
+        raise ValueError(
+            f"sequence {name!r} has {n} frames, too few for a train and a val part with offsets {offsets}: "
+            f"an item spans {w} frames, val takes the last {n_val} (val_fraction {val_fraction}, at least one item), "
+            f"the gap {gap} (val_gap {val_gap}), leaving {max(n_train, 0)} for train; lower data.val_fraction or "
+            f"data.val_gap, use smaller offsets, or pass split=None"
+        )
+    return range(0, n_train) if split == "train" else range(n - n_val, n)
 
 
 def read_splits(path: Path) -> dict[str, str]:
@@ -276,6 +343,10 @@ class SequenceDataset(SkippingDataset):
         has_poses: items carry ``T_src_tgt``; frames without a pose cannot be part of an item.
         has_depth: items carry ``depth_tgt``.
         where: root path, for error messages.
+        split: None (every frame), "train" (the first frames of each sequence) or "val" (the last);
+            see :func:`frame_split`.
+        val_fraction: share of each sequence's frames that "val" takes.
+        val_gap: frames between the two parts, -1 for the largest |offset|.
     """
 
     depth_units_per_metre = 1000.0
@@ -291,6 +362,9 @@ class SequenceDataset(SkippingDataset):
         has_poses: bool = False,
         has_depth: bool = True,
         where: str | Path = "",
+        split: str | None = None,
+        val_fraction: float = 0.2,
+        val_gap: int = -1,
     ):
         super().__init__()
         self.size = check_size(size)
@@ -300,12 +374,13 @@ class SequenceDataset(SkippingDataset):
         self.sequences = sequences
         self.has_poses = has_poses
         self.has_depth = has_depth
+        self.split = split
         self._index: list[tuple[int, int, tuple[int, ...]]] = []
         for si, seq in enumerate(sequences):
-            n = len(seq.frames)
-            for t in range(n):
+            part = frame_split(len(seq.frames), self.offsets, split, val_fraction, val_gap, seq.name)
+            for t in part:
                 src = tuple(t + o for o in self.offsets)
-                if any(not 0 <= s < n for s in src):
+                if any(s not in part for s in src):
                     continue
                 if has_poses and any(seq.frames[j].T_wc is None for j in (t, *src)):
                     continue
@@ -325,7 +400,9 @@ class SequenceDataset(SkippingDataset):
                 f"{type(self).__name__} at {where}: no items ({len(sequences)} sequences, "
                 f"{sum(len(s.frames) for s in sequences)} frames, offsets {self.offsets}"
                 f"{', keep filter applied' if keep is not None else ''}"
-                f"{', frames need a valid pose' if has_poses else ''})"
+                f"{', frames need a valid pose' if has_poses else ''}"
+                f"{f', split {split!r}' if split is not None else ''}); an item needs a target and every source "
+                f"frame in one sequence: use smaller offsets or more frames"
             )
         self.keys = [s[0] for s in self.samples]
 

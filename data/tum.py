@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.sequences import Frame, Sequence, SequenceDataset, require_root, select_split
+from data.sequences import Frame, Sequence, SequenceDataset, require_root, sequence_split
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +109,10 @@ class TUMDataset(SequenceDataset):
         root: a sequence folder, or a folder of sequence folders.
         size: training (H, W), or None for 480x640.
         offsets: source offsets in associated frames.
-        split: None, "train" or "val" (sequence names from ``ROOT/splits.txt``).
+        split: None, "train" or "val": whole sequences per ``ROOT/splits.txt`` when it exists, else
+            the first / last frames of each sequence (:func:`data.sequences.frame_split`).
         keep: keys to keep, or None.
+        val_fraction, val_gap: the frame split's held-out share and gap (see ``frame_split``).
         intrinsics: (fx, fy, cx, cy) at 640x480; TUM's registered-data values by default.
         max_depth_dt: largest RGB-depth time difference in seconds.
         max_pose_gap: largest spacing of the ground-truth samples interpolated between, seconds.
@@ -118,8 +120,8 @@ class TUMDataset(SequenceDataset):
 
     depth_units_per_metre = 5000.0
 
-    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, intrinsics=TUM_INTRINSICS,
-                 max_depth_dt: float = 0.02, max_pose_gap: float = 0.05):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, val_fraction: float = 0.2,
+                 val_gap: int = -1, intrinsics=TUM_INTRINSICS, max_depth_dt: float = 0.02, max_pose_gap: float = 0.05):
         root = require_root(root, "TUM RGB-D", TUM_LAYOUT)
         if (root / "rgb.txt").is_file():
             dirs = [root]
@@ -127,11 +129,8 @@ class TUMDataset(SequenceDataset):
             dirs = sorted(d for d in root.iterdir() if (d / "rgb.txt").is_file())
         if not dirs:
             raise ValueError(f"TUM RGB-D root {root} holds no rgb.txt; expected {TUM_LAYOUT}")
-        if dirs != [root]:
-            chosen = set(select_split(root, [d.name for d in dirs], split))
-            dirs = [d for d in dirs if d.name in chosen]
-        elif split is not None:
-            raise ValueError(f"split={split!r}: {root} is a single TUM sequence; pass split=None or its parent folder")
+        chosen, frame_part = sequence_split(root, [d.name for d in dirs], split)
+        dirs = [d for d in dirs if d.name in chosen]
         fx, fy, cx, cy = intrinsics
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
         self.root = root
@@ -164,4 +163,5 @@ class TUMDataset(SequenceDataset):
                          name, dropped, len(rgb), max_depth_dt)
             self.association[name] = assoc
             sequences.append(Sequence(name, frames, K))
-        super().__init__(sequences, size, offsets, keep, has_poses=has_gt, has_depth=True, where=root)
+        super().__init__(sequences, size, offsets, keep, has_poses=has_gt, has_depth=True, where=root,
+                         split=frame_part, val_fraction=val_fraction, val_gap=val_gap)

@@ -136,3 +136,19 @@ def test_old_checkpoints_load_with_their_saved_models(tmp_path):
     for differs, override in (("center_logits", "pose.flow_scale=1"), ("flow_scale", "depth.center_logits=false")):
         with pytest.raises(RuntimeError, match=f"another model config.*{differs}"):
             train.load_checkpoint(tmp_path / "stage3.pt", load_config(None, [override]))
+
+
+def test_upper_bounds():
+    """``UPPER_BOUNDS``: the value at or past the bound is refused (the lower bounds are tested for every
+    key in tests/reliability/test_hostile.py), one just inside is kept."""
+    from configs import UPPER_BOUNDS, DataConfig
+
+    assert set(UPPER_BOUNDS) == {DataConfig}
+    cases = [(f"data.{name}", hi, inclusive) for name, (hi, inclusive) in UPPER_BOUNDS[DataConfig].items()]
+    assert "data.val_fraction" in [c[0] for c in cases]
+    for key, hi, inclusive in cases:
+        for bad in [hi + 1.0] + ([] if inclusive else [float(hi)]):
+            with pytest.raises(ConfigError, match=rf"^{key}: must be {'<=' if inclusive else '<'} {hi}, got {bad!r}$"):
+                load_config(None, [f"{key}={bad!r}"])
+        section, name = key.split(".")
+        assert getattr(getattr(load_config(None, [f"{key}={hi - 0.5}"]), section), name) == hi - 0.5

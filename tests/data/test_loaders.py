@@ -342,8 +342,10 @@ def test_nyu_raw_sync_depth_conversion_and_byte_order(tmp_path):
     np.testing.assert_allclose(small[0]["depth_tgt"][0].numpy(), toolbox_depth(raw[1])[1::2, 1::2], rtol=1e-6)
     with pytest.raises(FileNotFoundError, match="NYU"):
         NYURawDataset(tmp_path / "nothing")
-    with pytest.raises(FileNotFoundError, match="splits.txt"):
-        NYURawDataset(tmp_path, split="train")
+    # Without splits.txt a split takes the first / last frames of each scene: 4 and 3 frames are too few
+    # for both parts at +-1 (data/sequences.frame_split; tests/data/test_splits.py).
+    with pytest.raises(ValueError, match="sequence 'basement_0001a' has 4 frames, too few"):
+        NYURawDataset(tmp_path, split="train", offsets=(-1, 1))
     (tmp_path / "splits.txt").write_text("basement_0001a train\nbasement_0001b val\n")
     assert NYURawDataset(tmp_path, split="val", offsets=(-1, 1)).keys == [f"basement_0001b/{t_rgb[1]:.6f}"]
     # A truncated PGM is skipped and counted.
