@@ -159,7 +159,7 @@ CHOICES = {
     "device": None,
     "ops": ("warp", "torch"),
     "supervision": ("photometric", "flow_noprop", "flow_prop", "flow_gt"),
-    "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum"),
+    "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum", "7scenes"),
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),
     "depth.num_layers": (18, 34),

@@ -9,6 +9,7 @@ from data.kitti import KITTIRawDataset
 from data.nyu import NYULabeledDataset, NYURawDataset
 from data.scannet import ScanNetDataset
 from data.sequences import SyntheticSequences
+from data.sevenscenes import SevenScenesDataset
 from data.tum import TUMDataset
 
 __all__ = ["DATASETS", "build_dataset", "split_kwargs"]
@@ -20,6 +21,7 @@ DATASETS: dict[str, type[Dataset]] = {
     "scannet": ScanNetDataset,
     "kitti": KITTIRawDataset,
     "tum": TUMDataset,
+    "7scenes": SevenScenesDataset,
 }
 
 

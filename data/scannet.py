@@ -24,7 +24,8 @@ from data.sequences import (
     Sequence,
     SequenceDataset,
     check_intrinsics,
-    check_pose,
+    read_matrix,
+    read_pose,
     require_root,
     resize_image,
     scale_intrinsics,
@@ -41,24 +42,9 @@ SCANNET_LAYOUT = (
 )
 
 
-def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    try:
-        M = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path} is missing; expected {SCANNET_LAYOUT}") from None
-    except ValueError as e:
-        raise ValueError(f"{path}: not a {shape[0]}x{shape[1]} matrix of numbers ({e})") from None
-    if M.shape != shape:
-        raise ValueError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {M.shape}")
-    return M
-
-
 def read_scannet_pose(path: Path) -> np.ndarray | None:
     """Camera-to-world (4, 4) from a pose file; None for ScanNet's -inf / nan "no pose" marker."""
-    T = _read_matrix(path, (4, 4))
-    if not np.isfinite(T).all():
-        return None
-    return check_pose(T, str(path))
+    return read_pose(path, SCANNET_LAYOUT)
 
 
 class ScanNetDataset(SequenceDataset):
@@ -92,10 +78,11 @@ class ScanNetDataset(SequenceDataset):
         self.invalid_poses = 0
         sequences = []
         for d in scenes:
-            K_color = check_intrinsics(_read_matrix(d / "intrinsic" / "intrinsic_color.txt", (4, 4))[:3, :3],
-                                       str(d / "intrinsic" / "intrinsic_color.txt"))
-            K_depth = check_intrinsics(_read_matrix(d / "intrinsic" / "intrinsic_depth.txt", (4, 4))[:3, :3],
-                                       str(d / "intrinsic" / "intrinsic_depth.txt"))
+            K_color, K_depth = (
+                check_intrinsics(read_matrix(d / "intrinsic" / name, (4, 4), SCANNET_LAYOUT)[:3, :3],
+                                 str(d / "intrinsic" / name))
+                for name in ("intrinsic_color.txt", "intrinsic_depth.txt")
+            )
             ids = sorted(int(p.stem) for p in (d / "color").iterdir() if p.suffix == ".jpg" and p.stem.isdigit())
             if not ids:
                 raise ValueError(f"ScanNet scene {d} has no color/<n>.jpg; expected {SCANNET_LAYOUT}")

@@ -143,6 +143,26 @@ def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
     return K
 
 
+def read_matrix(path: Path, shape: tuple[int, int], layout: str) -> np.ndarray:
+    """A whitespace-separated matrix file of ``shape`` (inf / nan allowed), or an error naming ``path``."""
+    try:
+        M = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing; expected {layout}") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: not a {shape[0]}x{shape[1]} matrix of numbers ({e})") from None
+    if M.shape != shape:
+        raise ValueError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {M.shape}")
+    return M
+
+
+def read_pose(path: Path, layout: str) -> np.ndarray | None:
+    """A camera-to-world (4, 4) pose file; None where any entry is non-finite (ScanNet's -inf and
+    3DMatch's inf / nan mark frames without a pose)."""
+    T = read_matrix(path, (4, 4), layout)
+    return check_pose(T, str(path)) if np.isfinite(T).all() else None
+
+
 def require_root(root: str | Path, name: str, layout: str) -> Path:
     """``root`` as a Path, or FileNotFoundError naming it and the layout the loader expects."""
     root = Path(root)

@@ -147,7 +147,17 @@ def write_nyu_raw(root):
     return [f"{100 + i / 30:.6f}" for i in range(N)]
 
 
-WRITERS = {"tum": write_tum, "scannet": write_scannet, "kitti": write_kitti, "nyu_raw": write_nyu_raw}
+def write_7scenes(root):
+    root.mkdir()
+    np.savetxt(root / "camera-intrinsics.txt", np.diag([10.0, 10.0, 1]))
+    for i in range(N):
+        (root / f"frame-{i:06d}.color.png").write_bytes(b"")
+        np.savetxt(root / f"frame-{i:06d}.pose.txt", np.eye(4))
+    return [f"{i:06d}" for i in range(N)]
+
+
+WRITERS = {"tum": write_tum, "scannet": write_scannet, "kitti": write_kitti, "nyu_raw": write_nyu_raw,
+           "7scenes": write_7scenes}
 
 
 @pytest.mark.parametrize("kind", sorted(WRITERS))
