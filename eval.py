@@ -394,13 +394,14 @@ def _frames(source: Path):
 
 @torch.no_grad()
 def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = None, device: str = "auto") -> int:
-    """Write depth for every frame: 16-bit PNG in millimetres and a colour-mapped PNG."""
+    """Write depth for every frame: 16-bit PNG in millimetres and a colour-mapped PNG, and
+    ``contact_sheet.png``, input | depth of a few evenly spaced frames."""
     import cv2
 
     import train as T
     from configs import saved_config
     from data.progress import progress
-    from data.visualize import depth_to_rgb
+    from data.visualize import ContactSheet, depth_to_rgb
 
     ckpt = load_stage3_checkpoint(checkpoint)
     cfg = saved_config(ckpt["config"])
@@ -410,6 +411,7 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
     depthnet = depthnet.to(dev).eval()
     out.mkdir(parents=True, exist_ok=True)
     count = 0
+    sheet = ContactSheet()
     for name, rgb in progress(_frames(source), desc="predict"):
         h, w = rgb.shape[:2]
         small = cv2.resize(rgb, (cfg.data.width, cfg.data.height), interpolation=cv2.INTER_AREA)
@@ -420,14 +422,19 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
         mm = np.clip(np.round(d * 1000), 0, 65535).astype(np.uint16)
         cv2.imwrite(str(out / f"{name}_depth.png"), mm)
         cv2.imwrite(str(out / f"{name}_depth_color.png"), cv2.cvtColor(depth_to_rgb(d), cv2.COLOR_RGB2BGR))
+        sheet.add(name, rgb, d)
         count += 1
     unit = {"mean": "the image's mean depth", "mean_disp": "the inverse of the image's mean inverse depth"}
     note = (f"depth in millimetres scaled by the user's factor {scale}" if scale else
             "depth up to an unknown scale (monocular model, scale-normalised): values are relative, "
             f"1000 = {unit[cfg.depth.normalize]}" if cfg.depth.normalize in unit else
             "depth in millimetres as the model predicts it (no normalisation; monocular: the scale is the training's)")
-    (out / "README.txt").write_text(f"{count} frames from {source}\n{note}\n")
-    print(f"wrote {count} depth maps to {out}: {note}")
+    sheet_note = ""
+    if count:
+        sheet.save(out / "contact_sheet.png")
+        sheet_note = f"contact_sheet.png: input | depth of frames {', '.join(sheet.names())}\n"
+    (out / "README.txt").write_text(f"{count} frames from {source}\n{note}\n{sheet_note}")
+    print(f"wrote {count} depth maps{' and contact_sheet.png' if count else ''} to {out}: {note}")
     return 0
 
 

@@ -248,12 +248,12 @@ def dataset_root(cfg: Config, rt: Runtime) -> Path:
 def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
     """The configured dataset at training resolution, its ``split`` part: the synthetic set's sequences
     from its splits.txt, the first / last frames of each real sequence (``data.val_fraction``,
-    ``data.val_gap``; :func:`data.registry.split_kwargs`), all of nyu_labeled (a test set)."""
+    ``data.val_gap``), all of nyu_labeled (a test set); see :func:`data.registry.dataset_kwargs`."""
     from data.registry import build_dataset as build
-    from data.registry import split_kwargs
+    from data.registry import dataset_kwargs
 
     return build(cfg.data.dataset, root, size=(cfg.data.height, cfg.data.width), offsets=tuple(cfg.data.offsets),
-                 keep=keep, **split_kwargs(cfg.data, split))
+                 keep=keep, **dataset_kwargs(cfg.data, split))
 
 
 class WithSeeds(Dataset):

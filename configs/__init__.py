@@ -35,7 +35,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class DataConfig:
-    dataset: str = "synthetic"  # synthetic | nyu_raw | scannet | kitti | tum (configs.CHOICES)
+    dataset: str = "synthetic"  # synthetic | nyu_raw | scannet | kitti | tum | 7scenes | video
     root: str = ""  # dataset folder; "" with dataset=synthetic: generate `preset` into the cache
     preset: str = "quick"  # synthetic preset generated when root is ""
     generate_seed: int = 0  # seed of the generated synthetic set
@@ -51,6 +51,8 @@ class DataConfig:
     # |offset|). A root with splits.txt holds out whole sequences instead; synthetic always does.
     val_fraction: float = 0.2
     val_gap: int = -1
+    stride: int = 1  # video: keep every stride-th frame (offsets count the kept frames)
+    fov_deg: float = 0.0  # video: horizontal field of view when intrinsics.txt is absent; 0 = not given
 
 
 @dataclass(frozen=True)
@@ -159,7 +161,7 @@ CHOICES = {
     "device": None,
     "ops": ("warp", "torch"),
     "supervision": ("photometric", "flow_noprop", "flow_prop", "flow_gt"),
-    "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum", "7scenes"),
+    "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum", "7scenes", "video"),
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),
     "depth.num_layers": (18, 34),
@@ -174,10 +176,10 @@ BOUNDS = {
     StageConfig: {"steps": (0, True), "lr": (0, False), "weight_decay": (0, True), "grad_clip": (0, False),
                   "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True)},
     DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
-                 "val_fraction": (0, False), "val_gap": (-1, True)},
+                 "val_fraction": (0, False), "val_gap": (-1, True), "stride": (1, True), "fov_deg": (0, True)},
 }
 # Upper bounds, in the same form.
-UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False)}}
+UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}}
 
 
 def _check_bound(value, bound: tuple, key: str, upper: bool = False) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["UnreadableFileError", "read_image", "read_rgb", "read_depth_png", "read_pnm", "png_size"]
+__all__ = ["UnreadableFileError", "read_image", "read_rgb", "read_depth_png", "read_pnm", "png_size", "image_size"]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -182,3 +182,49 @@ def png_size(path: str | Path) -> tuple[int, int]:
         raise UnreadableFileError(path, "not a PNG file (no IHDR chunk)")
     w, h = struct.unpack(">II", head[16:24])
     return h, w
+
+
+# JPEG start-of-frame markers (baseline, progressive, lossless, ...): not DHT (C4), JPG (C8) or DAC (CC).
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes, path: Path) -> tuple[int, int]:
+    """(H, W) from the first start-of-frame segment of a JPEG."""
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            raise UnreadableFileError(path, f"corrupt JPEG (no marker at byte {pos})")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if marker in _SOF and pos + 9 <= len(data):
+            h, w = struct.unpack(">HH", data[pos + 5 : pos + 9])
+            return h, w
+        pos += 2 + length
+    raise UnreadableFileError(path, "corrupt JPEG (no start-of-frame segment)")
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(H, W) of a PNG or JPEG after the container checks of :func:`read_image`, without decoding it.
+
+    Raises:
+        UnreadableFileError: missing, truncated or corrupt file, or another format.
+    """
+    path = Path(path)
+    data = _read_bytes(path)
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        _check_png(data, path)
+        if data[12:16] != b"IHDR":
+            raise UnreadableFileError(path, "corrupt PNG (no IHDR chunk first)")
+        w, h = struct.unpack(">II", data[16:24])
+        return h, w
+    if suffix in (".jpg", ".jpeg"):
+        _check_jpeg(data, path)
+        return _jpeg_size(data, path)
+    raise UnreadableFileError(path, f"image_size reads PNG and JPEG files, not {suffix!r}")

@@ -11,8 +11,9 @@ from data.scannet import ScanNetDataset
 from data.sequences import SyntheticSequences
 from data.sevenscenes import SevenScenesDataset
 from data.tum import TUMDataset
+from data.video import VideoFrames
 
-__all__ = ["DATASETS", "build_dataset", "split_kwargs"]
+__all__ = ["DATASETS", "build_dataset", "dataset_kwargs"]
 
 DATASETS: dict[str, type[Dataset]] = {
     "synthetic": SyntheticSequences,
@@ -22,6 +23,7 @@ DATASETS: dict[str, type[Dataset]] = {
     "kitti": KITTIRawDataset,
     "tum": TUMDataset,
     "7scenes": SevenScenesDataset,
+    "video": VideoFrames,
 }
 
 
@@ -35,12 +37,14 @@ def build_dataset(kind: str, root: str | Path, **kwargs) -> Dataset:
     return DATASETS[kind](root, **kwargs)
 
 
-def split_kwargs(data, split: str | None) -> dict:
-    """The held-out-split kwargs of dataset ``data.dataset`` for a run's data settings ``data``.
+def dataset_kwargs(data, split: str | None) -> dict:
+    """The kwargs a run's data settings ``data`` give dataset ``data.dataset`` beside size, offsets, keep.
 
-    ``synthetic`` takes ``split`` alone (whole sequences from its ``splits.txt``), ``nyu_labeled``
-    none (it is a test set), every other kind ``split``, ``val_fraction`` and ``val_gap`` (the first /
-    last frames of each sequence, see :func:`data.sequences.frame_split`).
+    The held-out split: ``synthetic`` takes ``split`` alone (whole sequences from its
+    ``splits.txt``), ``nyu_labeled`` nothing (it is a test set), every other kind ``split``,
+    ``val_fraction`` and ``val_gap`` (the first / last frames of each sequence, see
+    :func:`data.sequences.frame_split`, or whole sequences where the root has ``splits.txt``).
+    ``video`` also takes ``stride`` and ``fov_deg``.
 
     Args:
         data: a ``configs.DataConfig``.
@@ -50,4 +54,7 @@ def split_kwargs(data, split: str | None) -> dict:
         return {}
     if data.dataset == "synthetic":
         return {"split": split}
-    return {"split": split, "val_fraction": data.val_fraction, "val_gap": data.val_gap}
+    kwargs = {"split": split, "val_fraction": data.val_fraction, "val_gap": data.val_gap}
+    if data.dataset == "video":
+        kwargs.update(stride=data.stride, fov_deg=data.fov_deg)
+    return kwargs

@@ -13,12 +13,12 @@ Every dataset yields dicts (shapes for a training resolution ``size = (H, W)``):
 Conventions: OpenCV cameras (x right, y down, z forward); a pixel's centre is at integer
 coordinates; ``offsets`` count the stored frames of a sequence (after any association), and an item
 exists only where every source frame exists in the same sequence (and has a pose, where the dataset
-has poses).
+has poses). Images are resized with area averaging when shrinking and bilinearly otherwise; depth
+only with nearest neighbour, so no value is ever interpolated across an invalid pixel.
 
 Held-out frames (``split``, :func:`frame_split`): "val" takes the last frames of each sequence,
 "train" its first frames, with a gap between them that neither uses; items are formed inside one part
-only (target and every source), so the two never share a frame. ``split=None`` takes every frame. Images are resized with area averaging when shrinking and bilinearly otherwise; depth
-only with nearest neighbour, so no value is ever interpolated across an invalid pixel.
+only (target and every source), so the two never share a frame. ``split=None`` takes every frame.
 
 Unreadable files: a frame whose file is missing, truncated or corrupt is never zero-filled. The item
 is marked bad, ``dataset.skipped`` is incremented, a warning is logged, and ``__getitem__`` returns

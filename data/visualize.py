@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 __all__ = ["to_rgb8", "flow_to_rgb", "depth_to_rgb", "image_grid", "save_grid", "label", "zoom", "draw_seeds",
-           "nice_ticks", "render_curves", "plot_curves"]
+           "ContactSheet", "nice_ticks", "render_curves", "plot_curves"]
 
 
 def to_rgb8(image) -> np.ndarray:
@@ -190,6 +190,53 @@ def draw_seeds(seeds, seed_mask, max_magnitude: float | None = None, radius: int
             y, x = np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)
             out[y, x] = colours[ys, xs]
     return out
+
+
+class ContactSheet:
+    """Input | depth rows of up to ``rows`` evenly spaced frames of a stream of unknown length.
+
+    Keeps a thumbnail pair of every ``step``-th frame added; when more than ``2 rows`` are kept it
+    drops every other one and doubles ``step``, so memory stays bounded and the kept frames stay evenly
+    spaced (the multiples of ``step``). :meth:`save` draws ``rows`` of them, first to last, each
+    labelled with its name; depth is coloured per frame by :func:`depth_to_rgb`.
+
+    Args:
+        rows: rows of the sheet.
+        width: width of a thumbnail in pixels (its height follows the frame's aspect ratio).
+    """
+
+    def __init__(self, rows: int = 6, width: int = 256):
+        if rows < 1 or width < 1:
+            raise ValueError(f"ContactSheet needs rows >= 1 and width >= 1, got rows={rows}, width={width}")
+        self.rows, self.width = rows, width
+        self._kept: list[tuple[str, np.ndarray, np.ndarray]] = []
+        self._step = 1
+        self.count = 0
+
+    def add(self, name: str, image, depth) -> None:
+        """Offer one frame: ``image`` as :func:`to_rgb8` takes it, ``depth`` (H, W) as :func:`depth_to_rgb`."""
+        if self.count % self._step == 0:
+            rgb = to_rgb8(image)
+            size = (self.width, max(1, round(rgb.shape[0] * self.width / rgb.shape[1])))
+            thumbs = [cv2.resize(a, size, interpolation=cv2.INTER_AREA) for a in (rgb, depth_to_rgb(depth))]
+            self._kept.append((name, *thumbs))
+            if len(self._kept) > 2 * self.rows:
+                self._kept, self._step = self._kept[::2], 2 * self._step
+        self.count += 1
+
+    def _picked(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        n = len(self._kept)
+        return [self._kept[i] for i in np.unique(np.linspace(0, n - 1, min(self.rows, n)).round().astype(int))]
+
+    def names(self) -> list[str]:
+        """The names of the frames :meth:`save` draws, top to bottom."""
+        return [name for name, _, _ in self._picked()]
+
+    def save(self, path: str | Path) -> Path:
+        """Write the sheet as PNG (folders are created); ValueError when no frame was added."""
+        if not self._kept:
+            raise ValueError("ContactSheet.save: no frame was added")
+        return save_grid([[label(rgb, name), d] for name, rgb, d in self._picked()], path)
 
 
 def nice_ticks(lo: float, hi: float, n: int = 5, log: bool = False) -> tuple[float, float, np.ndarray]:

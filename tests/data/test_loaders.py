@@ -567,7 +567,8 @@ def test_tum_association_and_interpolated_poses(tmp_path):
 
 
 def test_registry_builds_every_kind(tmp_path):
-    assert set(DATASETS) == {"synthetic", "nyu_raw", "nyu_labeled", "scannet", "kitti", "tum", "7scenes"}
+    assert set(DATASETS) == {"synthetic", "nyu_raw", "nyu_labeled", "scannet", "kitti", "tum", "7scenes",
+                             "video"}
     write_synthetic(tmp_path, n_seq=1, n=3)
     ds = build_dataset("synthetic", tmp_path, size=(6, 8))
     assert isinstance(ds, SyntheticSequences) and ds[0]["image_tgt"].shape == (3, 6, 8)

@@ -156,8 +156,15 @@ def write_7scenes(root):
     return [f"{i:06d}" for i in range(N)]
 
 
+def write_video(root):
+    for i in range(N):
+        _png(root / f"{i:04d}.png")
+    (root / "intrinsics.txt").write_text("10 10 3.5 2.5\n")
+    return [f"{i:04d}" for i in range(N)]
+
+
 WRITERS = {"tum": write_tum, "scannet": write_scannet, "kitti": write_kitti, "nyu_raw": write_nyu_raw,
-           "7scenes": write_7scenes}
+           "7scenes": write_7scenes, "video": write_video}
 
 
 @pytest.mark.parametrize("kind", sorted(WRITERS))

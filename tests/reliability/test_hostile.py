@@ -494,7 +494,7 @@ def test_every_frame_unreadable_is_an_error(copy_of_tiny):
         ds[0]
 
 
-@pytest.mark.parametrize("kind", ["synthetic", "tum", "nyu_raw", "nyu_labeled", "scannet", "kitti"])
+@pytest.mark.parametrize("kind", ["synthetic", "tum", "nyu_raw", "nyu_labeled", "scannet", "kitti", "7scenes", "video"])
 def test_every_loader_names_a_missing_root(tmp_path, kind):
     from data.registry import build_dataset
 
@@ -506,7 +506,8 @@ def test_every_loader_names_a_missing_root(tmp_path, kind):
 @pytest.mark.parametrize("kind, pattern", [
     ("synthetic", "holds no sequence folder"), ("tum", "holds no rgb.txt"), ("nyu_raw", "holds no scene folder"),
     ("nyu_labeled", "lacks rgb/ or depth/"), ("scannet", "holds no scene with color/ and pose/"),
-    ("kitti", "holds no drive with image_02/data"),
+    ("kitti", "holds no drive with image_02/data"), ("7scenes", "holds no frame-XXXXXX.color.png"),
+    ("video", "holds no .png/.jpg/.jpeg frames"),
 ])
 def test_every_loader_names_an_empty_root(tmp_path, kind, pattern):
     from data.registry import build_dataset
