@@ -335,26 +335,56 @@ def test_exported_tum_gives_the_tum_loaders_items(tum_folder, split):
         assert float((a["depth_tgt"] - b["depth_tgt"]).abs().max()) <= 0.5e-3 + 1e-6
 
 
-def test_train_and_predict_on_an_exported_folder(tmp_path):
-    """train.py end to end (tiny models, 2 + 2 steps) on the TUM sample exported at 48x64, then eval.py
-    predict's pictures."""
+def test_build_dataset_passes_the_video_settings(tum_folder):
+    """train.build_dataset hands data.stride, data.fov_deg and the split settings to the video loader."""
+    import train
+    from configs import load_config
+
+    _, out = tum_folder
+    cfg = load_config("configs/video.yaml", [f"data.root={out}", "data.stride=2", "data.fov_deg=60"])
+    # 19 of the 37 frames; at +-2 val takes the last max(round(3.8), 5) = 5 (one item), the gap 2,
+    # train the first 12 (targets 2..9 of the kept frames = frames 4..18)
+    val, tr = train.build_dataset(cfg, out, "val"), train.build_dataset(cfg, out, "train")
+    assert val.keys == ["tum_frames/000032"]
+    assert tr.keys == [f"tum_frames/{2 * t:06d}" for t in range(2, 10)]
+    assert val.stride == 2  # intrinsics.txt is there: fov_deg is ignored with a warning
+    np.testing.assert_allclose(val[0]["K"].numpy()[0, 0], 525 * 128 / 640, rtol=1e-6)
+
+
+def test_exported_tum_trains_like_the_tum_loader_and_predicts(tum_folder, tmp_path):
+    """Issue 19's acceptance at tiny size: train.py end to end, the same settings through the TUM loader
+    and through the exported folder, learns the same DepthNet and scores the same depth metrics (the
+    folder's depth is rounded to millimetres); then eval.py predict's pictures."""
     import eval as evaluate
     import train
 
-    out = export_frames("tum", shared_data("tum_fr1_xyz"), tmp_path / "tum_frames", size=(48, 64), show_progress=False)
-    run = tmp_path / "run"
-    sets = ["data.height=48", "data.width=64", "data.batch_size=2", "device=cpu", f"data.cache_dir={tmp_path / 'c'}",
-            f"data.root={out}", "sfnet.base_channels=8", "sfnet.cspn_steps=4", "depth.encoder_width=16",
-            "depth.decoder_channels=8", "pose.base_channels=8", "stage1.steps=2", "stage3.steps=2", "seeds.upsample=1.0",
-            "data.stride=2"]
-    assert train.main(["--config", "configs/video.yaml", "--out", str(run), *[a for s in sets for a in ("--set", s)]]) == 0
-    # stride 2 keeps 19 of the 37 frames; at +-2 val takes the last max(round(3.8), 5) = 5: one item
-    m = json.loads((run / "metrics.json").read_text())
-    assert m["images"] == 1 and 0 < m["depth"]["abs_rel"] and "pose" not in m  # scored on depth/, no poses
+    root, out = tum_folder
+    sets = ["data.height=48", "data.width=64", "data.batch_size=2", "device=cpu", "sfnet.base_channels=8",
+            "sfnet.cspn_steps=4", "depth.encoder_width=16", "depth.decoder_channels=8", "pose.base_channels=8",
+            "stage1.steps=2", "stage3.steps=2", "seeds.upsample=1.0", "data.val_fraction=0.2"]
+    runs, metrics = {}, {}
+    for name, config, data in [("tum", "configs/tum.yaml", root), ("video", "configs/video.yaml", out)]:
+        runs[name] = tmp_path / name / "run"
+        args = [f"data.root={data}", f"data.cache_dir={tmp_path / name}", *sets]
+        assert train.main(["--config", config, "--out", str(runs[name]), *[a for s in args for a in ("--set", s)]]) == 0
+        metrics[name] = json.loads((runs[name] / "metrics.json").read_text())
+    assert metrics["tum"]["images"] == metrics["video"]["images"] == 3
+    assert "pose" in metrics["tum"] and "pose" not in metrics["video"]  # the folder has no poses
+    weights = {k: torch.load(runs[k] / "stage3.pt", weights_only=True)["models"]["depth"] for k in runs}
+    assert all(torch.equal(weights["tum"][p], weights["video"][p]) for p in weights["tum"])
+    for key, value in metrics["tum"]["depth"].items():
+        assert abs(metrics["video"]["depth"][key] - value) <= 1e-3 * max(1.0, abs(value)), (key, metrics)
+
+    frames = tmp_path / "seven_frames"  # predict on a few frames (writing 640x480 PNGs is slow here)
+    frames.mkdir()
+    for i in range(7):
+        (frames / f"{i:06d}.png").write_bytes((out / f"{i:06d}.png").read_bytes())
     pred = tmp_path / "pred"
-    assert evaluate.main(["predict", "--checkpoint", str(run / "stage3.pt"), "--input", str(out), "--out", str(pred),
-                          "--device", "cpu"]) == 0
-    assert len(list(pred.glob("*_depth.png"))) == 37
+    assert evaluate.main(["predict", "--checkpoint", str(runs["video"] / "stage3.pt"), "--input", str(frames),
+                          "--out", str(pred), "--device", "cpu"]) == 0
+    assert len(list(pred.glob("*_depth.png"))) == 7
     sheet = cv2.imread(str(pred / "contact_sheet.png"))
     assert sheet.shape == (6 * (192 + 2) + 2, 2 * (256 + 2) + 2, 3)  # 6 rows of 256x192 thumbnails (input | depth)
-    assert "contact_sheet.png: input | depth of frames 000000, " in (pred / "README.txt").read_text()
+    # round(linspace(0, 6, 6)) = 0, 1, 2, 4, 5, 6
+    assert "contact_sheet.png: input | depth of frames 000000, 000001, 000002, 000004, 000005, 000006\n" in (
+        pred / "README.txt").read_text()
