@@ -24,11 +24,12 @@ from data.sequences import (
     Sequence,
     SequenceDataset,
     check_intrinsics,
-    check_pose,
+    read_matrix,
+    read_pose,
     require_root,
-    select_split,
     resize_image,
     scale_intrinsics,
+    sequence_split,
 )
 
 log = logging.getLogger(__name__)
@@ -41,24 +42,9 @@ SCANNET_LAYOUT = (
 )
 
 
-def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    try:
-        M = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path} is missing; expected {SCANNET_LAYOUT}") from None
-    except ValueError as e:
-        raise ValueError(f"{path}: not a {shape[0]}x{shape[1]} matrix of numbers ({e})") from None
-    if M.shape != shape:
-        raise ValueError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {M.shape}")
-    return M
-
-
 def read_scannet_pose(path: Path) -> np.ndarray | None:
     """Camera-to-world (4, 4) from a pose file; None for ScanNet's -inf / nan "no pose" marker."""
-    T = _read_matrix(path, (4, 4))
-    if not np.isfinite(T).all():
-        return None
-    return check_pose(T, str(path))
+    return read_pose(path, SCANNET_LAYOUT)
 
 
 class ScanNetDataset(SequenceDataset):
@@ -71,31 +57,32 @@ class ScanNetDataset(SequenceDataset):
         root: a scene folder or a folder of scene folders.
         size: output (H, W), or None for the depth size.
         offsets: source offsets in stored frames.
-        split: None, "train" or "val" (scene names from ``ROOT/splits.txt``).
+        split: None, "train" or "val": whole scenes per ``ROOT/splits.txt`` when it exists, else the
+            first / last frames of each scene (:func:`data.sequences.frame_split`).
         keep: keys to keep, or None.
+        val_fraction, val_gap: the frame split's held-out share and gap (see ``frame_split``).
     """
 
     depth_units_per_metre = 1000.0
 
-    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None):
+    def __init__(self, root, size=None, offsets=(-1, 1), split=None, keep=None, val_fraction: float = 0.2,
+                 val_gap: int = -1):
         root = require_root(root, "ScanNet", SCANNET_LAYOUT)
         is_scene = lambda d: (d / "color").is_dir() and (d / "pose").is_dir()  # noqa: E731
         scenes = [root] if is_scene(root) else sorted(d for d in root.iterdir() if d.is_dir() and is_scene(d))
         if not scenes:
             raise ValueError(f"ScanNet root {root} holds no scene with color/ and pose/; expected {SCANNET_LAYOUT}")
-        if scenes != [root]:
-            chosen = set(select_split(root, [d.name for d in scenes], split))
-            scenes = [d for d in scenes if d.name in chosen]
-        elif split is not None:
-            raise ValueError(f"split={split!r}: {root} is a single ScanNet scene; pass split=None or its parent folder")
+        chosen, frame_part = sequence_split(root, [d.name for d in scenes], split)
+        scenes = [d for d in scenes if d.name in chosen]
         self.root = root
         self.invalid_poses = 0
         sequences = []
         for d in scenes:
-            K_color = check_intrinsics(_read_matrix(d / "intrinsic" / "intrinsic_color.txt", (4, 4))[:3, :3],
-                                       str(d / "intrinsic" / "intrinsic_color.txt"))
-            K_depth = check_intrinsics(_read_matrix(d / "intrinsic" / "intrinsic_depth.txt", (4, 4))[:3, :3],
-                                       str(d / "intrinsic" / "intrinsic_depth.txt"))
+            K_color, K_depth = (
+                check_intrinsics(read_matrix(d / "intrinsic" / name, (4, 4), SCANNET_LAYOUT)[:3, :3],
+                                 str(d / "intrinsic" / name))
+                for name in ("intrinsic_color.txt", "intrinsic_depth.txt")
+            )
             ids = sorted(int(p.stem) for p in (d / "color").iterdir() if p.suffix == ".jpg" and p.stem.isdigit())
             if not ids:
                 raise ValueError(f"ScanNet scene {d} has no color/<n>.jpg; expected {SCANNET_LAYOUT}")
@@ -109,7 +96,8 @@ class ScanNetDataset(SequenceDataset):
                                       extra={"K_color": K_color, "depth_hw": depth_hw}))
         if self.invalid_poses:
             log.info("ScanNet %s: %d frames with invalid (-inf) poses excluded from items", root, self.invalid_poses)
-        super().__init__(sequences, size, offsets, keep, has_poses=True, has_depth=True, where=root)
+        super().__init__(sequences, size, offsets, keep, has_poses=True, has_depth=True, where=root,
+                         split=frame_part, val_fraction=val_fraction, val_gap=val_gap)
 
     def _read_rgb(self, seq, frame, size):
         img = read_rgb(frame.rgb)
