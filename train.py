@@ -173,7 +173,7 @@ def _arch_signature(cfgd: dict, models=("sfnet", "depth", "pose")) -> dict:
     if "sfnet" in models:
         sig["sfnet"] = dict(cfgd.get("sfnet", {}), propagation=cfgd.get("supervision") != "flow_noprop")
     if "depth" in models:
-        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits", "coords", "scales")
+        keys = ("num_layers", "encoder_width", "decoder_channels", "center_logits", "coords", "scales", "prior", "norm")
         sig["depth"] = {k: cfgd.get("depth", {}).get(k) for k in keys}
     if "pose" in models:
         sig["pose"] = cfgd.get("pose")
@@ -385,6 +385,8 @@ def build_depth_pose(cfg: Config):
         center_logits=cfg.depth.center_logits,
         coords=cfg.depth.coords,
         scales=cfg.depth.scales,
+        prior=tuple(cfg.depth.prior) or None,
+        norm=cfg.depth.norm,
     )
     pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
     return depth, pose
@@ -509,7 +511,10 @@ class Stage:
         self.name, self.models, self.scfg, self.run, self.cfg, self.rt = name, models, scfg, run, cfg, rt
         params = [p for m in models.values() for p in m.parameters()]
         self.optimizer = torch.optim.Adam(params, lr=scfg.lr, weight_decay=scfg.weight_decay)
-        self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
+        if scfg.schedule == "cosine":
+            self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, max(1, scfg.steps))
+        else:
+            self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
         self.step = 0
         self.done = False
         self.path = run / f"{name}.pt"

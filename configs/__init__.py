@@ -81,6 +81,8 @@ class DepthConfig:
     decoder_channels: int = 16
     center_logits: bool = True  # centre the disparity logits per image (no offset to saturate the sigmoid)
     coords: bool = False  # decoder stages also see the normalised pixel coordinates (CoordConv)
+    prior: tuple[int, ...] = ()  # (h, w) of a learned disparity-logit layout map added at every scale; () = none
+    norm: str = "batch"  # encoder normalisation: batch | group
     scales: tuple[int, ...] = (0, 1, 2, 3)  # output scales the stage-3 loss is taken at (0 = full resolution)
     pretrained_path: str = ""  # torchvision-format ResNet weights
 
@@ -99,6 +101,7 @@ class StageConfig:
     lr: float = 1e-4
     weight_decay: float = 0.0
     grad_clip: float = 10.0
+    schedule: str = "step"  # step: lr halved at 75% of the steps | cosine: cosine decay to 0
     cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use
     log_every: int = 20
     ckpt_every: int = 200
@@ -183,6 +186,9 @@ CHOICES = {
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),
     "depth.num_layers": (18, 34),
+    "depth.norm": ("batch", "group"),
+    "stage1.schedule": ("step", "cosine"),
+    "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
     "pose.source": ("net", "gt"),
     "filter.method": ("parallax", "homography"),
@@ -360,6 +366,8 @@ def load_config(paths=None, overrides=()) -> Config:
 
 def _checked(cfg: Config) -> Config:
     """Constraints between fields."""
+    if cfg.depth.prior and (len(cfg.depth.prior) != 2 or min(cfg.depth.prior) < 1):
+        raise ConfigError(f"depth.prior: expected [] or [h, w] with h, w >= 1, got {list(cfg.depth.prior)}")
     if cfg.depth.center_logits and cfg.depth.normalize == "none":
         raise ConfigError("depth.center_logits: true needs depth.normalize mean or mean_disp (centred "
                           "logits fix the depth's scale), got depth.normalize none; set one of them")

@@ -21,19 +21,32 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> tor
     return 1.0 / (1.0 / max_depth + (1.0 / min_depth - 1.0 / max_depth) * disp)
 
 
+_NORMS = ("batch", "group")
+
+
+def norm_layer(kind: str, channels: int) -> nn.Module:
+    """BatchNorm2d (``"batch"``, torchvision's) or GroupNorm with 8 channels a group (``"group"``: the
+    statistics of each image alone, the same in training and evaluation)."""
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    if kind == "group":
+        return nn.GroupNorm(max(1, channels // 8), channels)
+    raise ValueError(f"norm must be one of {_NORMS}, got {kind!r}")
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block with torchvision's attribute names (conv1, bn1, conv2, bn2, downsample)."""
 
-    def __init__(self, cin: int, planes: int, stride: int = 1):
+    def __init__(self, cin: int, planes: int, stride: int = 1, norm: str = "batch"):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
+        self.bn1 = norm_layer(norm, planes)
         self.relu = nn.ReLU(inplace=True)
         self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
+        self.bn2 = norm_layer(norm, planes)
         self.downsample = None
         if stride != 1 or cin != planes:
-            self.downsample = nn.Sequential(nn.Conv2d(cin, planes, 1, stride, bias=False), nn.BatchNorm2d(planes))
+            self.downsample = nn.Sequential(nn.Conv2d(cin, planes, 1, stride, bias=False), norm_layer(norm, planes))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.relu(self.bn1(self.conv1(x)))
@@ -49,19 +62,20 @@ class ResNetEncoder(nn.Module):
     ``width=64`` is torchvision's ResNet (required to load its weights); smaller widths are for CPU runs.
     """
 
-    def __init__(self, num_layers: int = 18, width: int = 64):
+    def __init__(self, num_layers: int = 18, width: int = 64, norm: str = "batch"):
         super().__init__()
         if num_layers not in _BLOCKS:
             raise ValueError(f"num_layers must be one of {sorted(_BLOCKS)}, got {num_layers!r}")
         self.channels = [width, width, 2 * width, 4 * width, 8 * width]
         self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(width)
+        self.bn1 = norm_layer(norm, width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
         cin = width
         for i, n in enumerate(_BLOCKS[num_layers]):
             planes = width * 2**i
-            blocks = [BasicBlock(cin if j == 0 else planes, planes, 2 if (i > 0 and j == 0) else 1) for j in range(n)]
+            blocks = [BasicBlock(cin if j == 0 else planes, planes, 2 if (i > 0 and j == 0) else 1, norm)
+                      for j in range(n)]
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
             cin = planes
         for m in self.modules():  # torchvision's initialisation
@@ -118,6 +132,11 @@ class DepthNet(nn.Module):
             image it is from the padding; indoors the depth depends strongly on that (the floor is
             near at the bottom, the ceiling at the top): a fixed per-pixel template of the training
             depths beats the net without coordinates on held-out rooms (RESULTS.md).
+        norm: the encoder's normalisation, "batch" (torchvision's; needed for ``pretrained_path``) or
+            "group" (GroupNorm: per image, so evaluation sees the statistics training saw; with batch
+            statistics a held-out room's colours meet the training rooms' running means).
+        prior: (h, w) of a learned disparity-logit map added at every scale (upsampled
+            bilinearly), the layout all images share; None for none.
     """
 
     def __init__(
@@ -133,6 +152,8 @@ class DepthNet(nn.Module):
         upsample: bool = True,
         center_logits: bool = True,
         coords: bool = False,
+        prior: tuple[int, int] | None = None,
+        norm: str = "batch",
     ):
         super().__init__()
         if not 0 < min_depth < max_depth:
@@ -150,10 +171,13 @@ class DepthNet(nn.Module):
                              "fix the depth's scale), got normalize='none'")
         self.center_logits = bool(center_logits)
         self.coords = bool(coords)
+        # A learned per-position disparity logit (the layout every image shares), at a coarse grid
+        # upsampled to each scale: the net then learns only each image's departure from it.
+        self.prior = nn.Parameter(torch.zeros(1, 1, *prior)) if prior else None
         self.register_buffer("img_mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("img_std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-        self.encoder = ResNetEncoder(num_layers, encoder_width)
+        self.encoder = ResNetEncoder(num_layers, encoder_width, norm)
         enc = self.encoder.channels
         dec = [decoder_channels * 2**i for i in range(5)]
         self.upconv0 = nn.ModuleList(
@@ -195,6 +219,8 @@ class DepthNet(nn.Module):
             x = self.upconv1[i](torch.cat(parts, 1) if len(parts) > 1 else x)
             if str(i) in self.dispconv:
                 logit = self.dispconv[str(i)](x)
+                if self.prior is not None:
+                    logit = logit + upsample_to(self.prior, logit.shape[-2:], mode="bilinear")
                 if self.center_logits:  # per image: no common offset to run the sigmoid into an end
                     logit = logit - logit.mean(dim=(1, 2, 3), keepdim=True)
                 disps[i] = torch.sigmoid(logit)

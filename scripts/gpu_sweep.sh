@@ -2,7 +2,7 @@
 # A sweep of train.py configurations on one GPU (scripts/sweep.py), after the Warp wheel's parts are in
 # place (README of the device tool: .wpx1 copied to /tmp/wp, .wpx2 carried with this call). Runs live
 # in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep.
-#   PRESETS="quick medium" bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
+#   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail
 jobs=${1:?jobs file}; par=${2:-8}; budget=${3:-420}
 [ -d /tmp/site/warp ] || { mkdir -p /tmp/site && cat /tmp/wp/part0 .wpx2/part1 | xz -dc | tar -x -C /tmp/site; }
@@ -13,5 +13,16 @@ cat "$OUT/card.txt"
 for p in ${PRESETS:-quick}; do
   python3 -m data.synthetic --preset "$p" --seed 0 --out "/tmp/mi_cache/synthetic/${p}_seed0" --device cuda --no-progress | tail -1
 done
-python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT"
+if [ -n "${ROOMS24:-}" ] && [ ! -f /tmp/rooms24/meta.json ]; then  # the 24-room variant of quick (same frame count)
+  python3 -c "from data import synthetic as s; s.PRESETS['rooms24'] = s.Preset(96, 128, 24, 20, 4); s.generate('rooms24', 0, '/tmp/rooms24', device='cuda', progress=False)"
+fi
+if [ -n "${CEILING:-}" ]; then  # DepthNet's supervised ceiling (scripts/depth_ceiling.py) beside the sweep
+  timeout $(( ${DEADLINE:-550} - 20 )) python3 scripts/depth_ceiling.py --variants "$CEILING" --parallel 4 --out "$OUT" \
+    > "$OUT/depth_ceiling.log" 2>&1 &
+fi
+# DEADLINE: seconds after which the sweep stops (its runs are killed with the call; the next call with the
+# same jobs file resumes them from their checkpoints).
+timeout "${DEADLINE:-550}" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT"
+wait
+tail -n 20 "$OUT/depth_ceiling.log" 2>/dev/null
 tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */filter.json 2>/dev/null) 2>/dev/null

@@ -81,6 +81,27 @@ def main(argv=None) -> int:
     t0 = time.time()
     done = {name: threading.Event() for name, _, _ in jobs}
     status = {}
+    lock = threading.Lock()
+
+    def summary() -> str:
+        """The table of every finished run, written to --out each time a run ends (a call cut off
+        by its time limit still brings back what finished)."""
+        rows, full = [], {}
+        for name, _, args in jobs:
+            p = a.runs / name / "metrics.json"
+            if p.exists():
+                m = json.loads(p.read_text())
+                full[name] = {"args": args, "status": status.get(name), "metrics": m}
+                rows.append(row(name, m))
+            else:
+                full[name] = {"args": args, "status": status.get(name, "not run")}
+        text = table(rows)
+        if a.out:
+            with lock:
+                a.out.mkdir(parents=True, exist_ok=True)
+                (a.out / "sweep.json").write_text(json.dumps(full, indent=1))
+                (a.out / "sweep.md").write_text(text + "\n")
+        return text
 
     def run(job):
         name, share, args = job
@@ -111,26 +132,13 @@ def main(argv=None) -> int:
             if rc == 0:
                 (out / ".done").touch()
             print(f"[{time.time() - t0:6.0f} s] {name}: {status[name]}", flush=True)
+            summary()
         finally:
             done[name].set()
 
     with ThreadPoolExecutor(a.parallel) as pool:
         list(pool.map(run, jobs))
-    rows, full = [], {}
-    for name, _, args in jobs:
-        p = a.runs / name / "metrics.json"
-        if p.exists():
-            m = json.loads(p.read_text())
-            full[name] = {"args": args, "status": status.get(name), "metrics": m}
-            rows.append(row(name, m))
-        else:
-            full[name] = {"args": args, "status": status.get(name, "not run")}
-    text = table(rows)
-    print(text)
-    if a.out:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "sweep.json").write_text(json.dumps(full, indent=1))
-        (a.out / "sweep.md").write_text(text + "\n")
+    print(summary())
     return 0
 
 
