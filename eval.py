@@ -247,10 +247,11 @@ def markdown_table(result: dict) -> str:
         lines.append(f"pure-rotation filter: dropped {flt['dropped']} of {flt['samples']} training samples; "
                      f"{flt['pure_rotation']} are pure rotations by the set's poses: precision "
                      f"{flt['precision']:.2f}, recall {flt['recall']:.2f}")
-    p = result.get("pose", {})
-    if p:
-        lines.append("")
-        lines.append("pose: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in p.items()))
+    for key, label in (("pose", "pose"), ("pose_posenet", "PoseNet's own pose (before refinement)")):
+        p = result.get(key, {})
+        if p:
+            lines.append("")
+            lines.append(f"{label}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in p.items()))
     return "\n".join(lines)
 
 
@@ -318,7 +319,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     n_max = ecfg.max_images or len(val)
     from data.progress import progress
 
-    rows, const_rows, cvs, T_pred, T_true = [], [], [], [], []
+    rows, const_rows, cvs, T_pred, T_true, T_net = [], [], [], [], [], []
     flow_err = {"sfnet": {"all": [], "textured": [], "textureless": []},
                 "dis": {"all": [], "textured": [], "textureless": []}}
     vis_rows = []
@@ -338,12 +339,14 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
             const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
                                             ecfg.crop, True))
         flows, _ = T.teacher_flows(cfg, ops, sfnet, batch)
-        poses = T.stage3_poses(cfg, posenet, batch, flows) if "T_src_tgt" in batch else None
+        poses, net_poses = T.stage3_poses(cfg, posenet, batch, flows, depth) if "T_src_tgt" in batch else (None, None)
         for s in range(batch["images_src"].shape[1]):
             src = batch["images_src"][:, s]
             if poses is not None:
                 T_pred.append(poses[s].cpu())
                 T_true.append(batch["T_src_tgt"][:, s].cpu())
+                if net_poses is not None:
+                    T_net.append(net_poses[s].cpu())
             if "T_src_tgt" in batch and "depths_src" in batch:
                 gt_flow, valid = gt_flow_pair(batch["depth_tgt"][0, 0].cpu(), batch["depths_src"][0, s, 0].cpu(),
                                               batch["K"][0].cpu(), batch["T_src_tgt"][0, s].cpu())
@@ -372,6 +375,8 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     }
     if T_pred:
         result["pose"] = pose_errors(torch.cat(T_pred), torch.cat(T_true))
+        if T_net:  # pose.refine: the refined pose above, PoseNet's own here
+            result["pose_posenet"] = pose_errors(torch.cat(T_net), torch.cat(T_true))
     if (run / "filter.json").exists():
         labels = pure_rotation_labels(T.build_dataset(cfg, root, "train"))
         if labels is not None:

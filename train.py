@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 import kernels
 from configs import Config, ConfigError, load_config, load_run_config, saved_config, to_dict
 from models.augment import color_jitter, flip_batch
-from models.losses import depth_pose_loss, depth_variation, sfnet_loss
+from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet_loss
 
 log = logging.getLogger("train")
 ROOT = Path(__file__).resolve().parent
@@ -486,11 +486,24 @@ def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
     return out
 
 
-def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
-    """The T_src_tgt per source that stage 3 trains with: PoseNet's, or the truth (``pose.source: gt``)."""
+def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
+                 depth: torch.Tensor | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+    """The T_src_tgt per source that stage 3 trains with, and PoseNet's own where they differ:
+    PoseNet's pose; the truth (``pose.source: gt``, a diagnostic); or with ``pose.refine`` > 0
+    PoseNet's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
+    (models/pose_solver.py; a constant for the losses; PoseNet then learns it by distillation).
+    Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
-        return true_poses(batch, cfg.depth.normalize)
-    return source_poses(posenet, batch, flows)
+        return true_poses(batch, cfg.depth.normalize), None
+    poses = source_poses(posenet, batch, flows)
+    if cfg.pose.refine <= 0:
+        return poses, None
+    if flows is None or depth is None:
+        raise ValueError("pose.refine needs a teacher flow and the depth (a flow-supervised run)")
+    from models.pose_solver import solve_pose
+
+    refined = [solve_pose(depth.detach(), f, batch["K"], T.detach(), iters=cfg.pose.refine) for f, T in zip(flows, poses)]
+    return refined, poses
 
 
 def full_res_depths(out: dict, size) -> list[torch.Tensor]:
@@ -755,9 +768,13 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
         out = depthnet(color_jitter(tgt, cfg.augment.color))
         depths = full_res_depths(out, tgt.shape[-2:])
-        poses = stage3_poses(cfg, posenet, batch, flows)
+        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0])
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
                                  valid if use_flow else None)
+        if net_poses is not None:  # PoseNet learns the refined pose
+            distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
+            losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill
+            losses["pose_distill"] = distill.detach()
         losses["depth_cv"] = depth_variation(depths[0].detach())
         # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
         # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).

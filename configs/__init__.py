@@ -93,6 +93,7 @@ class PoseConfig:
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
     source: str = "net"  # net: PoseNet's pose | gt: the true pose (a diagnostic; needs poses and depth)
+    refine: int = 0  # Gauss-Newton steps that fit PoseNet's pose to the teacher flow given the depth (0 = off)
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,8 @@ class LossConfig:
     depth_smooth: float = 1e-3  # lambda3
     normal_smooth: float = 1e-3  # lambda4
     berhu_threshold: float = 0.2
+    pose_distill: float = 1.0  # with pose.refine: weight of PoseNet's L1 towards the refined pose (x 100)
+    flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
 
 
 @dataclass(frozen=True)

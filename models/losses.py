@@ -69,9 +69,11 @@ def depth_pose_loss(
     for depth in depths:
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
         if teacher_flows is not None and weights.flow > 0:
+            # flow_to_pose false: the flow term moves the depth only, the pose follows the photometric term
+            flow_rigid = rigid if weights.flow_to_pose else [ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt]
             terms["flow"] = terms["flow"] + sum(
                 ops.berhu(r, f, None if teacher_valid is None else v, weights.berhu_threshold)
-                for r, f, v in zip(rigid, teacher_flows, teacher_valid or [None] * len(rigid))
+                for r, f, v in zip(flow_rigid, teacher_flows, teacher_valid or [None] * len(rigid))
             ) / len(rigid)
         if weights.photo > 0:
             warped = [ops.bilinear_warp(src, r, "border")[0] for src, r in zip(images_src, rigid)]
@@ -92,6 +94,17 @@ def depth_pose_loss(
     out = {k: v.detach() for k, v in terms.items()}
     out["loss"] = total
     return out
+
+
+def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor) -> torch.Tensor:
+    """100 x the mean L1 distance of the (axis-angle, translation) 6-vectors of two (B, 4, 4) poses
+    (x 100: PoseNet's outputs are 0.01 x its head's, so this is the distance in the head's units).
+    ``T_target`` is a constant (no gradient)."""
+    from .transforms import mat_to_pose_vec
+
+    w_p, t_p = mat_to_pose_vec(T_pred)
+    w_t, t_t = mat_to_pose_vec(T_target.detach())
+    return 100.0 * torch.cat([w_p - w_t, t_p - t_t], -1).abs().mean()
 
 
 def depth_variation(depth: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:

@@ -1,0 +1,96 @@
+"""The relative pose that best explains a flow given a depth: robust Gauss-Newton on the rigid flow.
+
+For a target depth d and flow F (flow_tgt_src, pixels), find T_src_tgt minimising
+
+    sum_p  rho( || pi(K T X_p) - p - F(p) || ),     X_p = d(p) K^-1 [p, 1]
+
+(rho: Huber with ``huber_px``), by ``iters`` Gauss-Newton steps on a left perturbation
+T <- exp([w, v]) T. The Jacobian of a pixel's flow with respect to (w, v) is
+dpi/dX' [-[X']_x | I], X' = R X + t. A step is damped (Levenberg-Marquardt, ``damping`` times the
+mean diagonal). Given every pixel's depth, the pose has six unknowns against thousands of flow
+vectors: far better posed than an essential matrix from the flow alone, whose translation the
+small parallax of adjacent indoor frames barely fixes (RESULTS.md).
+
+Everything runs in torch under ``no_grad``: the solved pose is a constant for the losses.
+"""
+from __future__ import annotations
+
+import torch
+
+from .transforms import pose_vec_to_mat
+
+__all__ = ["solve_pose"]
+
+
+@torch.no_grad()
+def solve_pose(
+    depth: torch.Tensor,
+    flow: torch.Tensor,
+    K: torch.Tensor,
+    T_init: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    iters: int = 3,
+    huber_px: float = 1.0,
+    damping: float = 1e-4,
+    stride: int = 2,
+) -> torch.Tensor:
+    """T_src_tgt (B, 4, 4) refined from ``T_init`` so that the rigid flow of ``depth`` fits ``flow``.
+
+    Args:
+        depth: (B, 1, H, W) target depth (any scale: the translation comes out in its units).
+        flow: (B, 2, H, W) flow_tgt_src in pixels.
+        K: (B, 3, 3) intrinsics.
+        T_init: (B, 4, 4) starting pose.
+        valid: optional (B, 1, H, W) mask of pixels to use (> 0.5).
+        iters: Gauss-Newton steps.
+        huber_px: residual (pixels) above which a pixel's weight falls as huber_px / |r|.
+        damping: Levenberg-Marquardt damping relative to the mean diagonal of J^T W J.
+        stride: use every ``stride``-th pixel in each direction (the pose needs far fewer than all).
+    """
+    B, _, H, W = depth.shape
+    dt = torch.float64
+    d = depth[:, 0, ::stride, ::stride].to(dt)
+    F = flow[:, :, ::stride, ::stride].to(dt)
+    ys, xs = torch.meshgrid(torch.arange(0, H, stride, device=depth.device, dtype=dt),
+                            torch.arange(0, W, stride, device=depth.device, dtype=dt), indexing="ij")
+    Kd = K.to(dt)
+    fx, fy, cx, cy, s = Kd[:, 0, 0], Kd[:, 1, 1], Kd[:, 0, 2], Kd[:, 1, 2], Kd[:, 0, 1]
+    # X = d K^-1 [x, y, 1] for an upper-triangular K
+    yn = (ys[None] - cy[:, None, None]) / fy[:, None, None]
+    xn = (xs[None] - cx[:, None, None] - s[:, None, None] * yn) / fx[:, None, None]
+    X = torch.stack([xn * d, yn * d, d], -1).reshape(B, -1, 3)  # (B, N, 3)
+    target = torch.stack([xs[None] + F[:, 0], ys[None] + F[:, 1]], -1).reshape(B, -1, 2)
+    w_valid = (d > 0).reshape(B, -1).to(dt)
+    if valid is not None:
+        w_valid = w_valid * (valid[:, 0, ::stride, ::stride].reshape(B, -1) > 0.5).to(dt)
+    T = T_init.to(dt).clone()
+    eye = torch.eye(6, dtype=dt, device=depth.device)
+    for _ in range(iters):
+        Xp = X @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]  # (B, N, 3)
+        z = Xp[..., 2].clamp(min=1e-3)
+        u = fx[:, None] * Xp[..., 0] / z + s[:, None] * Xp[..., 1] / z + cx[:, None]
+        v = fy[:, None] * Xp[..., 1] / z + cy[:, None]
+        r = torch.stack([u, v], -1) - target  # (B, N, 2)
+        # d(u, v)/dX' (B, N, 2, 3)
+        iz = 1 / z
+        zero = torch.zeros_like(z)
+        dpi = torch.stack([
+            torch.stack([fx[:, None] * iz, s[:, None] * iz, -(fx[:, None] * Xp[..., 0] + s[:, None] * Xp[..., 1]) * iz * iz], -1),
+            torch.stack([zero, fy[:, None] * iz, -fy[:, None] * Xp[..., 1] * iz * iz], -1),
+        ], -2)
+        # dX'/d(w, v) = [-[X']_x | I]  (B, N, 3, 6)
+        x0, x1, x2 = Xp.unbind(-1)
+        skew = torch.stack([torch.stack([zero, x2, -x1], -1), torch.stack([-x2, zero, x0], -1),
+                            torch.stack([x1, -x0, zero], -1)], -2)  # = -[X']_x
+        dX = torch.cat([skew, torch.eye(3, dtype=dt, device=depth.device).expand(B, X.shape[1], 3, 3)], -1)
+        J = dpi @ dX  # (B, N, 2, 6)
+        norm = r.norm(dim=-1)
+        w = w_valid * torch.where(norm > huber_px, huber_px / norm.clamp(min=1e-12), torch.ones_like(norm))
+        w = w * (z > 1e-3).to(dt)
+        Jw = J * w[..., None, None]
+        A = torch.einsum("bnki,bnkj->bij", Jw, J)
+        g = torch.einsum("bnki,bnk->bi", Jw, r)
+        lam = damping * A.diagonal(dim1=1, dim2=2).mean(-1).clamp(min=1e-12)
+        xi = -torch.linalg.solve(A + lam[:, None, None] * eye, g)
+        T = pose_vec_to_mat(xi[:, :3], xi[:, 3:]) @ T
+    return T.to(T_init.dtype)

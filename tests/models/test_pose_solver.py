@@ -1,0 +1,48 @@
+"""models.pose_solver.solve_pose against the plain-torch rigid flow: it recovers the pose that made
+a flow from its depth, ignores masked and outlying pixels, and works in float32 on odd sizes."""
+import torch
+
+from kernels.reference import rigid_flow_ref
+from models.pose_solver import solve_pose
+from models.transforms import pose_vec_to_mat
+
+
+def _case(B=3, H=37, W=51, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    depth = 1 + 3 * torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    K = torch.tensor([[41.0, 0.2, 25.3], [0, 43.0, 18.1], [0, 0, 1]], dtype=dtype).expand(B, 3, 3)
+    T = pose_vec_to_mat(0.05 * torch.randn(B, 3, generator=g, dtype=dtype), 0.08 * torch.randn(B, 3, generator=g, dtype=dtype))
+    return depth, K, T, rigid_flow_ref(depth, K, T)[0]
+
+
+def test_recovers_the_pose_of_an_exact_flow():
+    depth, K, T, flow = _case()
+    eye = torch.eye(4, dtype=depth.dtype).expand_as(T)
+    assert (solve_pose(depth, flow, K, eye, iters=1) - T).abs().max() > 1e-6  # one step is not enough ...
+    torch.testing.assert_close(solve_pose(depth, flow, K, eye, iters=6, stride=1), T, rtol=0, atol=1e-9)  # ... six are
+
+
+def test_masked_and_outlying_pixels_do_not_bend_it():
+    depth, K, T, flow = _case(seed=1)
+    bad = flow.clone()
+    valid = torch.ones_like(depth)
+    bad[:, :, :10] += 25.0  # a band of wrong flow
+    valid[:, :, :10] = 0
+    eye = torch.eye(4, dtype=depth.dtype).expand_as(T)
+    torch.testing.assert_close(solve_pose(depth, bad, K, eye, valid=valid, iters=6), T, rtol=0, atol=1e-8)
+    # unmasked, a few wrong pixels: the Huber weights keep the pose close
+    few = flow.clone()
+    few[:, :, 5, ::7] += 30.0
+    err = (solve_pose(depth, few, K, eye, iters=8) - T).abs().max()
+    assert err < 2e-3
+
+
+def test_float32_odd_sizes_and_translation_units():
+    depth, K, T, flow = _case(B=2, H=23, W=29, dtype=torch.float32, seed=2)
+    eye = torch.eye(4).expand_as(T)
+    out = solve_pose(depth, flow, K, eye, iters=6)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, T, rtol=0, atol=1e-4)
+    # a depth twice as far explains the same flow with twice the translation
+    T2 = solve_pose(2 * depth, flow, K, eye, iters=6)
+    torch.testing.assert_close(T2[:, :3, 3], 2 * T[:, :3, 3], rtol=0, atol=2e-4)
