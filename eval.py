@@ -21,7 +21,6 @@ scaling that were used.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -30,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from cli import ArgumentParser, UserError, entry_point
 
 log = logging.getLogger("eval")
 
@@ -277,8 +278,8 @@ def load_stage3_checkpoint(path: Path, cfg=None) -> dict:
     models = ckpt["models"]
     if not isinstance(models, dict) or not {"depth", "pose"} <= set(models) or "config" not in ckpt:
         held = sorted(models) if isinstance(models, dict) else type(models).__name__
-        raise RuntimeError(f"checkpoint {path} holds models {held} of stage {ckpt.get('stage', '?')!r}: "
-                           "this needs a stage-3 checkpoint (models 'depth' and 'pose', and its config)")
+        raise T.CheckpointError(f"checkpoint {path} holds models {held} of stage {ckpt.get('stage', '?')!r}: "
+                                "this needs a stage-3 checkpoint (stage3.pt: models 'depth' and 'pose', and its config)")
     return ckpt
 
 
@@ -408,7 +409,7 @@ def _frames(source: Path):
     if source.is_dir():
         files = sorted(p for p in source.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".ppm", ".bmp"))
         if not files:
-            raise FileNotFoundError(f"--input {source} holds no .png/.jpg/.ppm/.bmp images")
+            raise UserError(f"--input {source} holds no .png/.jpg/.ppm/.bmp images")
         for p in files:
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if img is None:
@@ -417,10 +418,10 @@ def _frames(source: Path):
             yield p.stem, cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         return
     if not source.is_file():
-        raise FileNotFoundError(f"--input {source} is neither a folder of images nor a video file")
+        raise UserError(f"--input {source} is neither a folder of images nor a video file")
     cap = cv2.VideoCapture(str(source))
     if not cap.isOpened():
-        raise ValueError(f"--input {source}: OpenCV cannot open it as a video")
+        raise UserError(f"--input {source}: OpenCV cannot open it as a video; give a folder of images or a video file")
     i = 0
     while True:
         ok, img = cap.read()
@@ -443,7 +444,7 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
 
     ckpt = load_stage3_checkpoint(checkpoint)
     cfg = saved_config(ckpt["config"])
-    dev = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+    dev = T.Runtime(device, single=True).device
     depthnet, _ = T.build_depth_pose(cfg)
     depthnet.load_state_dict(ckpt["models"]["depth"])
     depthnet = depthnet.to(dev).eval()
@@ -467,20 +468,21 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
             "depth up to an unknown scale (monocular model, scale-normalised): values are relative, "
             f"1000 = {unit[cfg.depth.normalize]}" if cfg.depth.normalize in unit else
             "depth in millimetres as the model predicts it (no normalisation; monocular: the scale is the training's)")
-    sheet_note = ""
-    if count:
-        sheet.save(out / "contact_sheet.png")
-        sheet_note = f"contact_sheet.png: input | depth of frames {', '.join(sheet.names())}\n"
+    if not count:
+        raise UserError(f"--input {source}: no frame could be read (the warnings above say why)")
+    sheet.save(out / "contact_sheet.png")
+    sheet_note = f"contact_sheet.png: input | depth of frames {', '.join(sheet.names())}\n"
     (out / "README.txt").write_text(f"{count} frames from {source}\n{note}\n{sheet_note}")
-    print(f"wrote {count} depth maps{' and contact_sheet.png' if count else ''} to {out}: {note}")
+    print(f"wrote {count} depth maps and contact_sheet.png to {out}: {note}")
     return 0
 
 
+@entry_point
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
     if argv and argv[0] == "predict":
-        p = argparse.ArgumentParser(prog="eval.py predict", description="depth for a folder of images or a video")
+        p = ArgumentParser(prog="eval.py predict", description="depth for a folder of images or a video")
         p.add_argument("--checkpoint", required=True, type=Path)
         p.add_argument("--input", required=True, type=Path)
         p.add_argument("--out", required=True, type=Path)
@@ -488,7 +490,7 @@ def main(argv=None) -> int:
         p.add_argument("--device", default="auto")
         a = p.parse_args(argv[1:])
         return predict(a.checkpoint, a.input, a.out, a.scale, a.device)
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, help="run folder written by train.py")
     p.add_argument("--checkpoint", type=Path, help="a stage3.pt checkpoint (with --data, --dataset)")
     p.add_argument("--data", type=Path)
@@ -502,7 +504,7 @@ def main(argv=None) -> int:
     if run is None:
         run = _run_from_checkpoint(a.checkpoint, a.data, a.dataset)
     if not (run / "config.yaml").exists():
-        raise SystemExit(f"error: {run} is not a run folder (no config.yaml)")
+        raise UserError(f"--run {run} is not a run folder (no config.yaml); give the --out folder of train.py")
     result = evaluate_run(run, a.out, a.save_vis)
     print(markdown_table(result))
     return 0
@@ -517,15 +519,21 @@ def _run_from_checkpoint(checkpoint: Path, data: Path | None, dataset: str | Non
 
     from configs import apply_overrides, saved_config, to_dict
 
+    import train as T
+
     if data is None or dataset is None:
-        raise SystemExit("error: --checkpoint needs --data DIR and --dataset KIND")
+        raise UserError("--checkpoint needs --data DIR and --dataset KIND")
+    if not data.exists():
+        raise UserError(f"--data {data} does not exist; give the dataset's folder")
     ckpt = load_stage3_checkpoint(checkpoint)
     cfgd = apply_overrides(ckpt["config"], [f"data.root={data}", f"data.dataset={dataset}"])
     cfg = saved_config(cfgd)
+    sib = checkpoint.parent / "stage1.pt"
+    if sib.exists():
+        T.load_checkpoint(sib, cfg)  # refused here, with the user's file named, rather than its copy's
     run = Path(tempfile.mkdtemp(prefix="movingindoor_eval_"))
     (run / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg)))
     shutil.copy(checkpoint, run / "stage3.pt")
-    sib = checkpoint.parent / "stage1.pt"
     if sib.exists():
         shutil.copy(sib, run / "stage1.pt")
     return run

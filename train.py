@@ -29,6 +29,7 @@ import yaml
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 import kernels
+from cli import ArgumentParser, UserError, blame_user, entry_point
 from configs import Config, ConfigError, load_config, load_run_config, saved_config, to_dict
 from models.augment import color_jitter, flip_batch
 from models.losses import depth_pose_loss, depth_variation, sfnet_loss
@@ -55,7 +56,10 @@ class Runtime:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device == "cuda":
             device = f"cuda:{self.local_rank}"
-        self.device = torch.device(device)
+        try:
+            self.device = torch.device(device)
+        except RuntimeError:  # torch: "Expected one of cpu, cuda, ... device type at start of device string"
+            raise ConfigError(f"device: {device!r} is not a device; use auto, cpu, cuda or cuda:N") from None
         if self.device.type == "cuda":
             # torch's own error for a missing GPU comes from deep inside set_device and names no cause.
             if not torch.cuda.is_available():
@@ -144,16 +148,36 @@ def remove_stale_temporaries(path: Path) -> None:
             p.unlink(missing_ok=True)
 
 
+class CheckpointError(UserError, RuntimeError):
+    """A checkpoint file that is missing, damaged, foreign, or made for other models."""
+
+
 def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
     """Load a checkpoint safely (``weights_only=True``); check that its models were built with the
     same architecture settings as ``cfg`` (only the models it holds are compared, so an SF-Net
-    checkpoint can be shared by runs that differ in PoseNet or supervision)."""
+    checkpoint can be shared by runs that differ in PoseNet or supervision).
+
+    Raises:
+        CheckpointError: naming the file and what is wrong with it (torch's own message is left
+            out: for a file with code in it, it advises an unsafe load).
+    """
+    import pickle
+
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a corrupt or foreign file
-        raise RuntimeError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e})") from e
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist") from None
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read ({e.strerror})") from None
+    except pickle.UnpicklingError:
+        raise CheckpointError(f"checkpoint {path} cannot be read safely: it holds objects other than tensors and "
+                              "plain containers, so it was not written by train.py") from None
+    except Exception as e:  # torch's reader on a truncated or damaged file: RuntimeError, EOFError, KeyError...
+        raise CheckpointError(f"checkpoint {path} cannot be read: it is truncated or not a torch file "
+                              f"({type(e).__name__}); use an intact copy or train again") from e
     if not isinstance(ckpt, dict) or "models" not in ckpt or "step" not in ckpt:
-        raise RuntimeError(f"checkpoint {path} is not a movingindoor checkpoint (no 'models'/'step')")
+        raise CheckpointError(f"checkpoint {path} is not a movingindoor checkpoint (no 'models'/'step'); "
+                              "give a stage1.pt or stage3.pt written by train.py")
     if cfg is not None and "config" in ckpt:
         models = tuple(ckpt["models"])
         # The checkpoint's config read as a saved one: keys added since it was written take the
@@ -162,7 +186,8 @@ def load_checkpoint(path: Path, cfg: Config | None = None) -> dict:
         mine = _arch_signature(to_dict(cfg), models)
         if mine != theirs:
             diff = {k: (theirs.get(k), mine.get(k)) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k)}
-            raise RuntimeError(f"checkpoint {path} was made with another model config: {diff} (checkpoint, now)")
+            raise CheckpointError(f"checkpoint {path} was made with another model config: {diff} (checkpoint, now); "
+                                  "use the config it was trained with")
     return ckpt
 
 
@@ -253,8 +278,21 @@ def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
     from data.registry import build_dataset as build
     from data.registry import dataset_kwargs
 
-    return build(cfg.data.dataset, root, size=(cfg.data.height, cfg.data.width), offsets=tuple(cfg.data.offsets),
-                 keep=keep, **dataset_kwargs(cfg.data, split))
+    with blame_user(FileNotFoundError, ValueError):  # the loaders' checks of the user's folder
+        return build(cfg.data.dataset, root, size=(cfg.data.height, cfg.data.width), offsets=tuple(cfg.data.offsets),
+                     keep=keep, **dataset_kwargs(cfg.data, split))
+
+
+def check_ground_truth(cfg: Config, dataset: Dataset) -> None:
+    """Refuse, before any training, a diagnostic that needs ground-truth depth and poses on a
+    dataset without them (``supervision: flow_gt``, ``pose.source: gt``)."""
+    wants = [k for k, on in (("supervision: flow_gt", cfg.supervision == "flow_gt"),
+                             ("pose.source: gt", cfg.pose.source == "gt")) if on]
+    lacks = [k for k in ("depth", "poses") if not getattr(dataset, f"has_{k}", False)]
+    if wants and lacks:
+        raise UserError(f"{wants[0]} needs a dataset with ground-truth depth and poses; {cfg.data.dataset} at "
+                        f"{cfg.data.root or 'the generated set'} has no {' and no '.join(lacks)}: choose another "
+                        "supervision or dataset")
 
 
 class WithSeeds(Dataset):
@@ -320,7 +358,8 @@ def infinite_batches(loader: DataLoader, start_step: int, seed: int):
     batches an uninterrupted one would have. ``loader`` comes from :func:`make_loader`."""
     n = len(loader)
     if n == 0:
-        raise ValueError(f"the training set has fewer items ({len(loader.dataset)}) than one batch")
+        raise UserError(f"the training set has fewer items ({len(loader.dataset)}) than one batch "
+                        f"({loader.batch_size} per process); lower data.batch_size or give more frames")
     epoch, offset = divmod(start_step, n)
     while True:
         loader.sampler.set_epoch(epoch)
@@ -812,7 +851,7 @@ def _vis_depth(run: Path, depthnet, batch, step):
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, action="append",
                    help="YAML config (configs/*.yaml); repeat to merge, later files override earlier ones")
     p.add_argument("--out", required=True, help="run folder")
@@ -834,12 +873,15 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
     run = Path(args.out)
     resolved = yaml.safe_dump(to_dict(cfg), sort_keys=False)
     if rt.is_main:
-        if run.exists() and (run / "config.yaml").exists() and not args.resume:
-            raise SystemExit(f"error: run folder {run} already holds a run; pass --resume to continue it or pick another --out")
-        if args.resume and (run / "config.yaml").exists():
+        if (run / "config.yaml").exists() and not args.resume:
+            raise UserError(f"run folder {run} already holds a run; pass --resume to continue it or pick another --out")
+        if args.resume and not (run / "config.yaml").exists():
+            raise UserError(f"--resume: {run} holds no run to resume (no config.yaml); leave out --resume to start one")
+        if args.resume:
             old = load_run_config(run)
             if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):  # every model
-                raise SystemExit(f"error: --resume with a config whose models differ from the run in {run}")
+                raise UserError(f"--resume with a config whose models differ from the run in {run}; "
+                                "give the run's config (its config.yaml) or pick another --out")
         run.mkdir(parents=True, exist_ok=True)
         for name in ("config.yaml", "meta.json"):
             remove_stale_temporaries(run / name)
@@ -850,27 +892,23 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
     return run
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
     setup_logging(int(os.environ.get("RANK", "0")))
-    try:
-        cfg = load_config(args.config, args.set)
-    except ConfigError as e:
-        raise SystemExit(f"error: {e}") from None
-    try:
-        rt = Runtime(cfg.device)
-    except ConfigError as e:
-        raise SystemExit(f"error: {e}") from None
+    cfg = load_config(args.config, args.set)
+    rt = Runtime(cfg.device)
     torch.manual_seed(cfg.seed + rt.rank)
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
+    # The dataset first: a folder the loaders refuse must not leave a run folder behind.
+    root = dataset_root(cfg, rt)
+    train_set = build_dataset(cfg, root, "train")
+    check_ground_truth(cfg, train_set)
     run = prepare_run(args, cfg, rt)
     metrics = MetricsLog(run / "metrics.jsonl", rt.is_main)
     log.info("run %s: %s, ops=%s, supervision=%s, pose=%s, filter=%s, device=%s x%d", run, cfg.name, cfg.ops,
              cfg.supervision, cfg.pose.input, cfg.filter.enabled, rt.device, rt.world_size)
-
-    root = dataset_root(cfg, rt)
-    train_set = build_dataset(cfg, root, "train")
     seeds = compute_seeds(cfg, train_set, root, rt) if cfg.needs_sfnet and cfg.supervision != "flow_noprop" else None
     train_seeded = WithSeeds(train_set, seeds)
 

@@ -39,6 +39,8 @@ from typing import Callable
 
 import torch
 
+from cli import ArgumentParser, UserError
+
 log = logging.getLogger(__name__)
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -49,7 +51,7 @@ def parse_args(description: str, argv=None, add_arguments: Callable | None = Non
 
     ``add_arguments(parser)`` adds a benchmark's own options.
     """
-    p = argparse.ArgumentParser(description=description)
+    p = ArgumentParser(description=description)
     if add_arguments is not None:
         add_arguments(p)
     p.add_argument("--tiny", action="store_true", help="tiny sizes on the CPU, runs in seconds (no speed claims)")
@@ -66,15 +68,38 @@ def parse_args(description: str, argv=None, add_arguments: Callable | None = Non
     args = p.parse_args(argv)
     if args.device is None:
         args.device = "cpu" if args.tiny or not torch.cuda.is_available() else "cuda"
-    args.device = torch.device(args.device)
-    if args.device.type == "cuda" and args.device.index is None:
-        args.device = torch.device("cuda", torch.cuda.current_device())
+    args.device = parse_device(args.device)
     if args.reps is None:
         args.reps = 3 if args.tiny else (50 if args.device.type == "cuda" else 5)
     if args.warmup is None:
         args.warmup = 1 if args.tiny else (10 if args.device.type == "cuda" else 1)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     return args
+
+
+def parse_device(text: str) -> torch.device:
+    """``--device``: a torch device this machine has (``cuda`` alone: the current CUDA device)."""
+    try:
+        device = torch.device(text)
+    except RuntimeError:  # torch: "Expected one of cpu, cuda, ... device type at start of device string"
+        raise UserError(f"--device {text!r} is not a device; use cpu, cuda or cuda:N") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"--device {text}: CUDA is not available on this machine; use --device cpu")
+        if device.index is None:
+            device = torch.device("cuda", torch.cuda.current_device())
+        if device.index >= torch.cuda.device_count():
+            raise UserError(f"--device {text}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
+def parse_size(text: str) -> tuple[int, int, int]:
+    """A size ``BxHxW`` such as ``8x192x256`` as (B, H, W)."""
+    m = re.fullmatch(r"(\d+)x(\d+)x(\d+)", text.strip())
+    size = tuple(int(g) for g in m.groups()) if m else ()
+    if not size or 0 in size:
+        raise UserError(f"a size is BxHxW with positive numbers, e.g. 8x192x256; got {text!r}")
+    return size
 
 
 def n_sets_for(set_bytes: int, device: torch.device, min_sets: int = 2, max_sets: int = 8) -> int:

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import torch
 
+from cli import UserError, entry_point
+
 log = logging.getLogger("bench_all")
 
 SIZES = [(8, 192, 256), (32, 192, 256), (4, 480, 640)]  # (B, H, W); the paper's training size first
@@ -105,13 +107,6 @@ def _with_size(part: Part, size, fn):
     return _patched(mod, "CASES", [case], lambda: _patched(mod, "TINY_CASES", [case], fn))
 
 
-def parse_size(text: str) -> tuple[int, int, int]:
-    m = re.fullmatch(r"(\d+)x(\d+)x(\d+)", text.strip())
-    if not m:
-        raise ValueError(f"a size is BxHxW, e.g. 8x192x256; got {text!r}")
-    return tuple(int(g) for g in m.groups())
-
-
 def size_name(size) -> str:
     return "x".join(str(s) for s in size)
 
@@ -124,7 +119,7 @@ def select(only: str | None) -> tuple[list[tuple[Part, set[str]]], bool]:
     known = {p.name for p in PARTS} | {o for p in PARTS for o in p.ops} | {TRAIN_STEP}
     unknown = names - known
     if unknown:
-        raise SystemExit(f"--only: unknown {sorted(unknown)}; choose from {sorted(known)}")
+        raise UserError(f"--only: unknown {sorted(unknown)}; choose from {sorted(known)}")
     chosen = []
     for p in PARTS:
         ops = set(p.ops) if p.name in names else {o for o in p.ops if o in names}
@@ -185,11 +180,12 @@ def write_record(path: Path, record: dict) -> None:
     os.replace(tmp, path)
 
 
+@entry_point
 def main(argv=None) -> dict:
     # Tables to stdout; the per-op scripts' own basicConfig calls then do nothing.
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     from bench import floor, summarize
-    from bench._common import cuda_usable, environment, parse_args, print_table, reset_rng_capture_flag
+    from bench._common import cuda_usable, environment, parse_args, parse_size, print_table, reset_rng_capture_flag
 
     t_start = time.perf_counter()
     args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)

@@ -34,11 +34,13 @@ from bench._common import (
     memory_mib,
     n_sets_for,
     parse_args,
+    parse_size,
     print_table,
     tensor_bytes,
     time_ms,
     write_json,
 )
+from cli import UserError, entry_point
 
 log = logging.getLogger("bench_cspn")
 
@@ -187,12 +189,17 @@ def _add_arguments(p):
     p.add_argument("--tiles", action="store_true", help="CUDA: also time the other tile geometries (warp-tFB+graph)")
 
 
+@entry_point
 def main(argv=None):
     args = parse_args(__doc__.splitlines()[0], argv, _add_arguments)
     cases = TINY_CASES if args.tiny else CASES
     if args.sizes:
-        wanted = set(args.sizes.split(","))
-        cases = [c for c in cases if f"{c[0]}x{c[2]}x{c[3]}" in wanted]
+        wanted = {parse_size(s) for s in args.sizes.split(",")}
+        have = {(c[0], c[2], c[3]) for c in cases}
+        if wanted - have:
+            known = ", ".join("x".join(map(str, s)) for s in sorted(have))
+            raise UserError(f"--sizes {args.sizes}: this benchmark runs {known} (bench_all.py --sizes runs any size)")
+        cases = [c for c in cases if (c[0], c[2], c[3]) in wanted]
     impls = implementations(args.device, tiles=args.tiles)
     if args.impls:
         # The check against the reference needs both of these; --tiles adds its geometries.

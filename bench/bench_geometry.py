@@ -29,6 +29,8 @@ from typing import Callable
 
 import torch
 
+from cli import UserError, entry_point
+
 log = logging.getLogger("bench_geometry")
 
 CASES = [(8, 192, 256), (32, 192, 256), (4, 480, 640)]
@@ -204,7 +206,10 @@ def run_benchmark(name: str, ops: list[OpBench], argv=None) -> list[dict]:
 
     args = parse_args(f"Benchmark of kernels.{name} against the plain-torch references", argv, add_arguments)
     if args.ops:
-        ops = [op for op in ops if op.name in set(args.ops.split(","))]
+        wanted, known = set(args.ops.split(",")), [op.name for op in ops]
+        if wanted - set(known):
+            raise UserError(f"--ops: unknown {sorted(wanted - set(known))}; choose from {known}")
+        ops = [op for op in ops if op.name in wanted]
     rows = []
     for shape in TINY_CASES if args.tiny else CASES:
         # Every op's inputs before any capture: a capture that fails cannot reach them.
@@ -232,6 +237,7 @@ def run_benchmark(name: str, ops: list[OpBench], argv=None) -> list[dict]:
     return rows
 
 
+@entry_point
 def main(argv=None):
     return run_benchmark("geometry", geometry_ops(), argv)
 

@@ -10,7 +10,6 @@ time). Each op's Warp version and its plain-torch reference, in the same process
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import statistics
 import sys
@@ -19,12 +18,13 @@ import time
 import torch
 
 from bench.profile_ops import fwd_bwd, make_cases
+from cli import ArgumentParser, entry_point
 
 
-def host_times(device: torch.device, size: str, reps: int, rounds: int) -> list[dict]:
+def host_times(device: torch.device, size: tuple[int, int, int], reps: int, rounds: int) -> list[dict]:
     import kernels
 
-    B, H, W = (int(v) for v in size.split("x"))
+    B, H, W = size
     rows = []
     for name, make in make_cases(B, H, W, device).items():
         row = {"op": name, "B": B, "H": H, "W": W}
@@ -48,20 +48,21 @@ def host_times(device: torch.device, size: str, reps: int, rounds: int) -> list[
     return rows
 
 
+@entry_point
 def main(argv=None) -> list[dict]:
     # The table goes to stdout (bench._common logs it).
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
-    from bench._common import print_table, write_json
+    from bench._common import parse_device, parse_size, print_table, write_json
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--size", default="1x6x8", help="BxHxW")
     p.add_argument("--reps", type=int, default=100)
     p.add_argument("--rounds", type=int, default=7)
     p.add_argument("--out", default=None, help="folder or .json file for the results")
     args = p.parse_args(argv)
-    args.device, args.tiny = torch.device(args.device), False
-    rows = host_times(args.device, args.size, args.reps, args.rounds)
+    args.device, args.tiny = parse_device(args.device), False
+    rows = host_times(args.device, parse_size(args.size), args.reps, args.rounds)
     logging.getLogger("bench_host").info(
         "eager fwd+bwd per call on %s at %s, median of %d x %d calls (us)", args.device, args.size, args.rounds, args.reps
     )

@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 
 from bench.bench_geometry import OpBench, run_benchmark
+from cli import entry_point
 
 
 def loss_ops() -> list[OpBench]:
@@ -44,6 +45,7 @@ def loss_ops() -> list[OpBench]:
     ]
 
 
+@entry_point
 def main(argv=None):
     return run_benchmark("losses", loss_ops(), argv)
 

@@ -26,6 +26,8 @@ import sys
 
 import torch
 
+from cli import entry_point
+
 log = logging.getLogger("bench_ssim")
 
 CASES = [(8, 3, 192, 256), (32, 3, 192, 256), (4, 3, 480, 640)]
@@ -162,6 +164,7 @@ def bench_case(op, shape, args, impls, prepared=None) -> list[dict]:
     return rows
 
 
+@entry_point
 def main(argv=None):
     # The table goes to stdout (bench._common logs it; its basicConfig would pick stderr).
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)

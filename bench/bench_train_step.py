@@ -40,6 +40,8 @@ from pathlib import Path
 
 import torch
 
+from cli import entry_point
+
 log = logging.getLogger("bench_train_step")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -308,6 +310,7 @@ def _add_arguments(p):
                         "(repeatable)")  # fmt: skip
 
 
+@entry_point
 def main(argv=None):
     # The table goes to stdout (bench._common logs it; its basicConfig would pick stderr).
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)

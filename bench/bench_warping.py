@@ -26,6 +26,8 @@ import sys
 import torch
 import torch.nn.functional as F
 
+from cli import entry_point
+
 log = logging.getLogger("bench_warping")
 
 CASES = [(8, 3, 192, 256), (32, 3, 192, 256), (4, 3, 480, 640)]
@@ -180,6 +182,7 @@ def bench_case(shape, args, impls) -> list[dict]:
     return rows
 
 
+@entry_point
 def main(argv=None):
     # The table goes to stdout (bench._common logs it; its basicConfig would pick stderr).
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)

@@ -25,10 +25,11 @@ it; real ones re-read the field every step or two, so its share is expected to b
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import torch
+
+from cli import ArgumentParser, entry_point
 
 C = "C"  # the benchmark's channel count
 
@@ -171,14 +172,18 @@ def markdown_table() -> str:
     return "\n".join(lines)
 
 
+@entry_point
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from bench._common import parse_device
+
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--measure", action="store_true", help="measure the copy bandwidth on --device")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
+    device = parse_device(args.device)
     print(markdown_table())
     if args.measure:
-        bw = measure_copy_bandwidth(torch.device(args.device))
+        bw = measure_copy_bandwidth(device)
         gib = bw["bytes_per_copy"] / 2**30
         print(f"\ncopy bandwidth on {args.device}: {bw['gb_per_s']:.1f} GB/s (read + write, {gib:.2f} GiB per copy)")
 

@@ -13,7 +13,6 @@ that take the most time per call. This is the diagnosis that goes with ``bench/`
 """
 from __future__ import annotations
 
-import argparse
 import cProfile
 import io
 import json
@@ -24,6 +23,7 @@ from pathlib import Path
 import torch
 
 import kernels
+from cli import ArgumentParser, UserError, blame_user, entry_point
 from kernels import reference
 
 
@@ -143,8 +143,11 @@ def ncu_summary(path: str) -> list[str]:
     return lines
 
 
+@entry_point
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__)
+    from bench._common import parse_device, parse_size
+
+    p = ArgumentParser(description=__doc__)
     p.add_argument("--size", default="8x192x256")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--only", default=None, help="comma-separated op names")
@@ -156,12 +159,15 @@ def main(argv=None):
     p.add_argument("--ncu-summary", default=None, metavar="CSV", help="summarise an ncu --csv log and exit")
     a = p.parse_args(argv)
     if a.ncu_summary:
-        print("\n".join(ncu_summary(a.ncu_summary)))
+        with blame_user(OSError, ValueError):  # no such file; not an ncu --csv log (a column missing)
+            print("\n".join(ncu_summary(a.ncu_summary)))
         return
-    B, H, W = (int(v) for v in a.size.split("x"))
-    device = torch.device(a.device)
+    B, H, W = parse_size(a.size)
+    device = parse_device(a.device)
     cases = make_cases(B, H, W, device)
     names = a.only.split(",") if a.only else list(cases)
+    if set(names) - set(cases):
+        raise UserError(f"--only: unknown {sorted(set(names) - set(cases))}; choose from {list(cases)}")
     if a.no_profile:
         for n in names:
             inputs, fn = cases[n](getattr(kernels, n))

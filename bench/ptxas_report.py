@@ -14,12 +14,14 @@ of one major version differs little; a real incompatibility shows as a ptxas err
 """
 from __future__ import annotations
 
-import argparse
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from cli import ArgumentParser, UserError, entry_point
 
 
 def modules():
@@ -80,11 +82,14 @@ def report(module, arch: int, work: Path) -> list[dict]:
     return rows
 
 
+@entry_point
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--arch", type=int, default=90, help="SM version (90: H100/H200)")
     p.add_argument("--only", default="", help="report only kernels whose name contains this")
     args = p.parse_args(argv)
+    if shutil.which("ptxas") is None:
+        raise UserError("ptxas is not on PATH; install a CUDA toolkit (its bin/ holds ptxas) or add it to PATH")
     print(f"{'kernel':<44} {'dtype':<8} {'regs':>5} {'stack (B)':>9} {'spill st/ld (B)':>16} {'static smem':>12}")
     with tempfile.TemporaryDirectory() as tmp:
         for name, module in modules():

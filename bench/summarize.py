@@ -14,10 +14,11 @@ Several files (say, a run split by --sizes) are merged; their cards must match.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
+
+from cli import ArgumentParser, UserError, entry_point
 
 KINDS = ("warp", "warp+graph", "torch", "torch+graph", "torch.compile")
 SPEEDUP_OVER = {"x_torch": "torch", "x_graph": "torch+graph", "x_compile": "torch.compile"}
@@ -156,12 +157,26 @@ def text_table(summary: list[dict]) -> str:
     return "\n".join(out)
 
 
+def read_record(path: str | Path) -> dict:
+    """One ``bench_all.py`` result file."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path} does not exist") from None
+    except (OSError, ValueError) as e:  # unreadable, or not JSON
+        raise UserError(f"{path} cannot be read as JSON ({e})") from None
+    if not (isinstance(record, dict) and {"environment", "results"} <= set(record)):
+        raise UserError(f"{path} is not a bench_all.py result (no 'environment' and 'results'); "
+                        "give a bench/results/<card>_<date>.json")
+    return record
+
+
 def load(paths: list[str | Path]) -> dict:
     """The records of ``paths`` merged: the first one's environment, everyone's rows."""
-    records = [json.loads(Path(p).read_text()) for p in paths]
+    records = [read_record(p) for p in paths]
     cards = {r["environment"].get("card") for r in records}
     if len(cards) > 1:
-        raise ValueError(f"the files come from different cards {sorted(cards)}; summarize each card on its own")
+        raise UserError(f"the files come from different cards {sorted(cards)}; summarize each card on its own")
     merged = dict(records[0])
     # A variant measured in several files (a re-run) counts once: the last file's figure.
     latest = {}
@@ -203,8 +218,9 @@ def markdown(record: dict) -> str:
     return "\n\n".join(parts)
 
 
+@entry_point
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("paths", nargs="+", help="bench_all JSON files")
     args = p.parse_args(argv)
     text = markdown(load(args.paths))

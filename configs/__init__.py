@@ -26,10 +26,12 @@ from pathlib import Path
 
 import yaml
 
+from cli import UserError
+
 CONFIG_DIR = Path(__file__).resolve().parent
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A config file or override that does not match the schema."""
 
 

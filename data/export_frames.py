@@ -9,13 +9,13 @@ past 65.535 m become 0). Poses are not written: the folder is what a user's own 
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from cli import ArgumentParser, blame_user, entry_point
 from data.image_io import UnreadableFileError
 from data.progress import progress
 from data.registry import DATASETS, build_dataset
@@ -81,8 +81,9 @@ def export_frames(kind: str, root: str | Path, out: str | Path, sequence: str | 
     return out
 
 
+@entry_point
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m data.export_frames", description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(prog="python -m data.export_frames", description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, choices=sorted(DATASETS))
     ap.add_argument("--root", required=True, type=Path)
     ap.add_argument("--out", required=True, type=Path)
@@ -92,10 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if (a.height is None) != (a.width is None):
         ap.error("give both --height and --width, or neither")
-    try:
+    with blame_user(ValueError, OSError):  # the loaders' checks, a sequence to choose, --out not writable
         out = export_frames(a.dataset, a.root, a.out, a.sequence, (a.height, a.width) if a.height else None)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        raise SystemExit(f"error: {e}") from None
     print(f"wrote {len(list(out.glob('*.png')))} frames, intrinsics.txt{' and depth/' if (out / 'depth').is_dir() else ''}"
           f" to {out}")
     return 0

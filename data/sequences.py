@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from cli import UserError
 from data.image_io import UnreadableFileError, read_depth_png, read_rgb
 
 log = logging.getLogger(__name__)
@@ -306,6 +307,10 @@ class Sequence:
     extra: dict = field(default_factory=dict)
 
 
+class UnreadableDatasetError(UserError, RuntimeError):
+    """Every item of a dataset is unreadable: nothing is left to skip to."""
+
+
 class SkippingDataset(Dataset):
     """Base of every loader: ``samples``, ``skipped`` and the skip-unreadable policy of the module docstring.
 
@@ -339,7 +344,8 @@ class SkippingDataset(Dataset):
                 self._bad.add(i)
                 self.skipped += 1
                 log.warning("skipping item %s (%d skipped so far): %s", self.samples[i][0], self.skipped, e)
-        raise RuntimeError(f"every one of the {n} items of this {type(self).__name__} is unreadable")
+        raise UnreadableDatasetError(f"every one of the {n} items of this {type(self).__name__} is unreadable "
+                                     "(the warnings above name each file and why); repair or replace the frames")
 
 
 def check_size(size) -> tuple[int, int] | None:

@@ -40,7 +40,6 @@ last bit of a few pixels. ``meta.json`` is written last, into a temporary folder
 """
 from __future__ import annotations
 
-import argparse
 import colorsys
 import json
 import logging
@@ -54,6 +53,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cli import ArgumentParser, UserError, blame_user, entry_point
 from kernels._warp import wp
 
 log = logging.getLogger(__name__)
@@ -916,7 +916,8 @@ def preview(data: str | Path, out: str | Path, sequence: str | None = None, n_fr
     if sequence is None:
         seqs = sorted(d.name for d in data.iterdir() if (d / "poses.txt").is_file())
         if not seqs:
-            raise FileNotFoundError(f"--data {data} holds no sequence folder (with poses.txt)")
+            raise FileNotFoundError(f"--data {data} holds no sequence folder (with poses.txt); give the --out "
+                                    "folder of python -m data.synthetic")
         sequence = seqs[0]
     s = load_sequence(data / sequence)
     n = len(s["poses"])
@@ -932,20 +933,24 @@ def preview(data: str | Path, out: str | Path, sequence: str | None = None, n_fr
     return save_grid(rows, out)
 
 
+@entry_point
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if argv[:1] == ["preview"]:
-        ap = argparse.ArgumentParser(prog="python -m data.synthetic preview",
+        ap = ArgumentParser(prog="python -m data.synthetic preview",
                                      description="rgb | depth | ground-truth flow to the next frame, as a PNG")
         ap.add_argument("--data", required=True, help="a generated set (the --out of generation)")
         ap.add_argument("--out", required=True, help="the PNG to write")
         ap.add_argument("--sequence", default=None, help="sequence folder name (default: the first)")
         ap.add_argument("--frames", type=int, default=4, help="rows (frames) to show")
         a = ap.parse_args(argv[1:])
-        print(preview(a.data, a.out, a.sequence, a.frames))
+        if not Path(a.data).is_dir():
+            raise UserError(f"--data {a.data} is not a folder; give the --out folder of python -m data.synthetic")
+        with blame_user(OSError, ValueError):  # a sequence that is not there, a damaged frame
+            print(preview(a.data, a.out, a.sequence, a.frames))
         return 0
-    ap = argparse.ArgumentParser(prog="python -m data.synthetic",
+    ap = ArgumentParser(prog="python -m data.synthetic",
                                  description="generate the synthetic indoor video set (see data/README.md); "
                                              "'python -m data.synthetic preview -h' for the picture")
     ap.add_argument("--preset", required=True, choices=sorted(PRESETS))
@@ -954,7 +959,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    print(generate(a.preset, a.seed, a.out, device=a.device, progress=not a.no_progress))
+    if a.seed < 0:
+        ap.error(f"--seed must be >= 0, got {a.seed}")
+    try:
+        wp.get_device(a.device)
+    except (RuntimeError, ValueError) as e:  # Warp: an unknown identifier, or CUDA without a GPU
+        raise UserError(f"--device {a.device}: {e}; use cpu or, on a machine with a GPU, cuda or cuda:N") from None
+    with blame_user(FileExistsError):  # --out holds something else
+        print(generate(a.preset, a.seed, a.out, device=a.device, progress=not a.no_progress))
     return 0
 
 
