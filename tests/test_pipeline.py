@@ -18,7 +18,7 @@ def args(tiny_set, tmp_path, out, *extra):
             "--set", f"data.cache_dir={tmp_path / 'cache'}", *extra]
 
 
-def test_all_stages_and_eval(tiny_set, tmp_path):
+def test_all_stages_and_eval(tiny_set, tmp_path, capsys):
     out = tmp_path / "run"
     assert train.main(args(tiny_set, tmp_path, out)) == 0
     for name in ("config.yaml", "meta.json", "stage1.pt", "stage3.pt", "filter.json", "metrics.json", "metrics.md"):
@@ -38,8 +38,10 @@ def test_all_stages_and_eval(tiny_set, tmp_path):
     assert "median scaling on" in m["protocol"] and "crop none" in m["protocol"]
     meta = json.loads((out / "meta.json").read_text())
     assert {"git_commit", "torch", "warp"} <= set(meta)
-    with pytest.raises(SystemExit, match="already holds a run"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
         train.main(args(tiny_set, tmp_path, out))
+    assert info.value.code == 2 and "already holds a run; pass --resume" in capsys.readouterr().err
 
     # inference on a folder of frames: 16-bit millimetre PNGs at the input size, colour PNGs, a note
     import cv2
@@ -60,7 +62,7 @@ class Killed(Exception):
     pass
 
 
-def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch):
+def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch, capsys):
     """Kill stage 1 after its step-3 checkpoint (at step 4), resume, finish: the step count and
     Adam's per-parameter step continue from the checkpoint instead of restarting."""
     out = tmp_path / "run"
@@ -79,8 +81,10 @@ def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch):
     assert ck["step"] == 3 and not ck["done"]
     assert all(int(s["step"]) == 3 for s in ck["optimizer"]["state"].values())
     monkeypatch.setattr(train, "infinite_batches", real)
-    with pytest.raises(SystemExit, match="--resume"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
         train.main(args(tiny_set, tmp_path, out, "--no-eval"))
+    assert info.value.code == 2 and "pass --resume to continue it" in capsys.readouterr().err
     assert train.main(args(tiny_set, tmp_path, out, "--no-eval", "--resume")) == 0
     ck = torch.load(out / "stage1.pt", weights_only=True)
     assert ck["step"] == 6 and ck["done"]

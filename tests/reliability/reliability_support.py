@@ -1,9 +1,8 @@
 """Helpers shared by the reliability tests: comparisons that respect NaN, subprocess runs of the
-scripts, the clear-error criterion, and the tiny synthetic set generated once per session."""
+scripts, the user-error criterion, and the tiny synthetic set generated once per session."""
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -81,34 +80,33 @@ def run_script(args: list[str], timeout: float = 120, cwd: Path | None = None) -
                           capture_output=True, text=True, timeout=timeout)
 
 
-def last_line(text: str) -> str:
-    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-    return lines[-1] if lines else ""
-
-
-_FRAME = re.compile(r'^\s*File "([^"]+)", line \d+', re.M)
-
-
-def assert_clear_failure(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    """The criterion for a hostile input to a script: a non-zero exit, a last stderr line that
-    names the problem (contains every needle, case-insensitive), and, if a traceback was printed,
-    its innermost frame in the project's own code rather than deep inside a library.
-
-    Returns ``"message"`` when stderr holds no traceback, ``"traceback"`` otherwise (for the table).
-    """
-    err = proc.stderr
-    line = last_line(err)
-    assert proc.returncode != 0, f"exit code 0 for a hostile input; stderr tail:\n{err[-2000:]}"
+def assert_user_error(returncode: int, stderr: str, *needles: str) -> str:
+    """The criterion for a user's mistake at a command-line entry point (``cli.entry_point``):
+    exit status 2, no traceback, and exactly one stderr line starting with ``error:``, the last one,
+    naming the problem (it contains every needle, case-insensitive); torch's advice to load a
+    checkpoint with ``weights_only=False`` never shows. Returns that line."""
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    assert returncode == 2, f"exit status {returncode} for a user's mistake; stderr tail:\n{stderr[-2000:]}"
+    assert "Traceback (most recent call last)" not in stderr, f"a traceback for a user's mistake:\n{stderr[-3000:]}"
+    assert len(errors) == 1 and lines[-1] == errors[0], f"not one error: line, last; stderr tail:\n{stderr[-2000:]}"
     for n in needles:
-        assert n.lower() in line.lower(), f"last stderr line {line!r} does not name {n!r}; stderr tail:\n{err[-3000:]}"
-    frames = _FRAME.findall(err)
-    if not frames:
-        return "message"
-    inner = Path(frames[-1]).resolve()
-    assert ROOT in inner.parents and ".venv" not in inner.parts, (
-        f"the error is raised deep inside a library ({inner}), not by the project; last line {line!r}"
-    )
-    return "traceback"
+        assert n.lower() in errors[0].lower(), f"{errors[0]!r} does not name {n!r}"
+    assert "weights_only" not in stderr, errors[0]
+    return errors[0]
+
+
+def user_error_in_process(main, argv: list[str], capsys) -> str:
+    """``main(argv)`` in this process must stop with status 2 and the one-line error of
+    :func:`assert_user_error`, which is returned (stderr as ``capsys`` captured it)."""
+    capsys.readouterr()
+    try:
+        main([str(a) for a in argv])
+    except SystemExit as e:
+        code = e.code
+    else:
+        code = 0
+    return assert_user_error(code, capsys.readouterr().err)
 
 
 def tiny_dataset(base: Path) -> Path:

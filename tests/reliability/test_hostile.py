@@ -1,4 +1,5 @@
-"""Hostile inputs to every public entry point: the ops, the datasets, ``train.py`` and ``eval.py``.
+"""Hostile inputs to every public entry point: the ops, the datasets and the command lines
+(``train.py``, ``eval.py``, ``python -m data.synthetic``, ``python -m data.export_frames``, ``bench/``).
 
 What "a clear error" means here:
 
@@ -12,14 +13,16 @@ What "a clear error" means here:
 * datasets: ``FileNotFoundError`` / ``ValueError`` naming the file (and line) and what was
   expected; an unreadable frame (missing, truncated, corrupt, wrong bit depth) is skipped, counted
   in ``dataset.skipped`` and logged, never zero-filled.
-* scripts (run as subprocesses): a non-zero exit whose last stderr line names the problem; if a
-  traceback is printed, its innermost frame is project code, not a library (see
-  :func:`reliability_support.assert_clear_failure`); never a hang (every run has a timeout).
+* command lines (as subprocesses, and in process through ``main(argv)``): exit status 2, no
+  traceback, and one stderr line starting with ``error:``, the last, that names the file or option
+  and what to do (:func:`reliability_support.assert_user_error`); never a hang (every subprocess
+  has a timeout).
 
 The table of what was tried, with the outcome of each, is in ``tests/reliability/README.md``.
 """
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import struct
@@ -34,12 +37,13 @@ import torch.nn.functional as F
 from reliability_support import (
     FULL_SHORT,
     SHORT_RUN,
-    assert_clear_failure,
     assert_same,
+    assert_user_error,
     finished_run,
     run_script,
     tiny_dataset,
     train_cmd,
+    user_error_in_process,
 )
 
 import kernels
@@ -550,7 +554,7 @@ def test_png_reader_accepts_a_valid_file_and_checks_every_chunk(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
-# train.py and eval.py
+# the command lines: train.py, eval.py, data.synthetic, data.export_frames, bench/
 
 
 def _bound_cases():
@@ -608,9 +612,12 @@ SCRIPT_CASES = (
     "train/device cuda without CUDA", "train/device tpu", "train/data.root missing", "train/data.root empty",
     "train/NaN in intrinsics", "train/NaN in a pose", "train/--out holds a run", "train/--resume with other models",
     "train/checkpoint from another config", "train/truncated checkpoint", "train/checkpoint of another kind",
+    "train/--resume with no run",
     "eval/no arguments", "eval/--run missing", "eval/--run without stage3.pt", "eval/--run whose data is gone",
     "eval/--run with another config's checkpoint", "eval/--checkpoint truncated", "eval/--checkpoint without --data",
     "eval/--checkpoint bad --dataset", "eval/predict --input missing", "eval/predict with a stage1 checkpoint",
+    "synthetic/preview --data missing", "export_frames/--root missing", "bench_all/--only unknown",
+    "summarize/not a results file",
 )
 
 
@@ -695,9 +702,11 @@ def _script_cases(work: Path, tiny: Path, ref: Path, ref_cache: Path) -> dict:
         "train/truncated checkpoint": (train("truncated_ckpt", FULL_SHORT, resume=True), ["stage3.pt", "cannot be read"]),
         "train/checkpoint of another kind": (train("foreign_ckpt", FULL_SHORT, resume=True),
                                              ["stage3.pt", "not a movingindoor checkpoint"]),
+        "train/--resume with no run": (train("never_trained", FULL_SHORT, resume=True),
+                                       ["--resume", "never_trained holds no run to resume"]),
         "eval/no arguments": (ev, ["give --run RUN_DIR"]),
         "eval/--run missing": (ev + ["--run", str(work / "no_run")], ["no_run", "is not a run folder"]),
-        "eval/--run without stage3.pt": (ev + ["--run", str(no_ckpt)], ["stage3.pt", "cannot be read"]),
+        "eval/--run without stage3.pt": (ev + ["--run", str(no_ckpt)], ["stage3.pt", "does not exist"]),
         "eval/--run whose data is gone": (ev + ["--run", str(gone)], ["deleted_set", "does not exist"]),
         "eval/--run with another config's checkpoint": (ev + ["--run", str(other)], ["another model config"]),
         "eval/--checkpoint truncated": (ev + ["--checkpoint", str(trunc / "stage3.pt"), "--data", str(tiny),
@@ -709,6 +718,14 @@ def _script_cases(work: Path, tiny: Path, ref: Path, ref_cache: Path) -> dict:
                                                str(work / "no_video.mp4"), "--out", str(work / "pred0")],
                                          ["no_video.mp4", "neither a folder of images nor a video"]),
         "eval/predict with a stage1 checkpoint": (predict + [str(ref / "stage1.pt")], ["stage1.pt"]),
+        "synthetic/preview --data missing": (["-m", "data.synthetic", "preview", "--data", str(work / "no_such_set"),
+                                              "--out", str(work / "p.png")], ["no_such_set", "is not a folder"]),
+        "export_frames/--root missing": (["-m", "data.export_frames", "--dataset", "tum", "--root",
+                                          str(work / "no_such_set"), "--out", str(work / "frames")],
+                                         ["no_such_set", "does not exist"]),
+        "bench_all/--only unknown": (["bench/bench_all.py", "--tiny", "--only", "nosuchop"], ["--only", "nosuchop"]),
+        "summarize/not a results file": (["bench/summarize.py", str(tiny / "meta.json")],
+                                         ["meta.json", "is not a bench_all.py result"]),
     }
     assert set(cases) == set(SCRIPT_CASES)
     return cases
@@ -730,4 +747,142 @@ def test_script_fails_clearly(case, script_results):
     if case == "train/device cuda without CUDA" and torch.cuda.is_available():
         pytest.skip("CUDA is available here")
     proc, needles = script_results[case]
-    assert_clear_failure(proc, *needles)
+    assert_user_error(proc.returncode, proc.stderr, *needles)
+
+
+# In process (``main(argv)``, no interpreter start-up): the other mistakes of each command line.
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory, tiny) -> dict:
+    """Files the in-process cases point at: a finished run, a truncated and a foreign checkpoint and
+    one holding a Python object, folders (empty, one frame, not a dataset, a video folder: no poses),
+    two results files of different cards."""
+    from data.export_frames import export_frames
+
+    work = tmp_path_factory.mktemp("hostile_cli")
+    ref = finished_run(tmp_path_factory.getbasetemp())
+    data = (ref / "stage3.pt").read_bytes()
+    (work / "truncated.pt").write_bytes(data[: len(data) // 3])
+    torch.save({"weights": torch.zeros(3)}, work / "foreign.pt")
+    torch.save({"models": {"depth": _PythonObject(), "pose": {}}, "step": 1}, work / "object.pt")
+    export_frames("synthetic", tiny, work / "video", sequence="seq_000", show_progress=False)
+    (work / "empty").mkdir()
+    (work / "frames").mkdir()
+    shutil.copy(tiny / "seq_000" / "rgb" / "000000.png", work / "frames")
+    (work / "other").mkdir()
+    (work / "other" / "notes.txt").write_text("not a synthetic set")
+    for card in ("A", "B"):
+        (work / f"{card}.json").write_text(json.dumps({"environment": {"card": card}, "results": []}))
+    return {"ref": ref, "tiny": tiny, **{p.name: p for p in work.iterdir()}}
+
+
+class _PythonObject:
+    """Pickled by reference into a checkpoint: ``torch.load(weights_only=True)`` refuses it."""
+
+
+def _cli_cases():
+    """(id, module, argv from the files of ``made``, needles of the error line)."""
+    ckpt = lambda f: lambda m: [*f(m), "--data", m["tiny"], "--dataset", "synthetic"]  # noqa: E731
+    predict = lambda f: lambda m: ["predict", "--checkpoint", f(m), "--input", m["frames"], "--out", m["empty"] / "p"]  # noqa: E731
+    return [
+        ("train/no arguments", "train", lambda m: [], ["the following arguments are required: --config"]),
+        ("train/flow_gt on a dataset without poses", "train",
+         lambda m: train_cmd(m["empty"] / "run", m["video"], m["empty"] / "cache",
+                             [*SHORT_RUN, "supervision=flow_gt", "data.dataset=video"])[1:],
+         ["supervision: flow_gt needs", "video", "no poses"]),
+        ("eval/--checkpoint of stage 1", "eval", ckpt(lambda m: ["--checkpoint", m["ref"] / "stage1.pt"]),
+         ["stage1.pt", "needs a stage-3 checkpoint"]),
+        ("eval/--checkpoint holding a Python object", "eval", ckpt(lambda m: ["--checkpoint", m["object.pt"]]),
+         ["object.pt", "cannot be read safely"]),
+        ("eval/--data missing", "eval", lambda m: ["--checkpoint", m["ref"] / "stage3.pt", "--data", m["empty"] / "no",
+                                                   "--dataset", "synthetic"], ["--data", "no does not exist"]),
+        ("eval/--checkpoint missing", "eval", ckpt(lambda m: ["--checkpoint", m["empty"] / "no.pt"]),
+         ["no.pt", "does not exist"]),
+        ("eval/--checkpoint of another kind", "eval", ckpt(lambda m: ["--checkpoint", m["foreign.pt"]]),
+         ["foreign.pt", "not a movingindoor checkpoint"]),
+        ("eval/predict truncated checkpoint", "eval", predict(lambda m: m["truncated.pt"]),
+         ["truncated.pt", "cannot be read", "truncated"]),
+        ("eval/predict --input empty", "eval", lambda m: ["predict", "--checkpoint", m["ref"] / "stage3.pt", "--input",
+                                                          m["empty"], "--out", m["empty"] / "p"], ["empty", "holds no .png"]),
+        ("eval/predict without --out", "eval", lambda m: ["predict", "--checkpoint", m["ref"] / "stage3.pt", "--input",
+                                                          m["frames"]], ["eval.py predict", "--out"]),
+        ("eval/predict --device tpu", "eval", lambda m: [*predict(lambda m: m["ref"] / "stage3.pt")(m), "--device", "tpu"],
+         ["'tpu' is not a device"]),
+        ("synthetic/unknown preset", "data.synthetic", lambda m: ["--preset", "huge", "--out", m["empty"] / "s"],
+         ["--preset", "invalid choice", "huge"]),
+        ("synthetic/negative seed", "data.synthetic", lambda m: ["--preset", "tiny", "--seed", "-1", "--out", m["empty"]],
+         ["--seed must be >= 0"]),
+        ("synthetic/--device tpu", "data.synthetic", lambda m: ["--preset", "tiny", "--device", "tpu", "--out", m["empty"]],
+         ["--device tpu", "invalid device"]),
+        ("synthetic/--out holds something else", "data.synthetic", lambda m: ["--preset", "tiny", "--out", m["other"]],
+         ["other", "exists and does not hold this set"]),
+        ("synthetic/preview unknown sequence", "data.synthetic", lambda m: ["preview", "--data", m["tiny"], "--sequence",
+                                                                           "seq_9", "--out", m["empty"] / "p.png"],
+         ["seq_9", "not a synthetic sequence folder"]),
+        ("synthetic/preview of a folder without sequences", "data.synthetic",
+         lambda m: ["preview", "--data", m["other"], "--out", m["empty"] / "p.png"], ["other", "holds no sequence folder"]),
+        ("export_frames/unknown --dataset", "data.export_frames", lambda m: ["--dataset", "nyu", "--root", m["tiny"],
+                                                                            "--out", m["empty"] / "f"],
+         ["--dataset", "invalid choice", "nyu"]),
+        ("export_frames/several sequences", "data.export_frames", lambda m: ["--dataset", "synthetic", "--root", m["tiny"],
+                                                                            "--out", m["empty"] / "f"],
+         ["2 sequences", "choose one with --sequence"]),
+        ("export_frames/--out holds frames", "data.export_frames",
+         lambda m: ["--dataset", "synthetic", "--root", m["tiny"], "--sequence", "seq_000", "--out", m["frames"]],
+         ["frames", "already holds frames"]),
+        ("export_frames/--height without --width", "data.export_frames",
+         lambda m: ["--dataset", "synthetic", "--root", m["tiny"], "--out", m["empty"] / "f", "--height", "32"],
+         ["give both --height and --width"]),
+        ("bench_all/--sizes malformed", "bench.bench_all", lambda m: ["--sizes", "8x192"], ["'8x192'", "BxHxW"]),
+        ("bench_cspn/--sizes it does not run", "bench.bench_cspn", lambda m: ["--tiny", "--sizes", "9x9x9"],
+         ["--sizes 9x9x9", "this benchmark runs 2x12x16"]),
+        ("bench_geometry/--ops unknown", "bench.bench_geometry", lambda m: ["--tiny", "--ops", "nosuch"],
+         ["--ops", "nosuch"]),
+        ("bench_warping/--device tpu", "bench.bench_warping", lambda m: ["--device", "tpu"], ["--device 'tpu'"]),
+        ("bench_host/--size malformed", "bench.bench_host", lambda m: ["--size", "1x6"], ["'1x6'", "BxHxW"]),
+        ("profile_ops/--ncu-summary missing", "bench.profile_ops", lambda m: ["--ncu-summary", m["empty"] / "ncu.csv"],
+         ["ncu.csv"]),
+        ("profile_ops/--only unknown", "bench.profile_ops", lambda m: ["--device", "cpu", "--size", "1x4x4", "--only",
+                                                                       "nosuch"], ["--only", "nosuch"]),
+        ("summarize/missing file", "bench.summarize", lambda m: [m["empty"] / "r.json"], ["r.json", "does not exist"]),
+        ("summarize/two cards", "bench.summarize", lambda m: [m["A.json"], m["B.json"]], ["different cards", "'A', 'B'"]),
+        ("summarize/no file", "bench.summarize", lambda m: [], ["the following arguments are required: paths"]),
+    ]
+
+
+CLI_CASES = _cli_cases()
+
+
+@pytest.mark.parametrize("case, module, argv, needles", CLI_CASES, ids=[c[0] for c in CLI_CASES])
+def test_command_line_mistake_in_process(case, module, argv, needles, made, capsys):
+    import importlib
+
+    line = user_error_in_process(importlib.import_module(module).main, argv(made), capsys)
+    for n in needles:
+        assert n.lower() in line.lower(), f"{line!r} does not name {n!r}"
+
+
+def test_ptxas_report_without_ptxas(monkeypatch, capsys):
+    from bench import ptxas_report
+
+    monkeypatch.setenv("PATH", "")
+    assert "ptxas is not on PATH" in user_error_in_process(ptxas_report.main, [], capsys)
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch, capsys):
+    """Only a UserError becomes an error: line: any other exception is a bug and propagates."""
+    import cli
+    from bench import summarize
+
+    monkeypatch.setattr(summarize, "load", lambda paths: {}["environment"])  # a KeyError, as a bug would raise
+    with pytest.raises(KeyError):
+        summarize.main(["x.json"])
+    assert "error:" not in capsys.readouterr().err
+
+    @cli.entry_point
+    def main(argv):
+        raise ValueError("a bug")
+
+    with pytest.raises(ValueError, match="a bug"):
+        main([])
