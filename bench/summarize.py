@@ -1,4 +1,4 @@
-"""Turn bench_all results (JSON) into the markdown of BENCHMARKS.md's "Latest results".
+"""Turn bench_all results (JSON) into the markdown tables of BENCHMARKS.md.
 
 One line per op, size and mode: the best time of each kind of implementation, the speed-up of the
 fastest Warp variant over each kind of PyTorch variant, and the memory floor's share of the
@@ -9,8 +9,12 @@ what failed, what was not run by design (``not_run``: say, the CUDA-graph captur
 that synchronises with the host) and what was skipped for time.
 
     PYTHONPATH=. python bench/summarize.py bench/results/<card>_<date>.json [more.json ...]
+    PYTHONPATH=. python bench/summarize.py --modes "fwd+bwd,fwd+bwd(flow)" FILE   # those modes only
+    PYTHONPATH=. python bench/summarize.py --targets FILE            # against the speed targets
+    PYTHONPATH=. python bench/summarize.py --headline FILE [FILE ...]  # one column per card
 
-Several files (say, a run split by --sizes) are merged; their cards must match.
+Several files (say, a run split by --sizes) are merged; their cards must match. With
+``--headline`` each file is one card.
 """
 from __future__ import annotations
 
@@ -190,7 +194,9 @@ def load(paths: list[str | Path]) -> dict:
     return merged
 
 
-def markdown(record: dict) -> str:
+def markdown(record: dict, modes: list[str] | None = None) -> str:
+    """The card, the per-op table (of ``modes``, default all), the training step, what failed or
+    was left out."""
     env = record["environment"]
     bws = [b["gb_per_s"] for b in record.get("copy_bandwidth", []) if b]
     parts = [
@@ -201,7 +207,8 @@ def markdown(record: dict) -> str:
         + (", ".join(f"{b:.0f} GB/s" for b in bws) or "not measured")
         + ". Times are medians in ms (CUDA events); × columns are speed-ups of the fastest Warp variant; "
         "floor share = floor / fastest Warp time.",
-        markdown_table(summary_rows(record["results"]), SUMMARY_COLUMNS, SUMMARY_HEADERS),
+        markdown_table([r for r in summary_rows(record["results"]) if not modes or r["mode"] in modes],
+                       SUMMARY_COLUMNS, SUMMARY_HEADERS),
     ]
     train = train_rows(record["results"])
     if train:
@@ -218,12 +225,101 @@ def markdown(record: dict) -> str:
     return "\n\n".join(parts)
 
 
+# ----------------------------------------------------------------------------------------------
+# the speed targets: forward + backward, at 8x192x256 and 4x480x640, on one H100 or H200
+
+TARGET_SIZES = ("8x192x256", "4x480x640")
+TARGET_X_EAGER = 10.0  # over eager PyTorch
+TARGET_X_BEST = 2.0  # over the better of CUDA-graph replay and torch.compile
+TARGET_FLOOR_SHARE = 0.5  # at 4x480x640
+TARGET_TRAIN_STEP = 1.5  # ops: warp over ops: torch, eager and graph-replayed
+
+
+def fwd_bwd(summary: list[dict], size: str) -> dict[str, dict]:
+    """The fwd+bwd summary row of each op at ``size``, and the warp's flow-only one, by label."""
+    label = {"fwd+bwd": "{op}", "fwd+bwd(flow)": "{op}, flow gradient only"}
+    return {label[r["mode"]].format(op=r["op"]): r for r in summary if r["size"] == size and r["mode"] in label}
+
+
+def best_warp(s: dict) -> float | None:
+    return min((s[k] for k in ("warp", "warp+graph") if s.get(k)), default=None)
+
+
+def best_torch(s: dict) -> float | None:
+    """The better of CUDA-graph replay and torch.compile of the PyTorch reference."""
+    return min((s[k] for k in ("torch+graph", "torch.compile") if s.get(k)), default=None)
+
+
+def train_step(record: dict) -> dict[str, dict]:
+    """The training-step rows by implementation (warp, torch, warp+graph, torch+graph)."""
+    return {r["impl"]: r for r in train_rows(record["results"]) if r.get("median_ms")}
+
+
+def _versus(warp: float | None, torch: float | None) -> str:
+    return f"{_cell(warp)} vs {_cell(torch)} ms ({_cell(torch / warp)}×)" if warp and torch else "–"
+
+
+def headline(records: list[dict], size: str = TARGET_SIZES[0]) -> str:
+    """fwd+bwd at ``size``, one column per card: the fastest Warp time vs the better of PyTorch's
+    graph replay and torch.compile, and the speed-up; then the training step, eager and graph-replayed."""
+    per_card = [fwd_bwd(summary_rows(r["results"]), size) for r in records]
+    steps = [train_step(r) for r in records]
+    cards = " | ".join(r["environment"]["card"] for r in records)
+    lines = [f"| fwd+bwd, {size}: Warp vs best PyTorch | {cards} |", "|" + " --- |" * (len(records) + 1)]
+    for label in per_card[0]:
+        cells = [_versus(best_warp(c[label]), best_torch(c[label])) if label in c else "–" for c in per_card]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for what, warp, torch in (("eager", "warp", "torch"), ("CUDA graph", "warp+graph", "torch+graph")):
+        cells = [_versus(st.get(warp, {}).get("median_ms"), st.get(torch, {}).get("median_ms")) for st in steps]
+        lines.append(f"| training step, {what} (ops: warp vs torch) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def targets(record: dict) -> str:
+    """Per op, fwd+bwd: × eager / × best (fastest Warp ms) at both target sizes and the floor share at
+    the larger, a missed target in bold; then the training step's speed-ups."""
+
+    def mark(v, target, text=None):
+        text = text or _cell(v)
+        return text if v is not None and v >= target else f"**{text}**"
+
+    def speedups(s):
+        w, t = (best_warp(s), best_torch(s)) if s else (None, None)
+        return f"{mark(s['x_torch'], TARGET_X_EAGER)} / {mark(t / w, TARGET_X_BEST)} ({_cell(w)})" if w and t else "–"
+
+    small, large = (fwd_bwd(summary_rows(record["results"]), size) for size in TARGET_SIZES)
+    head = [f"{size}: × eager / × best (ms)" for size in TARGET_SIZES] + [f"floor share {TARGET_SIZES[1]}"]
+    lines = ["| op | " + " | ".join(head) + " |", "|" + " --- |" * 4]
+    for label in small:
+        share = large.get(label, {}).get("floor_share")
+        cells = [speedups(small[label]), speedups(large.get(label)),
+                 mark(share, TARGET_FLOOR_SHARE, _cell(share, "floor_share"))]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    st = train_step(record)
+    ratio = {what: st[t]["median_ms"] / st[w]["median_ms"] for what, w, t in
+             (("eager", "warp", "torch"), ("graph-replayed", "warp+graph", "torch+graph")) if w in st and t in st}
+    if ratio:
+        size = _size(st["warp"]) if "warp" in st else "?"
+        speeds = ", ".join(f"{k} {mark(v, TARGET_TRAIN_STEP)}×" for k, v in ratio.items())
+        lines.append(f"| training step ({size}) | {speeds} | | |")
+    return "\n".join(lines)
+
+
 @entry_point
 def main(argv=None):
     p = ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("paths", nargs="+", help="bench_all JSON files")
+    p.add_argument("--modes", default=None, help="comma-separated modes of the per-op table (default all)")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--targets", action="store_true", help="the table against the speed targets")
+    what.add_argument("--headline", action="store_true", help="fwd+bwd at 8x192x256, one column per file (card)")
     args = p.parse_args(argv)
-    text = markdown(load(args.paths))
+    if args.headline:
+        text = headline([read_record(path) for path in args.paths])
+    elif args.targets:
+        text = targets(load(args.paths))
+    else:
+        text = markdown(load(args.paths), args.modes.split(",") if args.modes else None)
     print(text)
     return text
 

@@ -147,3 +147,57 @@ def test_bench_host_times_every_op_both_ways(tmp_path):
     assert [r["op"] for r in rows] == list(profile_ops.make_cases(1, 6, 8, torch.device("cpu")))
     assert all(r["warp_us"] > 0 and r["torch_us"] > 0 for r in rows)
     assert len(list(tmp_path.glob("host_cpu_*.json"))) == 1
+
+
+def _record(card: str, rows: list[dict]) -> dict:
+    return {"environment": {"card": card}, "results": rows}
+
+
+def _op_rows(op: str, size: tuple, **ms) -> list[dict]:
+    B, H, W = size
+    return [{"op": op, "B": B, "H": H, "W": W, "mode": "fwd+bwd", "impl": impl, "median_ms": t}
+            for impl, t in ms.items()]
+
+
+def test_headline_and_targets_compare_the_best_of_each_side():
+    """--headline: the fastest Warp variant against the better of graph replay and torch.compile;
+    --targets: x eager / x best at both sizes, a missed target (< 10x eager, < 2x best) in bold."""
+    rows = (_op_rows("ssim", (8, 192, 256), **{"warp": 0.5, "warp+graph": 0.1, "torch": 2.0, "torch+graph": 0.4,
+                                               "torch.compile": 0.3})
+            + _op_rows("ssim", (4, 480, 640), **{"warp+graph": 0.2, "torch": 1.0, "torch+graph": 0.6,
+                                                 "torch.compile": 0.9})
+            + [{"op": "train_step", "impl": impl, "B": 8, "H": 192, "W": 256, "median_ms": t}
+               for impl, t in (("warp", 50.0), ("torch", 100.0), ("warp+graph", 20.0), ("torch+graph", 25.0))])
+    head = summarize.headline([_record("card A", rows)])
+    assert "| ssim | 0.1 vs 0.3 ms (3×) |" in head  # compile (0.3) beats graph replay (0.4)
+    assert "| training step, eager (ops: warp vs torch) | 50 vs 100 ms (2×) |" in head
+    assert "| training step, CUDA graph (ops: warp vs torch) | 20 vs 25 ms (1.25×) |" in head
+    targets = summarize.targets(_record("card A", rows))
+    # 8x192x256: 20x eager (met), 3x best (met); 4x480x640: 5x eager, 3x best (0.6 / 0.2); no floor.
+    assert "| ssim | 20 / 3 (0.1) | **5** / 3 (0.2) | **–** |" in targets
+    assert "| training step (8x192x256) | eager 2×, graph-replayed **1.25**× | | |" in targets
+
+
+def test_benchmarks_md_tables_are_summarize_output():
+    """Every table BENCHMARKS.md gives under a `python bench/summarize.py ...` line is that command's
+    output on the committed JSON, verbatim; and bench/results/ holds exactly the files it cites."""
+    import re
+    import shlex
+
+    doc = (ROOT / "BENCHMARKS.md").read_text()
+    commands = re.findall(r"^`python bench/summarize\.py ([^`]+)`:$", doc, flags=re.M)
+    assert len(commands) >= 3
+    cwd = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        for args in commands:
+            text = summarize.main(shlex.split(args))
+            assert f"`python bench/summarize.py {args}`:\n\n{text}\n" in doc, f"BENCHMARKS.md differs from: {args}"
+    finally:
+        os.chdir(cwd)
+    cited = set(re.findall(r"bench/results/[\w./*{},-]+\w", doc))
+    held = {str(p.relative_to(ROOT)) for p in (ROOT / "bench" / "results").rglob("*") if p.is_file()}
+    import fnmatch
+
+    assert all(any(fnmatch.fnmatch(h, c) for c in cited) for h in held), sorted(held)
+    assert all(any(fnmatch.fnmatch(h, c) for h in held) for c in cited), sorted(cited)
