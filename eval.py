@@ -445,10 +445,13 @@ def predict(checkpoint: Path, source: Path, out: Path, scale: float | None = Non
     ckpt = load_stage3_checkpoint(checkpoint)
     cfg = saved_config(ckpt["config"])
     dev = T.Runtime(device, single=True).device
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--out {out} cannot be made a folder ({e.strerror}); pick another --out") from None
     depthnet, _ = T.build_depth_pose(cfg)
     depthnet.load_state_dict(ckpt["models"]["depth"])
     depthnet = depthnet.to(dev).eval()
-    out.mkdir(parents=True, exist_ok=True)
     count = 0
     sheet = ContactSheet()
     for name, rgb in progress(_frames(source), desc="predict"):
@@ -500,6 +503,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.run is None and a.checkpoint is None:
         p.error("give --run RUN_DIR, or --checkpoint FILE --data DIR --dataset KIND")
+    if a.out is not None and not a.out.parent.is_dir():
+        raise UserError(f"--out {a.out}: its folder {a.out.parent} does not exist")
     run = a.run
     if run is None:
         run = _run_from_checkpoint(a.checkpoint, a.data, a.dataset)
@@ -517,9 +522,8 @@ def _run_from_checkpoint(checkpoint: Path, data: Path | None, dataset: str | Non
 
     import yaml
 
-    from configs import apply_overrides, saved_config, to_dict
-
     import train as T
+    from configs import apply_overrides, saved_config, to_dict
 
     if data is None or dataset is None:
         raise UserError("--checkpoint needs --data DIR and --dataset KIND")

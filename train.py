@@ -882,7 +882,10 @@ def prepare_run(args, cfg: Config, rt: Runtime) -> Path:
             if _arch_signature(to_dict(old)) != _arch_signature(to_dict(cfg)):  # every model
                 raise UserError(f"--resume with a config whose models differ from the run in {run}; "
                                 "give the run's config (its config.yaml) or pick another --out")
-        run.mkdir(parents=True, exist_ok=True)
+        try:
+            run.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--out {run} cannot be made a folder ({e.strerror}); pick another --out") from None
         for name in ("config.yaml", "meta.json"):
             remove_stale_temporaries(run / name)
         # Atomic: a kill while rewriting them on --resume must not leave a truncated config.yaml.
