@@ -97,16 +97,17 @@ print(json.dumps({"site": str(site_dir), "top": sorted(p.name for p in site_dir.
 
 def _run(cmd, cwd, env):
     res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, f"{' '.join(map(str, cmd))} failed:\n{res.stdout}\n{res.stderr}"
+    what = " ".join(str(c) for c in cmd[:4] if "\n" not in str(c))  # (not the CHECK script)
+    assert res.returncode == 0, f"{what} ... failed, status {res.returncode}:\n{res.stdout[-4000:]}\n{res.stderr[-4000:]}"
     return res.stdout
 
 
 def test_pip_install_is_one_package(tmp_path):
     deps = [p for p in site.getsitepackages() if Path(p, "torch").is_dir()]
-    for module in ("pip", "setuptools"):
-        if importlib.util.find_spec(module) is None:
-            pytest.skip(f"{module} is not installed in {sys.prefix} (scripts/env.sh installs it)")
     assert deps, f"torch's site-packages not found among {site.getsitepackages()}"
+    for module in ("pip", "setuptools"):  # (looked for, not imported: importing setuptools here warns)
+        if not any(Path(p, module, "__init__.py").is_file() for p in deps):
+            pytest.skip(f"{module} is not installed beside torch in {deps} (scripts/env.sh installs it)")
 
     # A copy of the checkout, so that the build's build/ and egg-info stay out of it.
     src = tmp_path / "src"
@@ -121,7 +122,9 @@ def test_pip_install_is_one_package(tmp_path):
     site_dir = Path(_run([python, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], tmp_path, env).strip())
     # Plain path lines (no site.addsitedir): the editable install's finder in there stays inactive.
     (site_dir / "_movingindoor_test_deps.pth").write_text("".join(f"{p}\n" for p in deps))
-    _run([python, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--no-cache-dir", src],
+    # --ignore-installed: the .venv's own (editable) movingindoor, seen through the .pth, is left alone.
+    _run([python, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--no-cache-dir",
+          "--ignore-installed", src],
          tmp_path, env)
 
     out = json.loads(_run([python, "-c", CHECK, ROOT, *PROJECT_NAMES], tmp_path, env).splitlines()[-1])
