@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import train
+import training.loop
 from data import synthetic
 
 
@@ -74,13 +75,13 @@ def test_resume_continues_step_and_optimizer(tiny_set, tmp_path, monkeypatch, ca
                 raise Killed
             yield batch
 
-    monkeypatch.setattr(train, "infinite_batches", dying)
+    monkeypatch.setattr(training.loop, "infinite_batches", dying)
     with pytest.raises(Killed):
         train.main(args(tiny_set, tmp_path, out, "--no-eval"))
     ck = torch.load(out / "stage1.pt", weights_only=True)
     assert ck["step"] == 3 and not ck["done"]
     assert all(int(s["step"]) == 3 for s in ck["optimizer"]["state"].values())
-    monkeypatch.setattr(train, "infinite_batches", real)
+    monkeypatch.setattr(training.loop, "infinite_batches", real)
     capsys.readouterr()
     with pytest.raises(SystemExit) as info:
         train.main(args(tiny_set, tmp_path, out, "--no-eval"))

@@ -320,7 +320,7 @@ def test_non_finite_loss_skips_the_step(tmp_path, caplog, bad):
         loss = model(batch["image_tgt"].flatten(1)).pow(2).mean()
         return {"loss": loss * bad if len(before) - 1 in bad_calls else loss}
 
-    with caplog.at_level(logging.WARNING, logger="train"):
+    with caplog.at_level(logging.WARNING, logger="training.loop"):
         stage.train(loader, step_fn, metrics)
     after = _snapshot(model)
     states = before[1:] + [after]
@@ -365,7 +365,7 @@ def test_non_finite_gradient_does_not_poison_the_weights(tmp_path, caplog):
         losses.append(float(loss.detach()))
         return {"loss": loss}
 
-    with caplog.at_level(logging.WARNING, logger="train"):
+    with caplog.at_level(logging.WARNING, logger="training.loop"):
         stage.train(loader, step_fn, metrics)
     assert math.isfinite(losses[1]), "the second step's loss is finite (only its gradient is not)"
     assert all(torch.isfinite(p).all() for p in model.parameters()), f"NaN weights after a NaN gradient; losses {losses}"

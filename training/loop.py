@@ -1,0 +1,183 @@
+"""The training loop shared by stages 1 and 3: :class:`Stage` (its models, optimizer, checkpoint and
+loop; resumable, skipping non-finite steps), the loader, and the batch order that makes a resumed
+run see the batches an uninterrupted one would have."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from cli import UserError
+from configs import Config, ConfigError, to_dict
+from training.checkpoint import atomic_save, load_checkpoint, remove_stale_temporaries
+from training.datasets import to_device
+from training.run_folder import MetricsLog
+from training.runtime import Runtime
+
+log = logging.getLogger(__name__)
+SYNC_LOG = os.environ.get("MOVINGINDOOR_SYNC_LOG") == "1"
+
+
+def infinite_batches(loader: DataLoader, start_step: int, seed: int):
+    """Batches in an order that depends only on (seed, step), so a resumed run sees exactly the
+    batches an uninterrupted one would have. ``loader`` comes from :func:`make_loader`."""
+    n = len(loader)
+    if n == 0:
+        raise UserError(f"the training set has fewer items ({len(loader.dataset)}) than one batch "
+                        f"({loader.batch_size} per process); lower data.batch_size or give more frames")
+    epoch, offset = divmod(start_step, n)
+    while True:
+        loader.sampler.set_epoch(epoch)
+        # Each epoch's iterator draws its workers' base seed from this generator: a function of
+        # (seed, epoch) too, however the run got to this epoch.
+        loader.generator.manual_seed(seed + epoch)
+        for i, batch in enumerate(loader):
+            if epoch == start_step // n and i < offset:
+                continue
+            yield batch
+        epoch += 1
+
+
+def make_loader(cfg: Config, dataset: Dataset, rt: Runtime, shuffle=True) -> DataLoader:
+    """A DistributedSampler for every world size (1 included): global batch k holds the same items
+    whether one process or N processes (each taking batch_size / N of it) train.
+
+    The loader has its own generator: without one, every new iterator draws its workers' base seed
+    from the global torch RNG, which a resumed run restores from its checkpoint (so an extra draw
+    would shift every later random number).
+    """
+    if cfg.data.batch_size % rt.world_size:
+        raise ConfigError(f"data.batch_size {cfg.data.batch_size} must be divisible by the {rt.world_size} processes")
+    per_rank = cfg.data.batch_size // rt.world_size
+    sampler = DistributedSampler(dataset, rt.world_size, rt.rank, shuffle=shuffle, seed=cfg.seed, drop_last=True)
+    return DataLoader(dataset, per_rank, sampler=sampler, num_workers=cfg.data.num_workers, drop_last=True,
+                      generator=torch.Generator().manual_seed(cfg.seed))
+
+
+class Stage:
+    """One training stage: its models, optimizer, checkpoint file and loop."""
+
+    def __init__(self, name: str, models: dict, scfg, run: Path, cfg: Config, rt: Runtime):
+        self.name, self.models, self.scfg, self.run, self.cfg, self.rt = name, models, scfg, run, cfg, rt
+        params = [p for m in models.values() for p in m.parameters()]
+        self.optimizer = torch.optim.Adam(params, lr=scfg.lr, weight_decay=scfg.weight_decay)
+        if scfg.schedule == "cosine":
+            self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, max(1, scfg.steps))
+        else:
+            self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
+        self.step = 0
+        self.done = False
+        self.path = run / f"{name}.pt"
+
+    def state(self) -> dict:
+        return {
+            "models": {k: unwrap(m).state_dict() for k, m in self.models.items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "step": self.step,
+            "done": self.done,
+            "stage": self.name,
+            "config": to_dict(self.cfg),
+            "rng": torch.get_rng_state(),
+        }
+
+    def _log_param_sums(self) -> None:
+        """Debug (``MOVINGINDOOR_SYNC_LOG=1``): per-rank parameter checksums after every step, to
+        check that the ranks of a distributed run hold identical weights."""
+        sums = [float(p.detach().double().sum()) for m in self.models.values() for p in m.parameters()]
+        with open(self.run / f"param_sums.rank{self.rt.rank}.jsonl", "a") as f:
+            f.write(json.dumps({"stage": self.name, "step": self.step, "sums": sums}) + "\n")
+
+    def save(self) -> None:
+        if self.rt.is_main:
+            atomic_save(self.state(), self.path)
+        self.rt.barrier()
+
+    def try_resume(self) -> bool:
+        """Load the stage's checkpoint if there is one (and clear temporaries of killed writes)."""
+        if self.rt.is_main:
+            remove_stale_temporaries(self.path)
+        if not self.path.exists():
+            return False
+        ckpt = load_checkpoint(self.path, self.cfg)
+        for k, m in self.models.items():
+            unwrap(m).load_state_dict(ckpt["models"][k])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.step, self.done = int(ckpt["step"]), bool(ckpt["done"])
+        torch.set_rng_state(ckpt["rng"])
+        log.info("%s: resumed at step %d%s", self.name, self.step, " (done)" if self.done else "")
+        return True
+
+    def train(self, loader: DataLoader, step_fn, metrics: MetricsLog, vis_fn=None) -> None:
+        from data.progress import progress
+
+        if self.done:
+            return
+        for m in self.models.values():
+            m.train()
+        batches = infinite_batches(loader, self.step, self.cfg.seed)
+        bar = progress(range(self.step, self.scfg.steps), desc=self.name, total=self.scfg.steps - self.step,
+                       disable=not self.rt.is_main)
+        t0, seen, nan_run = time.time(), 0, 0
+        params = [p for m in self.models.values() for p in m.parameters()]
+
+        def skip(what: str, value: torch.Tensor) -> None:
+            # A NaN/Inf loss or gradient never reaches the weights (nor Adam's moments): skip the
+            # step, and stop if it persists.
+            nonlocal nan_run
+            nan_run += 1
+            log.warning("%s step %d: non-finite %s (%s); step skipped", self.name, self.step, what,
+                        float(value.detach()))
+            self.optimizer.zero_grad(set_to_none=True)
+            if nan_run >= 20:
+                raise FloatingPointError(
+                    f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
+            self.step += 1
+
+        for _ in bar:
+            batch = to_device(next(batches), self.rt.device)
+            out = step_fn(batch)
+            loss = out["loss"]
+            # Both checks are collectives under torchrun: every rank skips the same steps.
+            if not self.rt.all_true(bool(torch.isfinite(loss))):
+                skip("loss", loss)
+                continue
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            # A finite loss can still have a NaN gradient (sqrt at 0, a 0/0 in a backward).
+            norm = torch.nn.utils.clip_grad_norm_(params, self.scfg.grad_clip)
+            if not self.rt.all_true(bool(torch.isfinite(norm))):
+                skip("gradient norm", norm)
+                continue
+            nan_run = 0
+            self.optimizer.step()
+            self.sched.step()
+            self.step += 1
+            if SYNC_LOG:
+                self._log_param_sums()
+            seen += batch["image_tgt"].shape[0] * self.rt.world_size
+            if self.step % self.scfg.log_every == 0 or self.step == self.scfg.steps:
+                out = self.rt.mean(out)  # the global batch's losses under torchrun
+                rate = seen / max(time.time() - t0, 1e-9)
+                record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.sched.get_last_lr()[0]}
+                record.update({f"train/{k}": float(v.detach()) for k, v in out.items()})
+                metrics.write(record)
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", ex_s=f"{rate:.1f}")
+            if vis_fn is not None and self.rt.is_main and self.step % self.scfg.vis_every == 0:
+                vis_fn(batch, self.step)
+            if self.step % self.scfg.ckpt_every == 0 and self.step < self.scfg.steps:
+                self.save()
+        self.done = True
+        self.save()
+
+
+def unwrap(m: torch.nn.Module) -> torch.nn.Module:
+    """The model inside a DistributedDataParallel wrapper, or ``m`` itself."""
+    return m.module if hasattr(m, "module") else m
+

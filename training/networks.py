@@ -1,0 +1,164 @@
+"""The networks built from the config and what they compute on a batch: SF-Net's flows, the teacher
+flow that supervises stage 3, the poses stage 3 trains with, DepthNet's depths at full resolution.
+Training and evaluation both use them."""
+from __future__ import annotations
+
+import torch
+
+from configs import Config
+
+
+def build_sfnet(cfg: Config):
+    from models.sfnet import SFNet
+
+    return SFNet(
+        base_channels=cfg.sfnet.base_channels,
+        propagation=cfg.supervision != "flow_noprop",
+        cspn_steps=cfg.sfnet.cspn_steps,
+        seed_fill=cfg.sfnet.seed_fill,
+        ops=cfg.ops,
+    )
+
+
+def build_depth_pose(cfg: Config):
+    from models.depthnet import DepthNet
+    from models.posenet import PoseNet
+
+    depth = DepthNet(
+        num_layers=cfg.depth.num_layers,
+        min_depth=cfg.depth.min_depth,
+        max_depth=cfg.depth.max_depth,
+        normalize=cfg.depth.normalize,
+        pretrained_path=cfg.depth.pretrained_path or None,
+        encoder_width=cfg.depth.encoder_width,
+        decoder_channels=cfg.depth.decoder_channels,
+        center_logits=cfg.depth.center_logits,
+        coords=cfg.depth.coords,
+        scales=cfg.depth.scales,
+        prior=tuple(cfg.depth.prior) or None,
+        norm=cfg.depth.norm,
+    )
+    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
+    return depth, pose
+
+
+def _stack_sources(batch: dict, name: str) -> torch.Tensor | None:
+    """(B, S, ...) -> (S*B, ...), source-major."""
+    if name not in batch:
+        return None
+    x = batch[name]
+    return x.transpose(0, 1).reshape(-1, *x.shape[2:])
+
+
+def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
+    """SF-Net's flow_tgt_src for each source of the batch, from one forward over all sources
+    (one forward per step also keeps DistributedDataParallel's reducer simple)."""
+    S = batch["images_src"].shape[1]
+    tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
+    flow = sfnet(tgt, _stack_sources(batch, "images_src"), _stack_sources(batch, "seeds"),
+                 _stack_sources(batch, "seed_mask"))["flow"]
+    return list(flow.chunk(S))
+
+
+def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | None, list[torch.Tensor] | None]:
+    """The flow_tgt_src per source that supervises stage 3 and feeds F-PoseNet, and where it is
+    defined: SF-Net's (no gradient; defined everywhere, masks None), or with ``supervision: flow_gt``
+    (a diagnostic) the rigid flow of the ground-truth depth and pose, defined where the depth is
+    (> 0; a hole would backproject to the camera centre), zero elsewhere. (None, None) when there
+    is neither."""
+    if cfg.supervision == "flow_gt":
+        missing = [k for k in ("depth_tgt", "T_src_tgt") if k not in batch]
+        if missing:
+            raise ValueError(f"supervision: flow_gt needs a dataset with ground-truth depth and poses; the "
+                             f"batch has no {', '.join(missing)}")
+        valid = (batch["depth_tgt"] > 0).to(batch["depth_tgt"].dtype)
+        S = batch["images_src"].shape[1]
+        flows = [ops.rigid_flow(batch["depth_tgt"], batch["K"], batch["T_src_tgt"][:, s])[0].detach() * valid
+                 for s in range(S)]
+        return flows, [valid] * S
+    if sfnet is None:
+        return None, None
+    with torch.no_grad():
+        return [f.detach() for f in sfnet_flows(sfnet, batch)], None
+
+
+class TeacherCache:
+    """SF-Net's flows of each training sample, kept after their first computation (SF-Net is frozen
+    in stage 3 and the flow of a sample depends on its frames and seeds alone): from the second
+    epoch on, a step runs no SF-Net. Per sample (S, 2, H, W) on the training device."""
+
+    def __init__(self):
+        self.flows: dict[str, torch.Tensor] = {}
+
+    def __call__(self, cfg, ops, sfnet, batch: dict):
+        keys = batch.get("key")
+        if cfg.supervision == "flow_gt" or sfnet is None or keys is None or not all(k in self.flows for k in keys):
+            flows, valid = teacher_flows(cfg, ops, sfnet, batch)
+            if flows is not None and cfg.supervision != "flow_gt" and keys is not None:
+                stacked = torch.stack(flows, 1)
+                for b, k in enumerate(keys):
+                    self.flows[k] = stacked[b].clone()
+            return flows, valid
+        stacked = torch.stack([self.flows[k] for k in keys])
+        return list(stacked.unbind(1)), None
+
+
+def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:
+    """PoseNet's T_src_tgt (B, 4, 4) for each source, from one forward over all sources."""
+    S = batch["images_src"].shape[1]
+    tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
+    flow = torch.cat(flows) if flows is not None else None
+    return list(posenet(tgt, _stack_sources(batch, "images_src"), flow)["T_src_tgt"].chunk(S))
+
+
+def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
+    """The ground-truth T_src_tgt per source with its translation in the units of DepthNet's
+    normalised depth (a diagnostic, ``pose.source: gt``): a depth proportional to the truth z is
+    normalised to z * mean(1/z) (``mean_disp``) or z / mean(z) (``mean``), so the translation is
+    scaled by the same factor, taken over the pixels with depth, and the rigid flow is the true one."""
+    for k in ("depth_tgt", "T_src_tgt"):
+        if k not in batch:
+            raise ValueError(f"pose.source: gt needs a dataset with ground-truth depth and poses; the batch has no {k}")
+    depth = batch["depth_tgt"]
+    valid = (depth > 0).to(depth.dtype)
+    n = valid.sum(dim=(1, 2, 3)).clamp(min=1)
+    if normalize == "mean_disp":
+        scale = (valid / depth.clamp(min=1e-6)).sum(dim=(1, 2, 3)) / n
+    elif normalize == "mean":
+        scale = n / (depth * valid).sum(dim=(1, 2, 3)).clamp(min=1e-6)
+    else:
+        scale = torch.ones_like(n)
+    out = []
+    for s in range(batch["T_src_tgt"].shape[1]):
+        T = batch["T_src_tgt"][:, s].clone()
+        T[:, :3, 3] = T[:, :3, 3] * scale[:, None]
+        out.append(T)
+    return out
+
+
+def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
+                 depth: torch.Tensor | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+    """The T_src_tgt per source that stage 3 trains with, and PoseNet's own where they differ:
+    PoseNet's pose; the truth (``pose.source: gt``, a diagnostic); or with ``pose.refine`` > 0
+    PoseNet's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
+    (models/pose_solver.py; a constant for the losses; PoseNet then learns it by distillation).
+    Returns (poses, PoseNet's poses or None)."""
+    if cfg.pose.source == "gt":
+        return true_poses(batch, cfg.depth.normalize), None
+    poses = source_poses(posenet, batch, flows)
+    if cfg.pose.refine <= 0:
+        return poses, None
+    if flows is None or depth is None:
+        raise ValueError("pose.refine needs a teacher flow and the depth (a flow-supervised run)")
+    from models.pose_solver import solve_pose
+
+    refined = [solve_pose(depth.detach(), f, batch["K"], T.detach(), iters=cfg.pose.refine) for f, T in zip(flows, poses)]
+    return refined, poses
+
+
+def full_res_depths(out: dict, size) -> list[torch.Tensor]:
+    return [
+        d if tuple(d.shape[-2:]) == tuple(size) else torch.nn.functional.interpolate(d, size, mode="bilinear", align_corners=False)
+        for d in out["depth"]
+    ]
+

@@ -1,0 +1,104 @@
+"""Stage 2: drop the training samples that are pure rotations, by the parallax of refined matches or
+by the paper's RANSAC homography on SF-Net's flow; the decisions go to ``filter.json``."""
+from __future__ import annotations
+
+import json
+import logging
+
+import torch
+from torch.utils.data import DataLoader
+
+from training.checkpoint import atomic_write_text
+from training.datasets import to_device
+from training.networks import sfnet_flows
+
+log = logging.getLogger(__name__)
+
+
+def _homography_tests(cfg, rt, train_set, sfnet) -> dict[str, tuple[bool, list[float]]]:
+    """The paper's test on each sample's pairs: a RANSAC homography on SF-Net's flow (data/rotation.py);
+    a sample is a pure rotation when any of its pairs is. Returns {key: (decision, outlier ratios)}."""
+    from data.progress import progress
+    from data.rotation import is_pure_rotation
+
+    out = {}
+    loader = DataLoader(train_set, batch_size=cfg.data.batch_size, shuffle=False,
+                        generator=torch.Generator().manual_seed(cfg.seed))  # keep the global RNG
+    with torch.no_grad():
+        for batch in progress(loader, desc="filter"):
+            batch = to_device(batch, rt.device)
+            flows = sfnet_flows(sfnet, batch)
+            for b, key in enumerate(batch["key"]):
+                K = batch["K"][b].double().cpu().numpy() if cfg.filter.use_intrinsics else None
+                r = [is_pure_rotation(f[b].float().cpu().numpy(), cfg.filter.threshold, K=K,
+                                      rotation_tol=cfg.filter.rotation_tol) for f in flows]
+                out[key] = (any(x[0] for x in r), [float(x[1]) for x in r])
+    return out
+
+
+def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, float]]:
+    """The parallax test on each sample (data/rotation.py): refined matches between its two outermost
+    frames, the median residual of the best rotation. Returns {key: (decision, parallax px)}; a sample
+    with too few matches is kept (no decision)."""
+    import dataclasses
+    import math
+    from concurrent.futures import ThreadPoolExecutor
+
+    from data.progress import progress
+    from data.rotation import parallax_px
+    from data.seeds import SeedSettings, match_points
+
+    settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
+    offsets = (0, *cfg.data.offsets)
+    lo, hi = offsets.index(min(offsets)), offsets.index(max(offsets))
+
+    def one(i):
+        item = train_set[i]
+        frames = [item["image_tgt"], *item["images_src"]]
+        info = match_points(frames[lo], frames[hi], settings)
+        v = parallax_px(info.pts_tgt, info.pts_src, item["K"].double().numpy())
+        return item["key"], (bool(v < cfg.filter.parallax_px), v if math.isfinite(v) else None)
+
+    # OpenCV's matching releases the GIL: threads overlap samples.
+    with ThreadPoolExecutor(max(2, cfg.data.num_workers)) as pool:
+        return dict(progress(pool.map(one, range(len(train_set))), desc="filter", total=len(train_set)))
+
+
+def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
+    """Drop training samples that are pure rotations (``filter.method``: the parallax of refined
+    matches, or the paper's RANSAC homography on SF-Net's flow). Writes ``filter.json``."""
+    path = run / "filter.json"
+    if not cfg.filter.enabled:
+        return None
+    if path.exists():
+        return json.loads(path.read_text())["kept"]
+    if rt.is_main:
+        if cfg.filter.method == "homography":
+            tests = _homography_tests(cfg, rt, train_set, sfnet)
+        else:
+            tests = _parallax_tests(cfg, train_set)
+        kept = [k for k, (rotation, _) in tests.items() if not rotation]
+        total = len(tests)
+        fallback = not kept
+        if fallback:
+            # Every sample looks like a pure rotation: an untrained or collapsed SF-Net (near-zero flow)
+            # or a data set without translation. Training on nothing helps no one: keep all, loudly.
+            log.error("filter: every one of %d samples looks like a pure rotation; keeping all of them "
+                      "(is SF-Net trained? does the data have translation?)", total)
+            kept = list(tests)
+        record = {
+            "method": cfg.filter.method,
+            "threshold": cfg.filter.threshold if cfg.filter.method == "homography" else cfg.filter.parallax_px,
+            "total": total,
+            "kept_count": len(kept),
+            "dropped_fraction": 0.0 if fallback else 1 - len(kept) / max(total, 1),
+            "fallback_kept_all": fallback,
+            "kept": kept,
+            ("outlier_ratios" if cfg.filter.method == "homography" else "parallax_px"): {k: v for k, (_, v) in tests.items()},
+        }
+        atomic_write_text(path, json.dumps(record, indent=1))
+        log.info("filter (%s): dropped %.1f%% of %d samples as pure rotations", cfg.filter.method,
+                 100 * record["dropped_fraction"], total)
+    rt.barrier()
+    return json.loads(path.read_text())["kept"]
+

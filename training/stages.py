@@ -1,0 +1,110 @@
+"""Stage 1 (SF-Net on photometric loss with sparse seeds) and stage 3 (DepthNet + PoseNet, supervised
+by the frozen SF-Net's flow), each a :class:`training.loop.Stage`, and the pictures they save."""
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import torch
+
+import kernels
+from models.augment import color_jitter, flip_batch
+from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet_loss
+from training.loop import Stage, make_loader, unwrap
+from training.networks import (TeacherCache, build_depth_pose, build_sfnet, full_res_depths, sfnet_flows,
+                               stage3_poses, teacher_flows)
+
+
+def stage1_sfnet(cfg, rt, run, train_set, metrics):
+    ops = kernels.ops(cfg.ops)
+    # The initialisation depends on the seed and the stage only, not on what drew before.
+    torch.manual_seed(cfg.seed + 1)
+    sfnet = rt.wrap(build_sfnet(cfg).to(rt.device))
+    stage = Stage("stage1", {"sfnet": sfnet}, cfg.stage1, run, cfg, rt)
+    stage.try_resume()
+
+    def step(batch):
+        src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
+        return sfnet_loss(ops, batch["image_tgt"], src, sfnet_flows(sfnet, batch), cfg.loss.ssim_alpha, cfg.loss.sf_smooth)
+
+    stage.train(make_loader(cfg, train_set, rt), step, metrics, vis_fn=lambda b, s: vis_flow(run, sfnet, b, s))
+    sfnet = unwrap(sfnet).eval()
+    for p in sfnet.parameters():
+        p.requires_grad_(False)
+    return sfnet
+
+
+def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
+    ops = kernels.ops(cfg.ops)
+    torch.manual_seed(cfg.seed + 3)  # as in stage 1: whether stage 1 and the filter ran or resumed
+    depthnet, posenet = build_depth_pose(cfg)
+    depthnet, posenet = rt.wrap(depthnet.to(rt.device)), rt.wrap(posenet.to(rt.device))
+    stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt)
+    stage.try_resume()
+    use_flow = cfg.supervision != "photometric"
+    teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
+
+    def step(batch):
+        flows, valid = teacher(cfg, ops, sfnet, batch)
+        if cfg.augment.flip:
+            batch, flows, valid = flip_batch(batch, flows, valid)
+        tgt = batch["image_tgt"]
+        src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
+        out = depthnet(color_jitter(tgt, cfg.augment.color))
+        depths = full_res_depths(out, tgt.shape[-2:])
+        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0])
+        losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
+                                 valid if use_flow else None)
+        if net_poses is not None:  # PoseNet learns the refined pose
+            distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
+            losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill
+            losses["pose_distill"] = distill.detach()
+        losses["depth_cv"] = depth_variation(depths[0].detach())
+        # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
+        # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).
+        disp = out["disp"][0].detach()
+        losses["disp_low"] = (disp < 0.01).float().mean()
+        losses["disp_high"] = (disp > 0.99).float().mean()
+        return losses
+
+    stage.train(make_loader(cfg, train_set, rt), step, metrics, vis_fn=lambda b, s: vis_depth(run, depthnet, b, s))
+    return unwrap(depthnet).eval(), unwrap(posenet).eval()
+
+
+@contextlib.contextmanager
+def _picture_mode(model: torch.nn.Module):
+    """``model`` unwrapped, in eval mode and without autograd, then back in its previous mode: a
+    picture must not update BatchNorm's running statistics (nor need more than one image for them)."""
+    model = unwrap(model)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield model
+    finally:
+        model.train(was_training)
+
+
+def vis_flow(run: Path, sfnet, batch, step):
+    from data.visualize import flow_to_rgb, save_grid
+
+    with _picture_mode(sfnet) as net:
+        one = {k: v[:1] for k, v in batch.items() if k in ("image_tgt", "images_src", "seeds", "seed_mask")}
+        flow = sfnet_flows(net, one)[0][0].float().cpu().numpy()
+    img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
+    (run / "vis").mkdir(exist_ok=True)
+    save_grid([[img, flow_to_rgb(flow)]], run / "vis" / f"stage1_{step:06d}.png")
+
+
+def vis_depth(run: Path, depthnet, batch, step):
+    from data.visualize import depth_to_rgb, save_grid
+
+    with _picture_mode(depthnet) as net:
+        d = net(batch["image_tgt"][:1])["depth"][0][0, 0].float().cpu().numpy()
+    img = batch["image_tgt"][0].float().cpu().permute(1, 2, 0).numpy()
+    row = [img, depth_to_rgb(d)]
+    if "depth_tgt" in batch:
+        row.append(depth_to_rgb(batch["depth_tgt"][0, 0].float().cpu().numpy()))
+    (run / "vis").mkdir(exist_ok=True)
+    save_grid([row], run / "vis" / f"stage3_{step:06d}.png")
+
