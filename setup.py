@@ -29,7 +29,7 @@ from setuptools import find_packages, setup
 from setuptools.command.build_py import build_py
 
 NAME = "movingindoor"
-FOLDERS = ("kernels", "models", "data", "configs")  # become movingindoor.<folder> (with subpackages)
+FOLDERS = ("kernels", "models", "data", "configs", "training", "evaluation")  # become movingindoor.<folder> (with subpackages)
 MODULES = ("train", "eval", "cli")  # become movingindoor.<module>
 OURS = frozenset(FOLDERS + MODULES)
 

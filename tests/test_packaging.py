@@ -1,6 +1,6 @@
 """``pip install .`` (not editable) gives a working install under one name, ``movingindoor``.
 
-The wheel maps the checkout's kernels/, models/, data/, configs/, train.py, eval.py, cli.py into
+The wheel maps the checkout's kernels/, models/, data/, configs/, training/, evaluation/, train.py, eval.py, cli.py into
 ``movingindoor/`` and rewrites their absolute imports (setup.py, ``BuildPy``). The install test builds
 and installs a copy of the checkout into a fresh virtual environment, offline: the dependencies are
 this interpreter's, made visible through a ``.pth`` file, and pip and setuptools come from there too.
@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PROJECT_NAMES = ("kernels", "models", "data", "configs", "train", "eval", "cli")
+PROJECT_NAMES = ("kernels", "models", "data", "configs", "training", "evaluation", "train", "eval", "cli")
 
 
 def _setup_module():
