@@ -32,6 +32,11 @@ op                         module                 backward
 ``cspn_propagate``         ``kernels.cspn``       gather form, bit-reproducible
 =========================  =====================  ==========================================
 
+An op is imported from the module named above; some keep their kernels in modules below them and
+re-export every name of theirs: ``kernels.cspn`` (``cspn_step``, ``cspn_tiled``), ``kernels.photometric``
+(``ssim_pixel``, ``ssim_rows``), ``kernels.geometry`` (``normals``, ``camera``), ``kernels.losses``
+(``smoothness``); ``kernels._funcs`` holds device functions that more than one module uses.
+
 Names resolve lazily, so ``import kernels`` is cheap and Warp initialises on first use.
 """
 from __future__ import annotations

@@ -1,5 +1,8 @@
 """Camera geometry ops: depth backprojection, rigid flow, surface normals.
 
+``backproject`` and ``rigid_flow`` are defined here; ``depth_normals`` lives in :mod:`kernels.normals`
+and the pinhole-camera device functions they share in :mod:`kernels.camera`, both re-exported here.
+
 All backwards are per-pixel Warp kernels (gather form for the normals' stencil); the small
 camera-parameter gradients are sums over pixels, reduced in the same kernels per block of pixels
 (Warp's block reduction) and over the blocks by torch: no atomics, bit-reproducible.
@@ -8,8 +11,22 @@ from __future__ import annotations
 
 import torch
 
-from ._warp import warp_op, checked_before, remember_checked, host_checks_allowed, check_matrices, check_min_size, check_tensor, launch, scalar, wp, declare_float_overloads
-from .reference import MIN_DEPTH_Z, NORMAL_EPS
+from ._warp import warp_op, checked_before, remember_checked, host_checks_allowed, check_matrices, check_tensor, launch, scalar, wp, declare_float_overloads
+from .camera import load_mat33, pixel_ray, point_at  # pixel_ray, point_at: re-exported (their home was here)
+from .reference import MIN_DEPTH_Z
+
+# depth_normals and its pieces, re-exported by name: this module was their home.
+from .normals import (
+    _depth_normals,
+    _depth_normals_backward,
+    _depth_normals_grad,
+    _depth_normals_setup,
+    depth_normals,
+    depth_normals_bwd,
+    depth_normals_fwd,
+    tangent_grads_at,
+    tangents_at,
+)
 
 # Camera-parameter gradients are sums over pixels: each block of RED_BLOCK threads reduces
 # RED_PIXELS pixels of one image (thread lane takes pixels lane, lane + block_dim, ... of the block's
@@ -140,39 +157,13 @@ def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------
-# shared device functions
+# rigid_flow
 
 
 @wp.func
 def clamp_min(v: wp.Float, lo: wp.Float):
     """max(v, lo) keeping a NaN ``v`` NaN, as ``torch.clamp`` does (``wp.max(NaN, lo)`` is ``lo``)."""
     return wp.where(v < lo, lo, v)
-
-
-@wp.func
-def load_mat33(M: wp.array3d(dtype=wp.Float), b: int):
-    return wp.matrix(
-        M[b, 0, 0], M[b, 0, 1], M[b, 0, 2],
-        M[b, 1, 0], M[b, 1, 1], M[b, 1, 2],
-        M[b, 2, 0], M[b, 2, 1], M[b, 2, 2],
-        shape=(3, 3),
-    )  # fmt: skip
-
-
-@wp.func
-def pixel_ray(K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
-    """K_inv [x, y, 1]^T."""
-    one = K_inv.dtype(1.0)
-    return load_mat33(K_inv, b) @ wp.vector(K_inv.dtype(x), K_inv.dtype(y), one)
-
-
-@wp.func
-def point_at(depth: wp.array4d(dtype=wp.Float), K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
-    return depth[b, 0, y, x] * pixel_ray(K_inv, b, y, x)
-
-
-# ----------------------------------------------------------------------------------------------
-# rigid_flow
 
 
 @wp.func
@@ -373,157 +364,5 @@ def rigid_flow(
     return _rigid_flow(depth, K, T_src_tgt)
 
 
-# ----------------------------------------------------------------------------------------------
-# depth_normals
-
-
-@wp.func
-def tangents_at(depth: wp.array4d(dtype=wp.Float), K_inv: wp.array3d(dtype=wp.Float), b: int, y: int, x: int):
-    """Forward-difference tangents (t_x, t_y) of the backprojected points; the last column / row
-    reuses the difference before it."""
-    x0 = wp.min(x, depth.shape[3] - 2)
-    y0 = wp.min(y, depth.shape[2] - 2)
-    tx = point_at(depth, K_inv, b, y, x0 + 1) - point_at(depth, K_inv, b, y, x0)
-    ty = point_at(depth, K_inv, b, y0 + 1, x) - point_at(depth, K_inv, b, y0, x)
-    return tx, ty
-
-
-@wp.func
-def tangent_grads_at(
-    grad_normals: wp.array4d(dtype=wp.Float),
-    depth: wp.array4d(dtype=wp.Float),
-    K_inv: wp.array3d(dtype=wp.Float),
-    eps: wp.Float,
-    b: int,
-    y: int,
-    x: int,
-):
-    """(dL/dt_x, dL/dt_y) at pixel (y, x), recomputed from the depth."""
-    tx, ty = tangents_at(depth, K_inv, b, y, x)
-    n = wp.cross(ty, tx)
-    length = wp.length(n)
-    g = wp.vector(grad_normals[b, 0, y, x], grad_normals[b, 1, y, x], grad_normals[b, 2, y, x])
-    # u = n / max(|n|, eps); like torch.clamp, the norm's gradient is open where |n| >= eps.
-    gn = g / eps
-    if length >= eps:
-        u = n / length
-        gn = (g - u * wp.dot(u, g)) / length
-    # n = t_y x t_x  =>  dL/dt_x = gn x t_y, dL/dt_y = t_x x gn.
-    return wp.cross(gn, ty), wp.cross(tx, gn)
-
-
-@wp.kernel(enable_backward=False)
-def depth_normals_fwd(
-    depth: wp.array4d(dtype=wp.Float),
-    K_inv: wp.array3d(dtype=wp.Float),
-    eps: wp.Float,
-    # outputs
-    normals: wp.array4d(dtype=wp.Float),
-):
-    b, y, x = wp.tid()
-    tx, ty = tangents_at(depth, K_inv, b, y, x)
-    n = wp.cross(ty, tx)
-    n = n / wp.max(wp.length(n), eps)
-    for i in range(3):
-        normals[b, i, y, x] = n[i]
-
-
-@wp.kernel(enable_backward=False)
-def depth_normals_bwd(
-    grad_normals: wp.array4d(dtype=wp.Float),
-    depth: wp.array4d(dtype=wp.Float),
-    K_inv: wp.array3d(dtype=wp.Float),
-    eps: wp.Float,
-    # outputs
-    grad_depth: wp.array4d(dtype=wp.Float),
-):
-    # Gather form: X(y, x) enters t_x of pixels (y, x-1) [+], (y, x) [- or, in the last column, +]
-    # and, in column W-2, (y, W-1) [-]; the same along y for t_y.
-    b, y, x = wp.tid()
-    H = depth.shape[2]
-    W = depth.shape[3]
-    gtx, gty = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, x)
-    gX = wp.where(x < W - 1, -gtx, gtx) + wp.where(y < H - 1, -gty, gty)
-    if x >= 1:
-        gl, _gy = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, x - 1)
-        gX = gX + gl
-    if x == W - 2:
-        gr, _gy = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y, W - 1)
-        gX = gX - gr
-    if y >= 1:
-        _gx, gu = tangent_grads_at(grad_normals, depth, K_inv, eps, b, y - 1, x)
-        gX = gX + gu
-    if y == H - 2:
-        _gx, gd = tangent_grads_at(grad_normals, depth, K_inv, eps, b, H - 1, x)
-        gX = gX - gd
-    grad_depth[b, 0, y, x] = wp.dot(gX, pixel_ray(K_inv, b, y, x))
-
-
-@warp_op("depth_normals")
-def _depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
-    B, _, H, W = depth.shape
-    normals = torch.empty((B, 3, H, W), dtype=depth.dtype, device=depth.device)
-    eps = scalar(NORMAL_EPS, depth.dtype)
-    launch(depth_normals_fwd, (B, H, W), [depth, K_inv, eps, normals], depth.device)
-    return normals
-
-
-@_depth_normals.register_fake
-def _(depth, K_inv):
-    B, _, H, W = depth.shape
-    return depth.new_empty((B, 3, H, W))
-
-
-@warp_op("depth_normals_bwd")
-def _depth_normals_backward(grad_normals: torch.Tensor, depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
-    B, _, H, W = depth.shape
-    grad_depth = torch.empty_like(depth)
-    eps = scalar(NORMAL_EPS, depth.dtype)
-    launch(depth_normals_bwd, (B, H, W), [grad_normals, depth, K_inv, eps, grad_depth], depth.device)
-    return grad_depth
-
-
-@_depth_normals_backward.register_fake
-def _(grad_normals, depth, K_inv):
-    return torch.empty_like(depth)
-
-
-def _depth_normals_setup(ctx, inputs, output):
-    ctx.save_for_backward(*inputs)
-
-
-def _depth_normals_grad(ctx, grad_normals):
-    depth, K_inv = ctx.saved_tensors
-    return _depth_normals_backward(grad_normals.contiguous(), depth, K_inv), None
-
-
-_depth_normals.register_autograd(_depth_normals_grad, setup_context=_depth_normals_setup)
-
-
-def depth_normals(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
-    """Unit surface normals of the backprojected depth map, facing the camera.
-
-    X = backproject(depth, K_inv); t_x(y, x) = X(y, x+1) - X(y, x), t_y(y, x) = X(y+1, x) - X(y, x)
-    (the last column / row reuses the difference before it); n = t_y x t_x / max(|t_y x t_x|, 1e-12).
-    A fronto-parallel plane gives (0, 0, -1).
-
-    The forward is one per-pixel kernel. The backward is one gather-form kernel: each depth pixel
-    recomputes the tangent gradients of the (up to five) pixels whose tangents it enters and sums
-    them; no atomics, bit-reproducible.
-
-    Args:
-        depth: (B, 1, H, W) depth, H and W >= 2.
-        K_inv: (B, 3, 3) inverse intrinsics, finite.
-
-    Returns:
-        (B, 3, H, W) unit normals. Differentiable in ``depth`` only: ``K_inv`` gets no gradient
-        (it is a camera constant in training).
-    """
-    depth = check_tensor("depth", depth, channels=1)
-    check_min_size("depth", depth, 2, 2, "normals take forward differences along x and y")
-    K_inv = check_matrices("K_inv", K_inv, 3, depth.shape[0], depth)
-    return _depth_normals(depth, K_inv)
-
-
 # One module build for both float dtypes (instead of one rebuild per first launch of each).
-declare_float_overloads(backproject_fwd, backproject_bwd, rigid_flow_fwd, rigid_flow_bwd, depth_normals_fwd, depth_normals_bwd)
+declare_float_overloads(backproject_fwd, backproject_bwd, rigid_flow_fwd, rigid_flow_bwd)
