@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 import torch
 
-from data.seeds import REASON_FEW_MATCHES, REASON_OK, SeedSettings, _image_size, match_points
+from data.feature_matching import image_size, match_points
+from data.seed_settings import REASON_FEW_MATCHES, REASON_OK, SeedSettings
 
 log = logging.getLogger(__name__)
 
@@ -118,10 +119,10 @@ def epnp_pose(
     """
     d = _depth_hw(depth_tgt)
     k = _K(K)
-    if d.shape != tuple(_image_size(image_tgt)):
-        raise ValueError(f"depth_tgt must have the images' size {_image_size(image_tgt)}, got {d.shape}")
+    if d.shape != tuple(image_size(image_tgt)):
+        raise ValueError(f"depth_tgt must have the images' size {image_size(image_tgt)}, got {d.shape}")
     if settings is None:
-        settings = SeedSettings(upsample=max(1.0, 256 / max(_image_size(image_tgt))))
+        settings = SeedSettings(upsample=max(1.0, 256 / max(image_size(image_tgt))))
     m = match_points(image_tgt, image_src, settings)
     info = EPnPInfo(matches=len(m.pts_tgt), match_counts=m.counts())
     z = _sample_depth(d, m.pts_tgt) if len(m.pts_tgt) else np.zeros(0)
@@ -197,7 +198,7 @@ def epnp_flow(image_tgt, image_src, depth_tgt, K, *, return_info: bool = False, 
         ``image_tgt`` is one, else numpy. With ``return_info``: ``(flow, valid, info)``.
     """
     info = epnp_pose(image_tgt, image_src, depth_tgt, K, **kwargs)
-    H, W = _image_size(image_tgt)
+    H, W = image_size(image_tgt)
     if info.reason == REASON_OK:
         flow, valid = rigid_flow_np(depth_tgt, K, info.T_src_tgt, backend)
     else:
