@@ -25,6 +25,10 @@ is marked bad, ``dataset.skipped`` is incremented, a warning is logged, and ``__
 the next valid item (index + 1, + 2, ... cyclically), so batches keep their size and the default
 collate works. The choice is deterministic for given files; with DataLoader workers each worker
 keeps its own counter and bad set.
+
+The helpers live one floor down, each re-exported here: :mod:`data.resampling` (resizing images,
+depth and intrinsics), :mod:`data.calibration` (pose and intrinsics checks, matrix files) and
+:mod:`data.splits` (held-out sequences and frames). This module holds the datasets.
 """
 from __future__ import annotations
 
@@ -33,13 +37,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence as Seq
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
 from cli import UserError
+# The helpers live one floor down and are re-exported by name, so every loader may import them from here.
+from data.calibration import check_intrinsics, check_pose, read_matrix, read_pose, relative_pose  # noqa: F401
 from data.image_io import UnreadableFileError, read_depth_png, read_rgb
+from data.resampling import resize_depth_nearest, resize_image, scale_intrinsics
+from data.splits import check_split, frame_split, read_splits, select_split, sequence_split  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -62,215 +69,12 @@ __all__ = [
 SEGMENT_KINDS = ("general", "pure_rotation")
 
 
-# ----------------------------------------------------------------------------------------------
-# Geometry and resampling helpers
-# ----------------------------------------------------------------------------------------------
-
-
-def scale_intrinsics(K, from_hw: Seq[int], to_hw: Seq[int]):
-    """Intrinsics (or a 3xN projection matrix) for an image resized from ``from_hw`` to ``to_hw``.
-
-    With pixel centres at integer coordinates a resize maps x -> x' = (x + 0.5) s - 0.5, s = W1 / W0
-    (and likewise y with s = H1 / H0), so fx' = s fx, cx' = (cx + 0.5) s - 0.5. As a matrix,
-    K' = A K with A = [[sx, 0, sx/2 - 1/2], [0, sy, sy/2 - 1/2], [0, 0, 1]]; this also scales a 3x4
-    projection matrix P.
-
-    Args:
-        K: (..., 3, N) numpy array or torch tensor.
-        from_hw: (H0, W0) of the image K belongs to.
-        to_hw: (H1, W1) of the resized image.
-
-    Returns:
-        The scaled matrix, same type and shape (numpy integer input becomes float64).
-    """
-    sy = to_hw[0] / from_hw[0]
-    sx = to_hw[1] / from_hw[1]
-    out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.result_type(K, np.float64))
-    out[..., 0, :] = sx * K[..., 0, :] + (0.5 * sx - 0.5) * K[..., 2, :]
-    out[..., 1, :] = sy * K[..., 1, :] + (0.5 * sy - 0.5) * K[..., 2, :]
-    return out
-
-
-def resize_image(img: np.ndarray, hw: Seq[int]) -> np.ndarray:
-    """(H0, W0, C) float32 -> (H, W, C): area averaging when shrinking both sides, else bilinear."""
-    H, W = hw
-    if img.shape[:2] == (H, W):
-        return img
-    shrink = H <= img.shape[0] and W <= img.shape[1]
-    out = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return out.reshape(H, W, *img.shape[2:])
-
-
-def resize_depth_nearest(depth: np.ndarray, hw: Seq[int]) -> np.ndarray:
-    """(H0, W0) -> (H, W) by nearest neighbour under the pixel-centre convention.
-
-    Output pixel y takes source row floor((y + 0.5) H0 / H) (the source pixel containing its centre);
-    never blends values, so invalid zeros stay zeros and edges do not get phantom depths.
-    """
-    H, W = hw
-    H0, W0 = depth.shape
-    rows = np.minimum(((np.arange(H) + 0.5) * (H0 / H)).astype(np.int64), H0 - 1)
-    cols = np.minimum(((np.arange(W) + 0.5) * (W0 / W)).astype(np.int64), W0 - 1)
-    return depth[rows[:, None], cols[None, :]]
-
-
-def relative_pose(T_wc_src: np.ndarray, T_wc_tgt: np.ndarray) -> np.ndarray:
-    """T_src_tgt = inv(T_wc_src) @ T_wc_tgt for camera-to-world poses (4, 4): X_src = T_src_tgt X_tgt."""
-    return np.linalg.inv(T_wc_src) @ T_wc_tgt
-
-
-def check_pose(T: np.ndarray, where: str, tol: float = 1e-3) -> np.ndarray:
-    """A (4, 4) rigid transform, or ValueError naming ``where``: finite, last row 0 0 0 1, R orthonormal."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"{where}: expected a 4x4 pose, got shape {T.shape}")
-    if not np.isfinite(T).all():
-        raise ValueError(f"{where}: pose has non-finite entries")
-    if np.abs(T[3] - [0, 0, 0, 1]).max() > tol:
-        raise ValueError(f"{where}: pose's last row is {T[3].tolist()}, expected [0, 0, 0, 1] (transposed?)")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > tol or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: pose's rotation block is not a rotation (R^T R != I or det < 0)")
-    return T
-
-
-def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
-    """A (3, 3) pinhole matrix, or ValueError naming ``where``."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise ValueError(f"{where}: expected a finite 3x3 intrinsics matrix, got shape {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - [0, 0, 1]).max() > 1e-9 or K[1, 0] != 0:
-        raise ValueError(f"{where}: not a pinhole intrinsics matrix [[fx,s,cx],[0,fy,cy],[0,0,1]]: {K.tolist()}")
-    return K
-
-
-def read_matrix(path: Path, shape: tuple[int, int], layout: str) -> np.ndarray:
-    """A whitespace-separated matrix file of ``shape`` (inf / nan allowed), or an error naming ``path``."""
-    try:
-        M = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path} is missing; expected {layout}") from None
-    except ValueError as e:
-        raise ValueError(f"{path}: not a {shape[0]}x{shape[1]} matrix of numbers ({e})") from None
-    if M.shape != shape:
-        raise ValueError(f"{path}: expected a {shape[0]}x{shape[1]} matrix, got shape {M.shape}")
-    return M
-
-
-def read_pose(path: Path, layout: str) -> np.ndarray | None:
-    """A camera-to-world (4, 4) pose file; None where any entry is non-finite (ScanNet's -inf and
-    3DMatch's inf / nan mark frames without a pose)."""
-    T = read_matrix(path, (4, 4), layout)
-    return check_pose(T, str(path)) if np.isfinite(T).all() else None
-
-
 def require_root(root: str | Path, name: str, layout: str) -> Path:
     """``root`` as a Path, or FileNotFoundError naming it and the layout the loader expects."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{name} root {root} does not exist or is not a folder; expected {layout}")
     return root
-
-
-def check_split(split) -> str | None:
-    """``split`` if it is None, "train" or "val", else ValueError."""
-    if split not in (None, "train", "val"):
-        raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
-    return split
-
-
-def select_split(root: Path, names: list[str], split: str | None) -> list[str]:
-    """The sequence ``names`` of ``split`` per ``root/splits.txt`` (lines '<sequence> train|val').
-
-    ``split=None`` keeps every name. A requested split without the file, a file naming unknown
-    sequences, or an empty split is a clear error (training on an unintended split would not be).
-    """
-    if check_split(split) is None:
-        return names
-    split_file = root / "splits.txt"
-    if not split_file.is_file():
-        raise FileNotFoundError(
-            f"split={split!r} needs {split_file} with lines '<sequence> train|val' (sequences here: "
-            f"{names[:5]}{' ...' if len(names) > 5 else ''}); it is missing"
-        )
-    splits = read_splits(split_file)
-    unknown = sorted(set(splits) - set(names))
-    if unknown:
-        raise ValueError(f"{split_file} names sequences that are not in {root}: {unknown}")
-    chosen = [n for n in names if splits.get(n) == split]
-    if not chosen:
-        raise ValueError(f"{split_file} lists no {split!r} sequence")
-    return chosen
-
-
-def sequence_split(root: Path, names: list[str], split: str | None) -> tuple[list[str], str | None]:
-    """How a real dataset's ``split`` applies: (sequence names to load, split left for the frames).
-
-    With ``root/splits.txt`` whole sequences are held out (:func:`select_split`) and every frame of a
-    chosen sequence is used; without it every sequence is split by frames (:func:`frame_split`).
-    """
-    if check_split(split) is not None and (root / "splits.txt").is_file():
-        return select_split(root, names, split), None
-    return names, split
-
-
-def frame_split(n: int, offsets: Seq[int], split: str | None, val_fraction: float = 0.2, val_gap: int = -1,
-                name: str = "") -> range:
-    """The frames of a sequence of ``n`` stored frames that ``split`` uses.
-
-    An item spans ``w = max([0, *offsets]) - min([0, *offsets]) + 1`` frames. "val" is the last
-    ``n_val = max(floor(val_fraction n + 1/2), w)`` frames, "train" the first ``n - n_val - gap`` frames, with
-    ``gap = val_gap``, or ``max |offset|`` when ``val_gap`` is -1: then every validation frame is more
-    than ``max |offset|`` frames from every training frame, so no frame of one part could be a source
-    of a target in the other.
-
-    Args:
-        n: frames in the sequence.
-        offsets: source offsets of the items.
-        split: None (``range(n)``), "train" or "val".
-        val_fraction: share of the frames held out, in (0, 1).
-        val_gap: frames between the parts used by neither, or -1 for the largest |offset|.
-        name: the sequence, for the error message.
-
-    Returns:
-        The frame indices of the part.
-
-    Raises:
-        ValueError: a bad argument, or a sequence too short for both parts.
-    """
-    if check_split(split) is None:
-        return range(n)
-    if not 0 < val_fraction < 1:
-        raise ValueError(f"val_fraction must lie in (0, 1), got {val_fraction!r}")
-    if isinstance(val_gap, bool) or not isinstance(val_gap, (int, np.integer)) or val_gap < -1:
-        raise ValueError(f"val_gap must be an int >= 0, or -1 for the largest |offset|, got {val_gap!r}")
-    offsets = tuple(offsets)
-    w = max([0, *offsets]) - min([0, *offsets]) + 1
-    gap = max((abs(o) for o in offsets), default=0) if val_gap == -1 else int(val_gap)
-    n_val = max(int(val_fraction * n + 0.5), w)
-    n_train = n - n_val - gap
-    if n_train < w:
-        raise ValueError(
-            f"sequence {name!r} has {n} frames, too few for a train and a val part with offsets {offsets}: "
-            f"an item spans {w} frames, val takes the last {n_val} (val_fraction {val_fraction}, at least one item), "
-            f"the gap {gap} (val_gap {val_gap}), leaving {max(n_train, 0)} for train; lower data.val_fraction or "
-            f"data.val_gap, use smaller offsets, or pass split=None"
-        )
-    return range(0, n_train) if split == "train" else range(n - n_val, n)
-
-
-def read_splits(path: Path) -> dict[str, str]:
-    """``splits.txt`` lines '<sequence> train|val' -> {sequence: split}."""
-    out = {}
-    for ln, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) != 2 or parts[1] not in ("train", "val"):
-            raise ValueError(f"{path}:{ln}: expected '<sequence> train|val', got {line!r}")
-        out[parts[0]] = parts[1]
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
