@@ -94,8 +94,8 @@ class PoseConfig:
     input: str = "flow"  # flow (F-PoseNet) | rgb (R-PoseNet)
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
-    source: str = "net"  # net: PoseNet's pose | gt: the true pose (a diagnostic; needs poses and depth)
-    refine: int = 0  # Gauss-Newton steps that fit PoseNet's pose to the teacher flow given the depth (0 = off)
+    source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth)
+    refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,7 @@ class LossConfig:
     depth_smooth: float = 1e-3  # lambda3
     normal_smooth: float = 1e-3  # lambda4
     berhu_threshold: float = 0.2
-    pose_distill: float = 1.0  # with pose.refine: weight of PoseNet's L1 towards the refined pose (x 100)
+    pose_distill: float = 1.0  # with pose.refine or pose.source flow: weight of PoseNet's L1 towards that pose (x 100)
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
 
 
@@ -195,7 +195,7 @@ CHOICES = {
     "stage1.schedule": ("step", "cosine"),
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
-    "pose.source": ("net", "gt"),
+    "pose.source": ("net", "flow", "gt"),
     "filter.method": ("parallax", "homography"),
     "eval.crop": ("none", "nyu", "garg"),
 }

@@ -139,21 +139,29 @@ def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
 def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
                  depth: torch.Tensor | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
     """The T_src_tgt per source that stage 3 trains with, and PoseNet's own where they differ:
-    PoseNet's pose; the truth (``pose.source: gt``, a diagnostic); or with ``pose.refine`` > 0
-    PoseNet's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
-    (models/pose_solver.py; a constant for the losses; PoseNet then learns it by distillation).
+    PoseNet's pose; the pose the teacher flow implies by geometry, its translation's length fitted
+    given ``depth`` (``pose.source: flow``, models/flow_pose.py); the truth (``pose.source: gt``, a
+    diagnostic); with ``pose.refine`` > 0 the net's or the flow's pose refined by Gauss-Newton to fit
+    the teacher flow given ``depth`` (models/pose_solver.py). A pose from the flow is a constant for
+    the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
         return true_poses(batch, cfg.depth.normalize), None
     poses = source_poses(posenet, batch, flows)
-    if cfg.pose.refine <= 0:
+    if cfg.pose.source == "net" and cfg.pose.refine <= 0:
         return poses, None
     if flows is None or depth is None:
-        raise ValueError("pose.refine needs a teacher flow and the depth (a flow-supervised run)")
+        raise ValueError(f"pose.source: {cfg.pose.source} with pose.refine {cfg.pose.refine} needs a teacher flow "
+                         "and the depth (a flow-supervised run)")
+    from models.flow_pose import flow_pose
     from models.pose_solver import solve_pose
 
-    refined = [solve_pose(depth.detach(), f, batch["K"], T.detach(), iters=cfg.pose.refine) for f, T in zip(flows, poses)]
-    return refined, poses
+    depth = depth.detach()
+    init = ([flow_pose(f, batch["K"], depth) for f in flows] if cfg.pose.source == "flow"
+            else [T.detach() for T in poses])
+    if cfg.pose.refine > 0:
+        init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine) for f, T in zip(flows, init)]
+    return init, poses
 
 
 def full_res_depths(out: dict, size) -> list[torch.Tensor]:

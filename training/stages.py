@@ -55,7 +55,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
         poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0])
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
                                  valid if use_flow else None)
-        if net_poses is not None:  # PoseNet learns the refined pose
+        if net_poses is not None:  # PoseNet learns the pose from the flow
             distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
             losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill
             losses["pose_distill"] = distill.detach()

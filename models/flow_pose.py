@@ -1,0 +1,155 @@
+"""The relative pose a flow implies, by geometry: no network, no depth for its rotation and direction.
+
+For a flow F (flow_tgt_src, pixels) with target pixels p and source pixels q = p + F(p), bearings
+b_t = K^-1 [p, 1] and b_s = K^-1 [q, 1] (unit length):
+
+1. rotation: the trimmed Kabsch fit R = argmin sum w ||R b_t - b_s||^2 (an SVD of sum w b_s b_t^T),
+   refitted ``iters`` times on the ``keep`` share of points it explains best. Indoor pairs a few
+   frames apart move a few centimetres against metres of depth, so the flow is mostly rotation and
+   the parallax biases R little;
+2. translation direction: the epipolar constraint t . (R b_t x b_s) = 0, linear in t given R, solved
+   by the smallest eigenvector of sum w c c^T, c = R b_t x b_s, trimmed the same way; its sign puts
+   the points in front of the camera;
+3. translation length (given a depth d, in d's units): s = argmin sum rho(|pi(K (R X + s t)) - q|),
+   X = d(p) K^-1 [p, 1], by Gauss-Newton on the one unknown (rho: Huber with ``huber_px``).
+
+On the synthetic ``quick`` set with SF-Net's flow this gives a rotation error of 0.56 deg and a
+translation direction error of 23 deg (medians), against F-PoseNet's 1.1 deg and 60-75 deg
+(RESULTS.md, "Diagnosis"). Everything runs under ``no_grad``: the pose is a constant for the losses.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["flow_pose"]
+
+
+def _trim(r: torch.Tensor, valid: torch.Tensor, keep: float) -> torch.Tensor:
+    """Weights (B, N): 1 on the ``keep`` share of the valid points with the smallest residual r."""
+    r = torch.where(valid, r, torch.full_like(r, float("inf")))
+    k = (valid.sum(1) * keep).long().clamp(min=1)
+    thr = r.sort(dim=1).values.gather(1, (k - 1)[:, None])
+    return (valid & (r <= thr)).to(r.dtype)
+
+
+def _so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """exp([w]_x) (B, 3, 3) of rotation vectors w (B, 3) (Rodrigues)."""
+    th = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / th
+    Kx = torch.zeros(*w.shape[:-1], 3, 3, dtype=w.dtype, device=w.device)
+    Kx[..., 0, 1], Kx[..., 0, 2], Kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    Kx = Kx - Kx.transpose(-1, -2)
+    th = th[..., None]
+    return torch.eye(3, dtype=w.dtype, device=w.device) + th.sin() * Kx + (1 - th.cos()) * Kx @ Kx
+
+
+def _kabsch(bt: torch.Tensor, bs: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """R (B, 3, 3), a rotation, minimising sum_n w_n ||R bt_n - bs_n||^2."""
+    M = torch.einsum("bn,bni,bnj->bij", w, bs, bt)
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.det(U @ Vh)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    return U @ D @ Vh
+
+
+@torch.no_grad()
+def flow_pose(
+    flow: torch.Tensor,
+    K: torch.Tensor,
+    depth: torch.Tensor | None = None,
+    valid: torch.Tensor | None = None,
+    stride: int = 2,
+    keep: float = 0.7,
+    iters: int = 5,
+    joint: int = 20,
+    huber_px: float = 1.0,
+) -> torch.Tensor:
+    """T_src_tgt (B, 4, 4) from a flow: rotation, translation direction, and with ``depth`` its length.
+
+    Args:
+        flow: (B, 2, H, W) flow_tgt_src in pixels.
+        K: (B, 3, 3) intrinsics in pixels.
+        depth: optional (B, 1, H, W) target depth; without it the translation has unit length.
+        valid: optional (B, 1, H, W) mask of the pixels whose flow may be used.
+        stride: every ``stride``-th pixel in x and y is used.
+        keep: the share of points each trimmed refit keeps.
+        iters: refits of the rotation and of the translation direction; Gauss-Newton steps of the length.
+        huber_px: the Huber threshold of the length's fit, pixels.
+    """
+    if flow.dim() != 4 or flow.shape[1] != 2:
+        raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
+    B, _, H, W = flow.shape
+    dt, dev = flow.dtype, flow.device
+    K = K.to(dt)
+    ys, xs = torch.meshgrid(torch.arange(0, H, stride, device=dev), torch.arange(0, W, stride, device=dev), indexing="ij")
+    ys, xs = ys.reshape(-1), xs.reshape(-1)
+    p = torch.stack([xs, ys], -1).to(dt).expand(B, -1, -1)  # (B, N, 2)
+    q = p + flow[:, :, ys, xs].transpose(1, 2)
+    ok = torch.isfinite(q).all(-1)
+    if valid is not None:
+        ok = ok & (valid[:, 0, ys, xs] > 0.5)
+    q = torch.where(ok[..., None], q, p)
+    K_inv = torch.linalg.inv(K)
+    ones = torch.ones_like(p[..., :1])
+    rays_t = torch.cat([p, ones], -1) @ K_inv.transpose(1, 2)  # (B, N, 3), z = 1
+    bt = torch.nn.functional.normalize(rays_t, dim=-1)
+    bs = torch.nn.functional.normalize(torch.cat([q, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
+
+    w = ok.to(dt)
+    for _ in range(iters):
+        R = _kabsch(bt, bs, w)
+        w = _trim((bt @ R.transpose(1, 2) - bs).norm(dim=-1), ok, keep)
+    # Translation direction given R, then R and t together: Gauss-Newton on the epipolar residuals
+    # r = t . (R b_t x b_s) over (dw, dt), R <- exp([dw]) R, t <- normalise(t + dt) (with dt . t = 0).
+    # Rotation about an image axis and translation along the other move a narrow view's pixels alike
+    # (the bas-relief ambiguity), so R and t are solved together, not in turn.
+    c = torch.linalg.cross(bt @ R.transpose(1, 2), bs, dim=-1)
+    w = ok.to(dt)
+    for _ in range(iters):
+        t = torch.linalg.eigh(torch.einsum("bn,bni,bnj->bij", w, c, c)).eigenvectors[..., 0]  # (B, 3)
+        w = _trim((c @ t[..., None])[..., 0].abs(), ok, keep)
+    for _ in range(joint):
+        Rbt = bt @ R.transpose(1, 2)
+        c = torch.linalg.cross(Rbt, bs, dim=-1)
+        r = (c @ t[..., None])[..., 0]
+        w = _trim(r.abs(), ok, keep)
+        # d r / d dw = (t . R b_t) b_s - (R b_t . b_s) t;  d r / d dt = c
+        J = torch.cat([(Rbt @ t[..., None]) * bs - (Rbt * bs).sum(-1, keepdim=True) * t[:, None, :], c], -1)
+        A = torch.einsum("bn,bni,bnj->bij", w, J, J)
+        scale = A.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None]
+        tt = torch.zeros_like(A)
+        tt[:, 3:, 3:] = t[:, :, None] * t[:, None, :]  # keeps dt . t = 0
+        A = A + scale * (tt + 1e-6 * torch.eye(6, dtype=dt, device=dev))
+        d = -torch.linalg.solve(A, torch.einsum("bn,bni,bn->bi", w, J, r))
+        R = _so3_exp(d[:, :3]) @ R
+        t = torch.nn.functional.normalize(t + d[:, 3:], dim=-1)
+    Rbt = bt @ R.transpose(1, 2)
+    # Sign: the depth z along b_s with z_s b_s = z_t R b_t + t is positive for most points.
+    a = torch.linalg.cross(bs, Rbt, dim=-1)
+    bb = torch.linalg.cross(bs, t[:, None, :].expand_as(bs), dim=-1)
+    z = -(a * bb).sum(-1) / (a * a).sum(-1).clamp_min(1e-12)
+    z = torch.where(w > 0, z, torch.full_like(z, float("nan")))
+    t = torch.where((z.nanmedian(dim=1).values < 0)[:, None], -t, t)
+
+    if depth is not None:
+        X = depth.to(dt)[:, 0, ys, xs][..., None] * rays_t  # (B, N, 3)
+        RX = X @ R.transpose(1, 2)
+        Kt = (K @ t[..., None])[..., 0]  # (B, 3)
+        s = torch.zeros(B, dtype=dt, device=dev)
+        for _ in range(max(iters, 1)):
+            P = (RX + s[:, None, None] * t[:, None, :]) @ K.transpose(1, 2)  # (B, N, 3)
+            z = P[..., 2:]
+            front = ok & (z[..., 0] > 1e-3)
+            z = z.clamp_min(1e-3)
+            r = P[..., :2] / z - q  # (B, N, 2)
+            J = (Kt[:, None, :2] * z - P[..., :2] * Kt[:, None, 2:]) / z ** 2  # d(pixel)/ds
+            rn = r.norm(dim=-1)
+            hw = torch.where(rn <= huber_px, torch.ones_like(rn), huber_px / rn.clamp_min(1e-12)) * front.to(dt)
+            num = (hw[..., None] * J * r).sum((1, 2))
+            den = (hw[..., None] * J * J).sum((1, 2)).clamp_min(1e-12)
+            s = s - num / den
+        t = t * s[:, None]
+    T = torch.eye(4, dtype=dt, device=dev).repeat(B, 1, 1)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    return T
