@@ -1,0 +1,73 @@
+"""models.flow_pose.flow_pose against the plain-torch rigid flow: the pose that made an exact flow is
+recovered (rotation, translation direction, and its length given the depth), masked pixels do not
+bend it, a pure rotation gets no translation, and stage 3 uses it with ``pose.source: flow``."""
+import math
+
+import torch
+
+from kernels.reference import rigid_flow_ref
+from models.flow_pose import flow_pose
+from models.transforms import pose_vec_to_mat
+
+
+def _case(B=3, H=37, W=51, dtype=torch.float64, seed=0, t_scale=0.05):
+    g = torch.Generator().manual_seed(seed)
+    depth = 1.5 + 3 * torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    K = torch.tensor([[41.0, 0.0, 25.3], [0, 43.0, 18.1], [0, 0, 1]], dtype=dtype).expand(B, 3, 3)
+    T = pose_vec_to_mat(0.03 * torch.randn(B, 3, generator=g, dtype=dtype), t_scale * torch.randn(B, 3, generator=g, dtype=dtype))
+    return depth, K, T, rigid_flow_ref(depth, K, T)[0]
+
+
+def _rot_deg(A, B):
+    cos = ((A[:, :3, :3].transpose(1, 2) @ B[:, :3, :3]).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+    return torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+
+
+def test_recovers_the_pose_of_an_exact_flow():
+    depth, K, T, flow = _case()
+    est = flow_pose(flow, K, depth, stride=1)
+    assert _rot_deg(est, T).max() < 1e-3
+    torch.testing.assert_close(est[:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-6)
+    # without the depth: the direction only, unit length
+    unit = flow_pose(flow, K)
+    torch.testing.assert_close(unit[:, :3, 3], T[:, :3, 3] / T[:, :3, 3].norm(dim=1, keepdim=True), rtol=0, atol=1e-5)
+    # the joint (R, t) fit is what removes the bas-relief bias of the rotation-only (Kabsch) fit
+    assert _rot_deg(flow_pose(flow, K, depth, joint=0), T).max() > 10 * _rot_deg(est, T).max()
+
+
+def test_masked_pixels_do_not_bend_it_and_the_depth_scale_carries_over():
+    depth, K, T, flow = _case(seed=1)
+    bad = flow.clone()
+    valid = torch.ones_like(depth)
+    bad[:, :, :9] += 20.0 * torch.randn_like(bad[:, :, :9])
+    valid[:, :, :9] = 0
+    est = flow_pose(bad, K, 2.0 * depth, valid=valid)
+    assert _rot_deg(est, T).max() < 1e-3
+    torch.testing.assert_close(est[:, :3, 3], 2.0 * T[:, :3, 3], rtol=0, atol=1e-5)  # in the depth's units
+
+
+def test_pure_rotation_has_no_translation_and_float32_works():
+    depth, K, T, _ = _case(B=2, H=29, W=41, dtype=torch.float32, seed=2)
+    T[:, :3, 3] = 0
+    flow = rigid_flow_ref(depth, K, T)[0]
+    est = flow_pose(flow, K, depth)
+    assert est.dtype == torch.float32
+    assert _rot_deg(est, T).max() < 0.05
+    assert est[:, :3, 3].norm(dim=1).max() < 1e-3 * depth.mean()
+
+
+def test_stage3_uses_it_and_posenet_learns_it():
+    from configs import load_config
+    from training.networks import stage3_poses
+
+    depth, K, T, flow = _case(B=2, seed=3)
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow"])
+
+    def posenet(tgt, src, flow):  # a stand-in PoseNet: the identity pose
+        return {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
+
+    batch = {"image_tgt": torch.zeros(2, 3, *depth.shape[-2:], dtype=depth.dtype),
+             "images_src": torch.zeros(2, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    poses, net = stage3_poses(cfg, posenet, batch, [flow], depth)
+    assert _rot_deg(poses[0], T).max() < 1e-3 and math.isclose(float(net[0][0, 0, 0]), 1.0)
+    torch.testing.assert_close(poses[0][:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-5)
