@@ -95,6 +95,7 @@ class PoseConfig:
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
     source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth)
+    flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
 
 
@@ -196,6 +197,7 @@ CHOICES = {
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
     "pose.source": ("net", "flow", "gt"),
+    "pose.flow_length": ("parallax", "depth"),
     "filter.method": ("parallax", "homography"),
     "eval.crop": ("none", "nyu", "garg"),
 }

@@ -10,7 +10,9 @@ b_t = K^-1 [p, 1] and b_s = K^-1 [q, 1] (unit length):
 2. translation direction: the epipolar constraint t . (R b_t x b_s) = 0, linear in t given R, solved
    by the smallest eigenvector of sum w c c^T, c = R b_t x b_s, trimmed the same way; its sign puts
    the points in front of the camera;
-3. translation length (given a depth d, in d's units): s = argmin sum rho(|pi(K (R X + s t)) - q|),
+3. translation length, without a depth (``length="parallax"``): the least-squares ratio of the flow
+   the rotation leaves to the flow of a unit translation at unit depth, i.e. in units of the mean
+   inverse depth (a DepthNet normalised to mean disparity 1); or given a depth d, in d's units: s = argmin sum rho(|pi(K (R X + s t)) - q|),
    X = d(p) K^-1 [p, 1], by Gauss-Newton on the one unknown (rho: Huber with ``huber_px``).
 
 On the synthetic ``quick`` set with SF-Net's flow this gives a rotation error of 0.56 deg and a
@@ -63,6 +65,7 @@ def flow_pose(
     iters: int = 5,
     joint: int = 20,
     huber_px: float = 1.0,
+    length: str = "unit",
 ) -> torch.Tensor:
     """T_src_tgt (B, 4, 4) from a flow: rotation, translation direction, and with ``depth`` its length.
 
@@ -75,6 +78,8 @@ def flow_pose(
         keep: the share of points each trimmed refit keeps.
         iters: refits of the rotation and of the translation direction; Gauss-Newton steps of the length.
         huber_px: the Huber threshold of the length's fit, pixels.
+        length: without ``depth``, ``unit`` (a unit translation) or ``parallax`` (the translation in
+            units of the mean inverse depth, from the flow the rotation leaves; no depth involved).
     """
     if flow.dim() != 4 or flow.shape[1] != 2:
         raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
@@ -131,6 +136,18 @@ def flow_pose(
     z = torch.where(w > 0, z, torch.full_like(z, float("nan")))
     t = torch.where((z.nanmedian(dim=1).values < 0)[:, None], -t, t)
 
+    if depth is None and length == "parallax":
+        # The flow left after the rotation, against the flow of a unit translation at unit depth:
+        # their least-squares ratio is the translation in units of the pixels' mean inverse depth,
+        # the units of a DepthNet normalised to mean disparity 1 (depth.normalize: mean_disp).
+        P1 = rays_t @ R.transpose(1, 2) @ K.transpose(1, 2)
+        Pt = P1 + (K @ t[..., None])[..., 0][:, None, :]
+        rot = P1[..., :2] / P1[..., 2:].clamp_min(1e-6)
+        g = Pt[..., :2] / Pt[..., 2:].clamp_min(1e-6) - rot
+        u = q - rot
+        wq = w * (P1[..., 2] > 1e-6).to(dt) * (Pt[..., 2] > 1e-6).to(dt)
+        s = (wq[..., None] * u * g).sum((1, 2)) / (wq[..., None] * g * g).sum((1, 2)).clamp_min(1e-12)
+        t = t * s.clamp_min(0)[:, None]
     if depth is not None:
         X = depth.to(dt)[:, 0, ys, xs][..., None] * rays_t  # (B, N, 3)
         RX = X @ R.transpose(1, 2)

@@ -157,7 +157,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     from models.pose_solver import solve_pose
 
     depth = depth.detach()
-    init = ([flow_pose(f, batch["K"], depth) for f in flows] if cfg.pose.source == "flow"
+    by_depth = cfg.pose.flow_length == "depth"
+    init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
+            if cfg.pose.source == "flow"
             else [T.detach() for T in poses])
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine) for f, T in zip(flows, init)]
