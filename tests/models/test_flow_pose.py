@@ -46,6 +46,21 @@ def test_masked_pixels_do_not_bend_it_and_the_depth_scale_carries_over():
     torch.testing.assert_close(est[:, :3, 3], 2.0 * T[:, :3, 3], rtol=0, atol=1e-5)  # in the depth's units
 
 
+def test_parallax_length_is_in_units_of_the_mean_inverse_depth():
+    """Without a depth, the length is the parallax's: the translation over the depth, so it doubles
+    with the translation, halves with the depth, and is near |t| mean(1 / depth)."""
+    depth, K, T, flow = _case(seed=4)
+    length = flow_pose(flow, K, length="parallax")[:, :3, 3].norm(dim=1)
+    T2 = T.clone()
+    T2[:, :3, 3] *= 2
+    torch.testing.assert_close(flow_pose(rigid_flow_ref(depth, K, T2)[0], K, length="parallax")[:, :3, 3].norm(dim=1),
+                               2 * length, rtol=0.05, atol=0)
+    torch.testing.assert_close(flow_pose(rigid_flow_ref(2 * depth, K, T)[0], K, length="parallax")[:, :3, 3].norm(dim=1),
+                               length / 2, rtol=0.05, atol=0)
+    expected = T[:, :3, 3].norm(dim=1) * (1 / depth).mean((1, 2, 3))
+    assert ((length - expected).abs() / expected).max() < 0.4
+
+
 def test_pure_rotation_has_no_translation_and_float32_works():
     depth, K, T, _ = _case(B=2, H=29, W=41, dtype=torch.float32, seed=2)
     T[:, :3, 3] = 0
@@ -61,7 +76,7 @@ def test_stage3_uses_it_and_posenet_learns_it():
     from training.networks import stage3_poses
 
     depth, K, T, flow = _case(B=2, seed=3)
-    cfg = load_config("configs/tiny.yaml", ["pose.source=flow"])
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow", "pose.flow_length=depth"])
 
     def posenet(tgt, src, flow):  # a stand-in PoseNet: the identity pose
         return {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
