@@ -141,11 +141,12 @@ def flow_pose(
         # their least-squares ratio is the translation in units of the pixels' mean inverse depth,
         # the units of a DepthNet normalised to mean disparity 1 (depth.normalize: mean_disp).
         P1 = rays_t @ R.transpose(1, 2) @ K.transpose(1, 2)
-        Pt = P1 + (K @ t[..., None])[..., 0][:, None, :]
-        rot = P1[..., :2] / P1[..., 2:].clamp_min(1e-6)
-        g = Pt[..., :2] / Pt[..., 2:].clamp_min(1e-6) - rot
+        z1 = P1[..., 2:].clamp_min(1e-6)
+        rot = P1[..., :2] / z1
+        Kt = (K @ t[..., None])[..., 0][:, None, :]
+        g = (Kt[..., :2] * z1 - P1[..., :2] * Kt[..., 2:]) / z1 ** 2  # d pixel / d (length / depth)
         u = q - rot
-        wq = w * (P1[..., 2] > 1e-6).to(dt) * (Pt[..., 2] > 1e-6).to(dt)
+        wq = w * (P1[..., 2] > 1e-6).to(dt)
         s = (wq[..., None] * u * g).sum((1, 2)) / (wq[..., None] * g * g).sum((1, 2)).clamp_min(1e-12)
         t = t * s.clamp_min(0)[:, None]
     if depth is not None:
