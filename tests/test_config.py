@@ -140,7 +140,7 @@ def test_old_checkpoints_load_with_their_saved_models(tmp_path):
 
 def test_upper_bounds():
     """``UPPER_BOUNDS``: the value at or past the bound is refused (the lower bounds are tested for every
-    key in tests/reliability/test_hostile.py), one just inside is kept."""
+    key in tests/reliability/test_hostile_cli.py), one just inside is kept."""
     from configs import UPPER_BOUNDS, DataConfig
 
     assert set(UPPER_BOUNDS) == {DataConfig}

@@ -1,5 +1,6 @@
 """Helpers shared by the reliability tests: comparisons that respect NaN, subprocess runs of the
-scripts, the user-error criterion, and the tiny synthetic set generated once per session."""
+scripts, the user-error criterion, the tiny synthetic set generated once per session, and a
+one-line file edit."""
 from __future__ import annotations
 
 import os
@@ -118,6 +119,13 @@ def tiny_dataset(base: Path) -> Path:
         synthetic.generate("tiny", 0, out, device="cpu", progress=False)
     return out
 
+
+
+def edit_line(path: Path, line: int, text: str) -> None:
+    """Replace line ``line`` (0-based) of the text file ``path`` with ``text``."""
+    lines = path.read_text().splitlines()
+    lines[line] = text
+    path.write_text("\n".join(lines) + "\n")
 
 # ----------------------------------------------------------------------------------------------
 # training runs
