@@ -126,6 +126,59 @@ def test_ground_truth_teacher_diagnostic(tiny_set, tmp_path):
         torch.testing.assert_close(flows_h[s] * valid_h[s], flows[s] * valid_h[s])
 
 
+def _tum_sequence_with_holes(root, n=12, hole_fraction=0.3):
+    """A TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt, 640x480 PNGs, depth x5000) of a
+    camera sliding 1 cm a frame along x past a textured wall 2 m away; ``hole_fraction`` of every
+    depth map, and a block of it, read 0 (no measurement), as a real sensor's do."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    texture = cv2.resize(rng.integers(0, 256, (60, 90, 3), dtype=np.uint8), (720, 480), interpolation=cv2.INTER_CUBIC)
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    t0, rgb_lines, dep_lines, gt_lines = 1305031102.0, [], [], []
+    for i in range(n):
+        t = t0 + i / 30
+        shift = round(525.0 * 0.01 * i / 2.0)  # fx * tx / Z pixels
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), texture[:, shift:shift + 640])
+        depth = np.full((480, 640), 2.0 * 5000, np.uint16)
+        depth[rng.random((480, 640)) < hole_fraction] = 0
+        depth[100:220, 200:360] = 0
+        cv2.imwrite(str(root / "depth" / f"{t + 0.004:.6f}.png"), depth)
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        dep_lines.append(f"{t + 0.004:.6f} depth/{t + 0.004:.6f}.png")
+    for t in np.arange(t0 - 0.05, t0 + n / 30 + 0.05, 0.01):
+        gt_lines.append(f"{t:.4f} {0.3 * (t - t0):.9f} 0 0 0 0 0 1")
+    (root / "rgb.txt").write_text("# color images\n" + "\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("# depth maps\n" + "\n".join(dep_lines) + "\n")
+    (root / "groundtruth.txt").write_text("# ground truth trajectory\n" + "\n".join(gt_lines) + "\n")
+    return root
+
+
+def test_flow_gt_on_depth_with_holes_trains(tmp_path):
+    """supervision: flow_gt on a TUM-like sequence whose depth has holes trains through (exit 0, no
+    traceback): the ground-truth flow is masked where the depth is 0, so the berHu flow loss and the
+    total loss logged at every step are finite and the holes do not dominate the flow term."""
+    root = _tum_sequence_with_holes(tmp_path / "tum_holes")
+    out = tmp_path / "run"
+    argv = ["--config", "configs/tiny.yaml", "--config", "configs/diagnostic/oracle_gtflow_fposenet.yaml",
+            "--out", str(out), "--no-eval", "--set", "data.dataset=tum", "--set", f"data.root={root}",
+            "--set", f"data.cache_dir={tmp_path / 'cache'}", "--set", "data.height=32", "--set", "data.width=32",
+            "--set", "stage3.steps=2", "--set", "stage3.log_every=1", "--set", "stage3.vis_every=100000"]
+    assert train.main(argv) == 0
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    stage3 = [r for r in records if r.get("stage") == "stage3" and "train/flow" in r]
+    assert [r["step"] for r in stage3] == [1, 2]  # a non-finite loss would have skipped its step
+    for r in stage3:
+        assert torch.isfinite(torch.tensor(r["train/flow"])) and r["train/flow"] > 0, r
+        # masked: about 0.17 here; with the holes' flow left in (backprojected from the camera
+        # centre) the berHu term is about 110, still finite, so the bound is what tells them apart
+        assert r["train/flow"] < 5, r
+        assert torch.isfinite(torch.tensor(r["train/loss"])), r
+    assert torch.load(out / "stage3.pt", weights_only=True)["step"] == 2
+
+
 @pytest.mark.parametrize("normalize", ["mean_disp", "mean", "none"])
 def test_true_poses_match_normalised_depth(normalize):
     """pose.source: gt scales the true translation into the units of DepthNet's normalised depth, so
