@@ -168,7 +168,7 @@ def test_inductor_build_matches_eager_and_reference(device, tmp_path, monkeypatc
             assert_close(a, e, name=f"compiled vs {other}, item {k}")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the lead runs it on the GPU)")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("op", kernels.__all__)
 def test_op_under_cuda_graph_capture(op):
     fn, inputs, wrt = _case(op, "cuda")
