@@ -9,7 +9,7 @@ that take the most time per call. This is the diagnosis that goes with ``bench/`
     ncu ... python bench/profile_ops.py --iters 1 --no-profile       # the ops alone, for ncu
     python bench/profile_ops.py --ncu-summary ncu.csv                  # one line per kernel of ncu's CSV
 
-``bench/gpu_sitting.sh a`` runs ncu with the metrics of ``NCU_METRICS`` over every Warp kernel.
+``bench/gpu_bench.sh a`` runs ncu with the metrics of ``NCU_METRICS`` over every Warp kernel.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 Warp generates each module's CUDA source and compiles it with its bundled NVRTC (no GPU or driver
 needed) to PTX for ``--arch``; the local ``ptxas -v`` then reports per kernel (float32 and float64
 overloads) what decides occupancy: registers per thread, spill stores/loads, static shared memory.
-This is how a kernel change is checked for register pressure before a GPU lease.
+This is how a kernel change is checked for register pressure before it is measured on a GPU.
 
     PYTHONPATH=. python bench/ptxas_report.py                   # every kernel of kernels/
     PYTHONPATH=. python bench/ptxas_report.py --only cspn_bwd   # kernels whose name contains this

@@ -130,7 +130,7 @@ PRESETS: dict[str, Preset] = {
     "quick": Preset(height=96, width=128, n_sequences=8, n_frames=40, n_val=2),
     # GPU training at the paper's 192x256: 7200 frames, render with device="cuda"
     "full": Preset(height=192, width=256, n_sequences=48, n_frames=150, n_val=6),
-    # a smaller GPU set at 192x256 (1920 frames) for runs that must fit a short GPU lease
+    # a smaller GPU set at 192x256 (1920 frames) for GPU runs of a few minutes
     "medium": Preset(height=192, width=256, n_sequences=24, n_frames=80, n_val=4),
 }
 NOISE_SIGMA = 2.0 / 255.0

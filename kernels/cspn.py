@@ -72,7 +72,7 @@ STEPS_PER_LAUNCH = 2
 # 640 threads) or 4 (320 threads, twice the registers per thread). Module settings read at call time
 # (each geometry is its own pair of Warp modules, built on first use); the backward takes the
 # geometry the forward call saw. H100, 8x192x256, 16 steps, graph-replayed
-# (results/gpu_sitting_h100_s4/cspn_tiles.log): 2 pixels fwd 0.201 / bwd 0.499 ms, 4 pixels 0.156 /
+# (H100, `bench/gpu_bench.sh t`): 2 pixels fwd 0.201 / bwd 0.499 ms, 4 pixels 0.156 /
 # 0.632 ms, so the forward runs 4 and the backward 2. (Stepping two channels per pass, one barrier
 # per step for both, was measured slower on an H200 and reverted: fwd 0.149 -> 0.190, bwd 0.466 ->
 # 0.489 ms, fwd + bwd 0.611 -> 0.675 ms; bench/results/profiles/h200_cspn_tiles_8x192x256.log, the

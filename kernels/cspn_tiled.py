@@ -78,12 +78,12 @@ Performance notes (the paper's size B = 8, C = 2, 192 x 256, float32, S = 16 ste
   forward 37.7-43.2 us and backward 87.4 and 122.2 us per launch, about 30 % occupancy for both
   and the warps stalled mostly on loads and barriers: the kernels run 4-6x slower than their loads
   predict. 2 pixels per thread (above) doubles the warps: graph-replayed on an H100
-  (``results/gpu_sitting_h100_s4/cspn_tiles.log``) the backward went 0.632 -> 0.499 ms and the
+  (H100, ``bench/gpu_bench.sh t``) the backward went 0.632 -> 0.499 ms and the
   forward 0.156 -> 0.201 ms (16 steps, 8x192x256), fwd + bwd 0.786 -> 0.695 ms; so the forward runs
   4 and the backward 2 (estimated 0.655 ms, measured 0.653 ms in
   ``bench/results/nvidia-h100-80gb-hbm3_20261212-212139.json``; ``bench/bench_cspn.py --tiles``
   times every pairing in one process).
-  ``bench/gpu_sitting.sh a`` records ncu's per-instruction stall counters of both kernels.
+  ``bench/gpu_bench.sh a`` records ncu's per-instruction stall counters of both kernels.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's ablation (Table 2) and flow comparison (Table 4) on the GPU, on the `medium` synthetic set
-# (192x256), sized for a short GPU lease. Runs live in /tmp/ablation on the machine between calls.
+# (192x256), sized for a few minutes of one GPU. Runs live in /tmp/ablation on the machine between calls.
 #   phase sfnet : render the set, match seeds, train the two SF-Nets (with / without propagation) + filter
 #   phase depth : the six Table-2 rows' stage 3 (concurrently, sharing the SF-Nets), then evaluation
 #   phase figs  : pictures and the summary into $OUT

@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
-# The measuring of one GPU sitting, in calls of at most 10 minutes each (results under $OUT); each
+# The GPU measurements, in calls of at most 10 minutes each (results under $OUT); each
 # part's timeouts add up to less than that.
 # On the lent machine, after the three .wpc transfers (see README):
-#   bash bench/gpu_sitting.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
+#   bash bench/gpu_bench.sh a : the op tests on the GPU ($TESTS, default tests/kernels, incl. the
 #        CUDA-graph capture tests, within $TESTS_S), per-op kernel/host profiles (bench/profile_ops.py),
 #        ncu counters of every Warp kernel, and ncu's full sections and per-instruction stall
 #        counters of the tiled CSPN kernels
-#   bash bench/gpu_sitting.sh b : bench_all (every op, three sizes, the training step eager and
+#   bash bench/gpu_bench.sh b : bench_all (every op, three sizes, the training step eager and
 #        graph-replayed; $BENCH_ARGS narrows it); MOVINGINDOOR_CSPN_{FWD,BWD}_BLOCKS pass through to it
-#   bash bench/gpu_sitting.sh c : for a short sitting (then part b with $BENCH_ARGS): the GPU tests of
+#   bash bench/gpu_bench.sh c : for a short run (then part b with $BENCH_ARGS): the GPU tests of
 #        $TESTS within $TESTS_S, the host time of eager op calls (bench_host.py), then part t
 #        (NO_TILES=1 skips it)
-#   bash bench/gpu_sitting.sh t : the CSPN tile geometries compared (forward / backward pixels per
+#   bash bench/gpu_bench.sh t : the CSPN tile geometries compared (forward / backward pixels per
 #        thread, $CSPN_SIZES), with SWEEP=1 also the launch-bounds settings (blocks per SM)
 set -uo pipefail
 W=$(cat /tmp/wp/WHEEL_NAME)
