@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import torch
 
+from .transforms import axis_angle_to_matrix
+
 __all__ = ["flow_pose"]
 
 
@@ -32,17 +34,6 @@ def _trim(r: torch.Tensor, valid: torch.Tensor, keep: float) -> torch.Tensor:
     k = (valid.sum(1) * keep).long().clamp(min=1)
     thr = r.sort(dim=1).values.gather(1, (k - 1)[:, None])
     return (valid & (r <= thr)).to(r.dtype)
-
-
-def _so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """exp([w]_x) (B, 3, 3) of rotation vectors w (B, 3) (Rodrigues)."""
-    th = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    k = w / th
-    Kx = torch.zeros(*w.shape[:-1], 3, 3, dtype=w.dtype, device=w.device)
-    Kx[..., 0, 1], Kx[..., 0, 2], Kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    Kx = Kx - Kx.transpose(-1, -2)
-    th = th[..., None]
-    return torch.eye(3, dtype=w.dtype, device=w.device) + th.sin() * Kx + (1 - th.cos()) * Kx @ Kx
 
 
 def _kabsch(bt: torch.Tensor, bs: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -126,7 +117,7 @@ def flow_pose(
         tt[:, 3:, 3:] = t[:, :, None] * t[:, None, :]  # keeps dt . t = 0
         A = A + scale * (tt + 1e-6 * torch.eye(6, dtype=dt, device=dev))
         d = -torch.linalg.solve(A, torch.einsum("bn,bni,bn->bi", w, J, r))
-        R = _so3_exp(d[:, :3]) @ R
+        R = axis_angle_to_matrix(d[:, :3]) @ R
         t = torch.nn.functional.normalize(t + d[:, 3:], dim=-1)
     Rbt = bt @ R.transpose(1, 2)
     # Sign: the depth z along b_s with z_s b_s = z_t R b_t + t is positive for most points.
