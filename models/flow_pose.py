@@ -8,16 +8,22 @@ b_t = K^-1 [p, 1] and b_s = K^-1 [q, 1] (unit length):
    frames apart move a few centimetres against metres of depth, so the flow is mostly rotation and
    the parallax biases R little;
 2. translation direction: the epipolar constraint t . (R b_t x b_s) = 0, linear in t given R, solved
-   by the smallest eigenvector of sum w c c^T, c = R b_t x b_s, trimmed the same way; its sign puts
-   the points in front of the camera;
+   by the smallest eigenvector of sum w c c^T, c = R b_t x b_s, trimmed the same way; then R and t
+   together by undamped, trimmed Gauss-Newton on the epipolar residuals, from that direction and from
+   seven fixed ones (the best after a third of the steps goes on); its sign puts the points in front
+   of the camera. A room is a few planes, and on planes a rotation about an image axis and a
+   translation along the other move the pixels almost alike (the bas-relief ambiguity): the residuals
+   have a flat valley with more than one minimum, where a damped or single-start fit stops short;
 3. translation length, without a depth (``length="parallax"``): the least-squares ratio of the flow
    the rotation leaves to the flow of a unit translation at unit depth, i.e. in units of the mean
    inverse depth (a DepthNet normalised to mean disparity 1); or given a depth d, in d's units: s = argmin sum rho(|pi(K (R X + s t)) - q|),
    X = d(p) K^-1 [p, 1], by Gauss-Newton on the one unknown (rho: Huber with ``huber_px``).
 
-On the synthetic ``quick`` set with SF-Net's flow this gives a rotation error of 0.56 deg and a
-translation direction error of 23 deg (medians), against F-PoseNet's 1.1 deg and 60-75 deg
-(RESULTS.md, "Diagnosis"). Everything runs under ``no_grad``: the pose is a constant for the losses.
+On the exact rigid flows of the synthetic ``quick`` set's training pairs the pose is recovered to
+0.005 deg (median); with SF-Net's flow (about 1 px of error there) the rotation is off by 0.8 deg
+and the direction by 50 deg, as with 0.3 px of white noise on the exact flow (0.7 deg): on these
+pairs the flow's error, not the solver, sets the limit (RESULTS.md, "Diagnosis"). Everything runs
+under ``no_grad``: the pose is a constant for the losses.
 """
 from __future__ import annotations
 
@@ -43,6 +49,69 @@ def _kabsch(bt: torch.Tensor, bs: torch.Tensor, w: torch.Tensor) -> torch.Tensor
     d = torch.det(U @ Vh)
     D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
     return U @ D @ Vh
+
+
+# Starting directions of the joint fit besides the linear solution: the axes and the diagonals.
+_STARTS = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]],
+                       dtype=torch.float64)
+
+
+def _tangent(t: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 2): an orthonormal basis of the plane normal to the unit vectors t (..., 3)."""
+    a = torch.zeros_like(t)
+    a[..., 0] = (t[..., 0].abs() < 0.9).to(t.dtype)
+    a[..., 1] = 1 - a[..., 0]
+    e1 = torch.nn.functional.normalize(torch.linalg.cross(t, a, dim=-1), dim=-1)
+    return torch.stack([e1, torch.linalg.cross(t, e1, dim=-1)], -1)
+
+
+def _epipolar(R, t, bt, bs):
+    """The epipolar residuals t . (R b_t x b_s) (B, N) and their Jacobian (B, N, 5) in (dw, dt):
+    R <- exp([dw]) R, t <- normalise(t + E dt) with E the tangent basis of t (dt has 2 entries)."""
+    Rbt = bt @ R.transpose(1, 2)
+    c = torch.linalg.cross(Rbt, bs, dim=-1)
+    r = (c @ t[..., None])[..., 0]
+    # d r / d dw = (t . R b_t) b_s - (R b_t . b_s) t;  d r / d dt = c E
+    J = torch.cat([(Rbt @ t[..., None]) * bs - (Rbt * bs).sum(-1, keepdim=True) * t[:, None, :],
+                   c @ _tangent(t)], -1)
+    return r, J
+
+
+def _gauss_newton(R, t, bt, bs, ok, keep, iters):
+    """``iters`` trimmed Gauss-Newton steps of the epipolar residuals; returns R, t and the trimmed
+    mean squared residual. Undamped: on a room's few planes the rotation-translation valley is so flat
+    that any fixed damping stops the steps short of the minimum."""
+    for _ in range(iters):
+        r, J = _epipolar(R, t, bt, bs)
+        w = _trim(r.abs(), ok, keep)
+        A = torch.einsum("bn,bni,bnj->bij", w, J, J)
+        eps = torch.finfo(A.dtype).eps
+        A = A + (eps * A.diagonal(dim1=1, dim2=2).amax(-1) + 1e-30)[:, None, None] * torch.eye(5, dtype=A.dtype, device=A.device)
+        d = -torch.linalg.solve(A, torch.einsum("bn,bni,bn->bi", w, J, r))
+        # at most 0.1 rad of rotation a step: a pure rotation leaves the direction free (A nearly singular)
+        d = d * (0.1 / d[:, :3].norm(dim=1, keepdim=True).clamp_min(0.1))
+        R = axis_angle_to_matrix(d[:, :3]) @ R
+        t = torch.nn.functional.normalize(t + (_tangent(t) @ d[:, 3:, None])[..., 0], dim=-1)
+    r = _epipolar(R, t, bt, bs)[0]
+    w = _trim(r.abs(), ok, keep)
+    return R, t, (w * r * r).sum(1) / w.sum(1).clamp_min(1)
+
+
+def _joint_fit(R, t, bt, bs, ok, keep, iters):
+    """R and t together, from the rotation R and the linear direction t and from the rotation with
+    each of the directions in _STARTS (the valley has more than one minimum): the fit with the smallest
+    trimmed residual after a third of the steps wins and takes the rest. All starts run as one batch."""
+    if iters <= 0:
+        return R, t
+    B, N = ok.shape
+    starts = _STARTS.to(t)
+    starts = torch.nn.functional.normalize(starts, dim=-1)
+    S = 1 + len(starts)
+    t0 = torch.cat([t[:, None], starts.expand(B, -1, -1)], 1).reshape(B * S, 3)
+    rep = lambda x: x[:, None].expand(B, S, *x.shape[1:]).reshape(B * S, *x.shape[1:])
+    Rs, ts, cost = _gauss_newton(rep(R), t0, rep(bt), rep(bs), rep(ok), keep, max(2, iters // 3))
+    best = cost.reshape(B, S).argmin(1) + torch.arange(B, device=ok.device) * S
+    return _gauss_newton(Rs[best], ts[best], bt, bs, ok, keep, iters)[:2]
 
 
 @torch.no_grad()
@@ -104,21 +173,8 @@ def flow_pose(
     for _ in range(iters):
         t = torch.linalg.eigh(torch.einsum("bn,bni,bnj->bij", w, c, c)).eigenvectors[..., 0]  # (B, 3)
         w = _trim((c @ t[..., None])[..., 0].abs(), ok, keep)
-    for _ in range(joint):
-        Rbt = bt @ R.transpose(1, 2)
-        c = torch.linalg.cross(Rbt, bs, dim=-1)
-        r = (c @ t[..., None])[..., 0]
-        w = _trim(r.abs(), ok, keep)
-        # d r / d dw = (t . R b_t) b_s - (R b_t . b_s) t;  d r / d dt = c
-        J = torch.cat([(Rbt @ t[..., None]) * bs - (Rbt * bs).sum(-1, keepdim=True) * t[:, None, :], c], -1)
-        A = torch.einsum("bn,bni,bnj->bij", w, J, J)
-        scale = A.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None]
-        tt = torch.zeros_like(A)
-        tt[:, 3:, 3:] = t[:, :, None] * t[:, None, :]  # keeps dt . t = 0
-        A = A + scale * (tt + 1e-6 * torch.eye(6, dtype=dt, device=dev))
-        d = -torch.linalg.solve(A, torch.einsum("bn,bni,bn->bi", w, J, r))
-        R = axis_angle_to_matrix(d[:, :3]) @ R
-        t = torch.nn.functional.normalize(t + d[:, 3:], dim=-1)
+    R, t = _joint_fit(R, t, bt, bs, ok, keep, joint)
+    w = _trim(_epipolar(R, t, bt, bs)[0].abs(), ok, keep)
     Rbt = bt @ R.transpose(1, 2)
     # Sign: the depth z along b_s with z_s b_s = z_t R b_t + t is positive for most points.
     a = torch.linalg.cross(bs, Rbt, dim=-1)

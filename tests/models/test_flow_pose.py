@@ -86,3 +86,40 @@ def test_stage3_uses_it_and_posenet_learns_it():
     poses, net = stage3_poses(cfg, posenet, batch, [flow], depth)
     assert _rot_deg(poses[0], T).max() < 1e-3 and math.isclose(float(net[0][0, 0, 0]), 1.0)
     torch.testing.assert_close(poses[0][:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-5)
+
+
+def _room(B=4, H=48, W=64, seed=5):
+    """A box room seen from inside (back wall, side walls, floor, ceiling: five planes), NYU-like
+    intrinsics, handheld motion of adjacent frames (3-4 deg of turn, 3-5 cm of travel): the case where
+    rotation and translation trade off along a flat valley of the epipolar residuals."""
+    dt = torch.float64
+    g = torch.Generator().manual_seed(seed)
+    f = 0.81 * W
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=dt).expand(B, 3, 3)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=dt), torch.arange(W, dtype=dt), indexing="ij")
+    ray = torch.stack([(xs - K[0, 0, 2]) / f, (ys - K[0, 1, 2]) / f, torch.ones_like(xs)])  # z = 1
+    depth = []
+    for _ in range(B):
+        back, left, right, floor, ceil = (torch.tensor([3.0, -1.6, 1.6, 1.2, -1.1], dtype=dt)
+                                          + torch.tensor([1.5, 0.5, 0.5, 0.3, 0.3], dtype=dt) * torch.rand(5, generator=g, dtype=dt)).tolist()
+        z = torch.full_like(xs, float(back))
+        for axis, d in ((0, left), (0, right), (1, floor), (1, ceil)):
+            hit = d / ray[axis]
+            z = torch.where((hit > 0) & (hit < z), hit, z)
+        depth.append(z)
+    depth = torch.stack(depth)[:, None]
+    rot = torch.deg2rad(torch.tensor(3.5, dtype=dt)) * torch.nn.functional.normalize(
+        torch.tensor([0.2, 1.0, 0.1], dtype=dt) + 0.3 * torch.randn(B, 3, generator=g, dtype=dt), dim=1)
+    tra = 0.04 * torch.nn.functional.normalize(torch.tensor([1.0, 0.1, 0.5], dtype=dt) + 0.5 * torch.randn(B, 3, generator=g, dtype=dt), dim=1)
+    T = pose_vec_to_mat(rot, tra)
+    return depth, K, T, rigid_flow_ref(depth, K, T)[0]
+
+
+def test_recovers_the_pose_in_a_planar_room():
+    """A room's few planes make the rotation-translation valley flat; the joint fit must still reach its
+    minimum (a damped or single-start fit stops 0.2-1 deg and tens of degrees of direction short)."""
+    depth, K, T, flow = _room()
+    est = flow_pose(flow, K)
+    assert _rot_deg(est, T).max() < 0.01
+    cos = torch.nn.functional.cosine_similarity(est[:, :3, 3], T[:, :3, 3], dim=1)
+    assert torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).max() < 0.5
