@@ -1,0 +1,119 @@
+"""How well the two-view geometry of one pair fixes its pose, and what a pose error does to the depth
+the flow then implies (RESULTS.md, "Diagnosis").
+
+On the training pairs of a run's dataset that translate, models/flow_pose.py's pose from: the exact
+rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, and the
+refined SIFT seeds alone. For each: the rotation and translation-direction errors (medians), and the
+slope of the log depth triangulated from the run's SF-Net flow with that pose against the true log
+depth (median over pairs; 1 = the right relief, 0 = flat, negative = inside out).
+
+    python scripts/flow_pose_limits.py --run runs/quick [--every 2]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+class _LocalRuntime:
+    is_main, world_size, rank, device = True, 1, 0, torch.device("cpu")
+
+    @staticmethod
+    def barrier():
+        pass
+
+
+def _errors(T_est: torch.Tensor, T: torch.Tensor) -> tuple[float, float]:
+    R = T_est[:, :3, :3].transpose(1, 2) @ T[:, :3, :3]
+    rot = torch.rad2deg(torch.acos(((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
+    cos = torch.nn.functional.cosine_similarity(T_est[:, :3, 3], T[:, :3, 3], dim=1)
+    return float(rot.median()), float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).median())
+
+
+def _relief(T_est: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, depth: torch.Tensor) -> float:
+    """Median over pairs of the least-squares slope of triangulated log depth on true log depth."""
+    B, _, H, W = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=flow.dtype), torch.arange(W, dtype=flow.dtype), indexing="ij")
+    p = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1).expand(B, -1, -1)
+    q = p + flow.reshape(B, 2, -1).transpose(1, 2)
+    one = torch.ones_like(p[..., :1])
+    K_inv = torch.linalg.inv(K)
+    rt = torch.cat([p, one], -1) @ K_inv.transpose(1, 2)  # z = 1
+    bs = torch.nn.functional.normalize(torch.cat([q, one], -1) @ K_inv.transpose(1, 2), dim=-1)
+    Rrt = rt @ T_est[:, :3, :3].transpose(1, 2)
+    a = torch.linalg.cross(bs, Rrt, dim=-1)
+    b = torch.linalg.cross(bs, T_est[:, None, :3, 3].expand_as(bs), dim=-1)
+    z = -(a * b).sum(-1) / (a * a).sum(-1).clamp_min(1e-12)  # depth of z_s b_s = z R r_t + t
+    slopes = []
+    for i in range(B):
+        d = depth[i].reshape(-1)
+        m = (z[i] > 0.05) & (z[i] < 50) & (d > 0)
+        if m.sum() < 100:
+            continue
+        x, y = d[m].log(), z[i][m].log()
+        x, y = x - x.mean(), y - y.mean()
+        slopes.append(float((x * y).sum() / (x * x).sum()))
+    return float(torch.tensor(slopes).median()) if slopes else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="a run folder with config.yaml and stage1.pt (SF-Net)")
+    ap.add_argument("--every", type=int, default=2, help="use every n-th training sample")
+    ap.add_argument("--noise", type=float, nargs="*", default=[0.15, 0.3], help="white noise levels, px")
+    a = ap.parse_args(argv)
+
+    from configs import load_run_config
+    from kernels.reference import rigid_flow_ref
+    from models.flow_pose import flow_pose
+    from training.checkpoint import load_checkpoint
+    from training.datasets import WithSeeds, build_dataset, compute_seeds, dataset_root
+    from training.networks import build_sfnet, sfnet_flows
+
+    run = Path(a.run)
+    cfg = load_run_config(run / "config.yaml")
+    rt = _LocalRuntime()
+    root = dataset_root(cfg, rt)
+    base = build_dataset(cfg, root, "train")
+    ds = WithSeeds(base, compute_seeds(cfg, base, root, rt))
+    sfnet = build_sfnet(cfg)
+    sfnet.load_state_dict(load_checkpoint(run / "stage1.pt", cfg)["models"]["sfnet"])
+    sfnet.eval()
+    items = [ds[i] for i in range(0, len(ds), a.every)]
+    batch = {k: torch.stack([it[k] for it in items])
+             for k in ("image_tgt", "images_src", "seeds", "seed_mask", "K", "depth_tgt", "T_src_tgt")}
+    with torch.no_grad():
+        flows = sfnet_flows(sfnet, batch)
+    parts = {k: [] for k in ("F", "K", "D", "T", "S", "M")}
+    for s, f in enumerate(flows):
+        moving = batch["T_src_tgt"][:, s, :3, 3].norm(dim=1) > 1e-3
+        for k, v in (("F", f), ("K", batch["K"]), ("D", batch["depth_tgt"]), ("T", batch["T_src_tgt"][:, s]),
+                     ("S", batch["seeds"][:, s]), ("M", batch["seed_mask"][:, s])):
+            parts[k].append(v[moving])
+    F, K, D, T, S, M = (torch.cat(parts[k]).double() for k in ("F", "K", "D", "T", "S", "M"))
+    exact, valid = rigid_flow_ref(D, K, T)
+    g = torch.Generator().manual_seed(0)
+    rows = [("exact rigid flow", flow_pose(exact, K, valid=valid))]
+    for n in a.noise:
+        noisy = exact + n * torch.randn(exact.shape, generator=g, dtype=exact.dtype)
+        rows.append((f"exact + {n} px white noise", flow_pose(noisy, K, valid=valid)))
+    rows.append(("SF-Net's flow", flow_pose(F, K)))
+    rows.append(("refined SIFT seeds only", flow_pose(S, K, valid=M, stride=1)))
+    rows.append(("the true pose", T))
+    epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
+    print(f"{len(T)} translating training pairs of {cfg.data.dataset}/{cfg.data.preset}; SF-Net EPE {epe:.2f} px "
+          f"(all pixels, no occlusion test); relief = slope of log depth from SF-Net's flow with that pose")
+    print("| pose from | rot. (deg) | transl. (deg) | relief |\n|---|---|---|---|")
+    for name, T_est in rows:
+        r, t = _errors(T_est, T)
+        print(f"| {name} | {r:.3f} | {t:.1f} | {_relief(T_est, F, K, D):.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
