@@ -100,7 +100,8 @@ def _gauss_newton(R, t, bt, bs, ok, keep, iters):
 def _joint_fit(R, t, bt, bs, ok, keep, iters):
     """R and t together, from the rotation R and the linear direction t and from the rotation with
     each of the directions in _STARTS (the valley has more than one minimum): the fit with the smallest
-    trimmed residual after a third of the steps wins and takes the rest. All starts run as one batch."""
+    trimmed residual after a third of the steps, on a quarter of the points, wins and takes the
+    rest on all of them. All starts run as one batch."""
     if iters <= 0:
         return R, t
     B, N = ok.shape
@@ -108,8 +109,9 @@ def _joint_fit(R, t, bt, bs, ok, keep, iters):
     starts = torch.nn.functional.normalize(starts, dim=-1)
     S = 1 + len(starts)
     t0 = torch.cat([t[:, None], starts.expand(B, -1, -1)], 1).reshape(B * S, 3)
+    # the starts race on a quarter of the points, the winner goes on with all of them
     rep = lambda x: x[:, None].expand(B, S, *x.shape[1:]).reshape(B * S, *x.shape[1:])
-    Rs, ts, cost = _gauss_newton(rep(R), t0, rep(bt), rep(bs), rep(ok), keep, max(2, iters // 3))
+    Rs, ts, cost = _gauss_newton(rep(R), t0, rep(bt[:, ::4]), rep(bs[:, ::4]), rep(ok[:, ::4]), keep, max(2, iters // 3))
     best = cost.reshape(B, S).argmin(1) + torch.arange(B, device=ok.device) * S
     return _gauss_newton(Rs[best], ts[best], bt, bs, ok, keep, iters)[:2]
 
