@@ -20,10 +20,11 @@ b_t = K^-1 [p, 1] and b_s = K^-1 [q, 1] (unit length):
    X = d(p) K^-1 [p, 1], by Gauss-Newton on the one unknown (rho: Huber with ``huber_px``).
 
 On the exact rigid flows of the synthetic ``quick`` set's training pairs the pose is recovered to
-0.005 deg (median); with SF-Net's flow (about 1 px of error there) the rotation is off by 0.8 deg
-and the direction by 50 deg, as with 0.3 px of white noise on the exact flow (0.7 deg): on these
-pairs the flow's error, not the solver, sets the limit (RESULTS.md, "Diagnosis"). Everything runs
-under ``no_grad``: the pose is a constant for the losses.
+0.005 deg (median; a tenth of the pairs stop at a second minimum about 0.8 deg off). With noise the
+fit slides along the valley: 0.5 deg at 0.05 px of white noise, 0.7 deg at 0.3 px, 0.8 deg and 50 deg
+with SF-Net's flow; OpenCV's essential matrix does no better (scripts/flow_pose_limits.py, RESULTS.md
+"Why two frames do not give the pose"). Everything runs under ``no_grad``: the pose is a constant
+for the losses.
 """
 from __future__ import annotations
 

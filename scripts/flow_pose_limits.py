@@ -3,9 +3,12 @@ the flow then implies (RESULTS.md, "Diagnosis").
 
 On the training pairs of a run's dataset that translate, models/flow_pose.py's pose from: the exact
 rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, and the
-refined SIFT seeds alone. For each: the rotation and translation-direction errors (medians), and the
-slope of the log depth triangulated from the run's SF-Net flow with that pose against the true log
-depth (median over pairs; 1 = the right relief, 0 = flat, negative = inside out).
+refined SIFT seeds alone. For each: the rotation and translation-direction errors (medians; the
+rotation's 90th percentile too), and the slope of the log depth triangulated from the run's SF-Net
+flow with that pose against the true log depth (median over pairs; 1 = the right relief, 0 = flat,
+negative = inside out). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
+of the training sequences): the rotation error from the exact flow with 0.3 px of white noise, by
+flow_pose and by OpenCV's essential matrix (RANSAC, every second pixel).
 
     python scripts/flow_pose_limits.py --run runs/quick [--every 2]
 """
@@ -28,11 +31,57 @@ class _LocalRuntime:
         pass
 
 
-def _errors(T_est: torch.Tensor, T: torch.Tensor) -> tuple[float, float]:
+def _rot_errors(T_est: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     R = T_est[:, :3, :3].transpose(1, 2) @ T[:, :3, :3]
-    rot = torch.rad2deg(torch.acos(((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
+    return torch.rad2deg(torch.acos(((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
+
+
+def _errors(T_est: torch.Tensor, T: torch.Tensor) -> tuple[float, float, float]:
+    rot = _rot_errors(T_est, T)
     cos = torch.nn.functional.cosine_similarity(T_est[:, :3, 3], T[:, :3, 3], dim=1)
-    return float(rot.median()), float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).median())
+    return float(rot.median()), float(rot.quantile(0.9)), float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).median())
+
+
+def _apart(root: Path, names: list[str], ks=(1, 2, 4, 8), noise: float = 0.3) -> None:
+    """Frames k apart of the synthetic sequences ``names``: flow_pose and OpenCV's essential matrix
+    on the exact flow with white noise."""
+    import cv2
+    import numpy as np
+
+    from data.synthetic_reader import load_sequence
+    from kernels.reference import rigid_flow_ref
+    from models.flow_pose import flow_pose
+
+    g = torch.Generator().manual_seed(1)
+    rng = np.random.default_rng(1)
+    print(f"\nframes k apart, the exact flow + {noise} px white noise: rotation error (deg, median)")
+    print("| k | pairs | travel (m) | flow (px) | flow_pose | OpenCV essential matrix |\n|---|---|---|---|---|---|")
+    seqs = [load_sequence(root / n) for n in names]
+    for k in ks:
+        D, K, T = [], [], []
+        for seq in seqs:
+            for i in range(0, len(seq["poses"]) - k, 3):
+                Tk = np.linalg.inv(seq["poses"][i + k]) @ seq["poses"][i]
+                if np.linalg.norm(Tk[:3, 3]) > 1e-3:
+                    D.append(torch.from_numpy(seq["load_depth"](i)).double()[None])
+                    K.append(torch.from_numpy(seq["K"]))
+                    T.append(torch.from_numpy(Tk))
+        D, K, T = torch.stack(D), torch.stack(K), torch.stack(T)
+        exact, valid = rigid_flow_ref(D, K, T)
+        noisy = exact + noise * torch.randn(exact.shape, generator=g, dtype=exact.dtype)
+        ours = _rot_errors(flow_pose(noisy, K, valid=valid), T)
+        H, W = D.shape[-2:]
+        ys, xs = np.mgrid[0:H:2, 0:W:2]
+        p = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+        cv = []
+        for b in range(len(T)):
+            q = p + exact[b].numpy()[:, ys.ravel(), xs.ravel()].T + noise * rng.standard_normal(p.shape)
+            E, _ = cv2.findEssentialMat(p, q, K[b].numpy(), method=cv2.RANSAC, prob=0.999, threshold=1.0)
+            _, R, _, _ = cv2.recoverPose(E[:3], p, q, K[b].numpy())
+            cv.append(np.degrees(np.arccos(np.clip((np.trace(R.T @ T[b, :3, :3].numpy()) - 1) / 2, -1, 1))))
+        flow = float((exact.norm(dim=1) * valid[:, 0]).sum() / valid.sum())
+        print(f"| {k} | {len(T)} | {float(T[:, :3, 3].norm(dim=1).median()):.3f} | {flow:.1f} | "
+              f"{float(ours.median()):.2f} | {float(np.median(cv)):.2f} |")
 
 
 def _relief(T_est: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, depth: torch.Tensor) -> float:
@@ -65,7 +114,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with config.yaml and stage1.pt (SF-Net)")
     ap.add_argument("--every", type=int, default=2, help="use every n-th training sample")
-    ap.add_argument("--noise", type=float, nargs="*", default=[0.15, 0.3], help="white noise levels, px")
+    ap.add_argument("--noise", type=float, nargs="*", default=[0.05, 0.15, 0.3], help="white noise levels, px")
     a = ap.parse_args(argv)
 
     from configs import load_run_config
@@ -108,10 +157,14 @@ def main(argv=None) -> int:
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
     print(f"{len(T)} translating training pairs of {cfg.data.dataset}/{cfg.data.preset}; SF-Net EPE {epe:.2f} px "
           f"(all pixels, no occlusion test); relief = slope of log depth from SF-Net's flow with that pose")
-    print("| pose from | rot. (deg) | transl. (deg) | relief |\n|---|---|---|---|")
+    print("| pose from | rot. (deg) | rot. p90 (deg) | transl. (deg) | relief |\n|---|---|---|---|---|")
     for name, T_est in rows:
-        r, t = _errors(T_est, T)
-        print(f"| {name} | {r:.3f} | {t:.1f} | {_relief(T_est, F, K, D):.2f} |")
+        r, r90, t = _errors(T_est, T)
+        print(f"| {name} | {r:.3f} | {r90:.3f} | {t:.1f} | {_relief(T_est, F, K, D):.2f} |")
+    if cfg.data.dataset == "synthetic":
+        from data.synthetic_reader import read_splits
+
+        _apart(Path(root), read_splits(root)["train"])
     return 0
 
 
