@@ -52,9 +52,10 @@ def _kabsch(bt: torch.Tensor, bs: torch.Tensor, w: torch.Tensor) -> torch.Tensor
     return U @ D @ Vh
 
 
-# Starting directions of the joint fit besides the linear solution: the axes and the diagonals.
-_STARTS = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]],
-                       dtype=torch.float64)
+# Starting directions of the joint fit besides the linear solution: the axes and the diagonals, one
+# of each +-t pair (the residuals are linear in t; the sign is chosen afterwards).
+_STARTS = torch.nn.functional.normalize(torch.tensor(
+    [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]], dtype=torch.float64), dim=-1)
 
 
 def _tangent(t: torch.Tensor) -> torch.Tensor:
@@ -105,12 +106,8 @@ def _joint_fit(R, t, bt, bs, ok, keep, iters):
     rest on all of them. All starts run as one batch."""
     if iters <= 0:
         return R, t
-    B, N = ok.shape
-    starts = _STARTS.to(t)
-    starts = torch.nn.functional.normalize(starts, dim=-1)
-    S = 1 + len(starts)
-    t0 = torch.cat([t[:, None], starts.expand(B, -1, -1)], 1).reshape(B * S, 3)
-    # the starts race on a quarter of the points, the winner goes on with all of them
+    B, S = ok.shape[0], 1 + len(_STARTS)
+    t0 = torch.cat([t[:, None], _STARTS.to(t).expand(B, -1, -1)], 1).reshape(B * S, 3)
     rep = lambda x: x[:, None].expand(B, S, *x.shape[1:]).reshape(B * S, *x.shape[1:])
     Rs, ts, cost = _gauss_newton(rep(R), t0, rep(bt[:, ::4]), rep(bs[:, ::4]), rep(ok[:, ::4]), keep, max(2, iters // 3))
     best = cost.reshape(B, S).argmin(1) + torch.arange(B, device=ok.device) * S

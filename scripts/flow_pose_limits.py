@@ -23,14 +23,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-class _LocalRuntime:
-    is_main, world_size, rank, device = True, 1, 0, torch.device("cpu")
-
-    @staticmethod
-    def barrier():
-        pass
-
-
 def _rot_errors(T_est: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     R = T_est[:, :3, :3].transpose(1, 2) @ T[:, :3, :3]
     return torch.rad2deg(torch.acos(((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
@@ -123,10 +115,11 @@ def main(argv=None) -> int:
     from training.checkpoint import load_checkpoint
     from training.datasets import WithSeeds, build_dataset, compute_seeds, dataset_root
     from training.networks import build_sfnet, sfnet_flows
+    from training.runtime import Runtime
 
     run = Path(a.run)
     cfg = load_run_config(run / "config.yaml")
-    rt = _LocalRuntime()
+    rt = Runtime("cpu", single=True)
     root = dataset_root(cfg, rt)
     base = build_dataset(cfg, root, "train")
     ds = WithSeeds(base, compute_seeds(cfg, base, root, rt))
