@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# A sweep of train.py configurations on one GPU (scripts/sweep.py), after the Warp wheel's parts are in
-# place (README of the device tool: .wpx1 copied to /tmp/wp, .wpx2 carried with this call). Runs live
+# A sweep of train.py configurations on one GPU (scripts/sweep.py). Warp comes from the wheel's two
+# parts, /tmp/wp/part0 on the machine and .wpx2/part1 beside the project, unpacked into /tmp/site. Runs live
 # in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep.
 #   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail

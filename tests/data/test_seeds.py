@@ -24,7 +24,7 @@ PLAIN = dataclasses.replace(S.PLAIN_SIFT, upsample=2.0)
 def tiny_items(tmp_path_factory):
     from data.synthetic import generate
 
-    # One set per session for all data tests: generate() returns at once when the folder holds it.
+    # One set per test run for all data tests: generate() returns at once when the folder holds it.
     root = generate("tiny", 0, tmp_path_factory.getbasetemp() / "synthetic_tiny_0", progress=False)
     return list(synthetic_flow_pairs(root))
 

@@ -1,5 +1,5 @@
 """Helpers shared by the reliability tests: comparisons that respect NaN, subprocess runs of the
-scripts, the user-error criterion, the tiny synthetic set generated once per session, and a
+scripts, the user-error criterion, the tiny synthetic set generated once per test run, and a
 one-line file edit."""
 from __future__ import annotations
 
