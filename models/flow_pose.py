@@ -9,21 +9,24 @@ b_t = K^-1 [p, 1] and b_s = K^-1 [q, 1] (unit length):
    the parallax biases R little;
 2. translation direction: the epipolar constraint t . (R b_t x b_s) = 0, linear in t given R, solved
    by the smallest eigenvector of sum w c c^T, c = R b_t x b_s, trimmed the same way; then R and t
-   together by undamped, trimmed Gauss-Newton on the epipolar residuals, from that direction and from
-   seven fixed ones (the best after a third of the steps goes on); its sign puts the points in front
-   of the camera. A room is a few planes, and on planes a rotation about an image axis and a
-   translation along the other move the pixels almost alike (the bas-relief ambiguity): the residuals
-   have a flat valley with more than one minimum, where a damped or single-start fit stops short;
+   together by undamped Gauss-Newton on the Huber-weighted Sampson residuals (the epipolar residual
+   over the norm of its gradient in the four pixel coordinates: a first-order geometric error in
+   pixels), from that direction and from 13 fixed ones (the best after half the steps on a third of
+   the points goes on); its sign puts the points in front of the camera. A room is a few planes, and
+   on planes a rotation about an image axis and a translation along the other move the pixels almost
+   alike (the bas-relief ambiguity): the residuals have a flat valley with more than one minimum,
+   where a damped or single-start fit stops short, and where the algebraic residual, which weighs the
+   points unequally, moves its minimum with any noise;
 3. translation length, without a depth (``length="parallax"``): the least-squares ratio of the flow
    the rotation leaves to the flow of a unit translation at unit depth, i.e. in units of the mean
    inverse depth (a DepthNet normalised to mean disparity 1); or given a depth d, in d's units: s = argmin sum rho(|pi(K (R X + s t)) - q|),
    X = d(p) K^-1 [p, 1], by Gauss-Newton on the one unknown (rho: Huber with ``huber_px``).
 
-On the exact rigid flows of the synthetic ``quick`` set's training pairs the pose is recovered to
-0.005 deg (median; a tenth of the pairs stop at a second minimum about 0.8 deg off). With noise the
-fit slides along the valley: 0.5 deg at 0.05 px of white noise, 0.7 deg at 0.3 px, 0.8 deg and 50 deg
-with SF-Net's flow; OpenCV's essential matrix does no better (scripts/flow_pose_limits.py, RESULTS.md
-"Why two frames do not give the pose"). Everything runs under ``no_grad``: the pose is a constant
+On the synthetic ``quick`` set's translating training pairs (scripts/flow_pose_limits.py, RESULTS.md
+"What sets the pose"): 0.000 deg from the exact rigid flow, 0.01 / 0.03 / 0.09 deg (median) and
+0.4 / 1.3 / 5.0 deg of direction with 0.05 / 0.15 / 0.3 px of white noise on it (the algebraic fit:
+0.5 / 0.6 / 0.7 deg and 29-42 deg), but 1.2 deg and 61 deg from SF-Net's flow, whose errors are
+not white. Everything runs under ``no_grad``: the pose is a constant
 for the losses.
 """
 from __future__ import annotations
@@ -52,10 +55,15 @@ def _kabsch(bt: torch.Tensor, bs: torch.Tensor, w: torch.Tensor) -> torch.Tensor
     return U @ D @ Vh
 
 
-# Starting directions of the joint fit besides the linear solution: the axes and the diagonals, one
-# of each +-t pair (the residuals are linear in t; the sign is chosen afterwards).
-_STARTS = torch.nn.functional.normalize(torch.tensor(
-    [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]], dtype=torch.float64), dim=-1)
+def _directions() -> torch.Tensor:
+    """The 13 starting directions of the joint fit besides the linear solution: the axes, the face
+    and the space diagonals of a cube, one of each +-t pair (the residuals change sign with t)."""
+    v = torch.tensor([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)], dtype=torch.float64)
+    first = (v[:, 2] > 0) | ((v[:, 2] == 0) & ((v[:, 1] > 0) | ((v[:, 1] == 0) & (v[:, 0] > 0))))
+    return torch.nn.functional.normalize(v[first], dim=-1)
+
+
+_STARTS = _directions()
 
 
 def _tangent(t: torch.Tensor) -> torch.Tensor:
@@ -67,51 +75,78 @@ def _tangent(t: torch.Tensor) -> torch.Tensor:
     return torch.stack([e1, torch.linalg.cross(t, e1, dim=-1)], -1)
 
 
-def _epipolar(R, t, bt, bs):
-    """The epipolar residuals t . (R b_t x b_s) (B, N) and their Jacobian (B, N, 5) in (dw, dt):
-    R <- exp([dw]) R, t <- normalise(t + E dt) with E the tangent basis of t (dt has 2 entries)."""
-    Rbt = bt @ R.transpose(1, 2)
-    c = torch.linalg.cross(Rbt, bs, dim=-1)
-    r = (c @ t[..., None])[..., 0]
-    # d r / d dw = (t . R b_t) b_s - (R b_t . b_s) t;  d r / d dt = c E
-    J = torch.cat([(Rbt @ t[..., None]) * bs - (Rbt * bs).sum(-1, keepdim=True) * t[:, None, :],
-                   c @ _tangent(t)], -1)
-    return r, J
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) cross-product matrices [v]x of the vectors v (..., 3)."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-def _gauss_newton(R, t, bt, bs, ok, keep, iters):
-    """``iters`` trimmed Gauss-Newton steps of the epipolar residuals; returns R, t and the trimmed
-    mean squared residual. Undamped: on a room's few planes the rotation-translation valley is so flat
-    that any fixed damping stops the steps short of the minimum."""
+def _sampson(R, t, rt, rs, f):
+    """The Sampson residuals (B, N), in pixels, of the epipolar constraint of (R, t) on the rays rt, rs
+    (B, N, 3; z = 1) and their Jacobian (B, N, 5) in (dw, dt): R <- exp([dw]) R, t <- normalise(t +
+    E dt) with E the tangent basis of t. f (B, 2): the focal lengths (pixels per unit of x and y).
+
+    The algebraic residual r = t . (R rt x rs) = rs^T E rt (E = [t]x R) divided by its gradient's
+    norm in the four pixel coordinates: the first-order distance of the match to the nearest pair of
+    points that satisfy the constraint. The algebraic residual alone weighs points unequally (little
+    near the epipole) and, fitted to a noisy flow, slides along the rotation-translation valley."""
+    a = rt @ R.transpose(1, 2)  # R rt
+    c = torch.linalg.cross(a, rs, dim=-1)
+    r = (c * t[:, None, :]).sum(-1)
+    Eb = _tangent(t)  # (B, 3, 2)
+    dr = torch.cat([(a * t[:, None, :]).sum(-1, keepdim=True) * rs - (a * rs).sum(-1, keepdim=True) * t[:, None, :],
+                    c @ Eb], -1)  # (B, N, 5)
+    E = _skew(t) @ R
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    dE = torch.cat([_skew(t)[:, None] @ _skew(eye)[None] @ R[:, None],  # d E / d dw_k = [t]x [e_k]x R
+                    _skew(Eb.transpose(1, 2)) @ R[:, None]], 1)  # d E / d dt_j = [E_j]x R; (B, 5, 3, 3)
+    gs, gt = rt @ E.transpose(1, 2), rs @ E  # d r / d rs, d r / d rt
+    dgs = torch.einsum("bkij,bnj->bnki", dE, rt)[..., :2]  # (B, N, 5, 2)
+    dgt = torch.einsum("bkji,bnj->bnki", dE, rs)[..., :2]
+    inv_f2 = (1 / f ** 2)[:, None, :]  # (B, 1, 2)
+    den = ((gs[..., :2] ** 2 + gt[..., :2] ** 2) * inv_f2).sum(-1).clamp_min(1e-30)
+    dden = 2 * ((gs[..., None, :2] * dgs + gt[..., None, :2] * dgt) * inv_f2[:, :, None]).sum(-1)
+    sq = den.sqrt()
+    return r / sq, dr / sq[..., None] - (0.5 * r / (den * sq))[..., None] * dden
+
+
+def _gauss_newton(R, t, rt, rs, f, ok, robust_px, iters):
+    """``iters`` Gauss-Newton steps of the Huber-weighted Sampson residuals; returns R, t and the mean
+    Huber cost. Undamped: on a room's few planes the rotation-translation valley is flat, and any fixed
+    damping stops the steps short of its minimum; steps are capped instead."""
     for _ in range(iters):
-        r, J = _epipolar(R, t, bt, bs)
-        w = _trim(r.abs(), ok, keep)
+        r, J = _sampson(R, t, rt, rs, f)
+        w = ok * torch.where(r.abs() <= robust_px, torch.ones_like(r), robust_px / r.abs().clamp_min(1e-12))
         A = torch.einsum("bn,bni,bnj->bij", w, J, J)
         eps = torch.finfo(A.dtype).eps
         A = A + (eps * A.diagonal(dim1=1, dim2=2).amax(-1) + 1e-30)[:, None, None] * torch.eye(5, dtype=A.dtype, device=A.device)
         d = -torch.linalg.solve(A, torch.einsum("bn,bni,bn->bi", w, J, r))
-        # at most 0.1 rad of rotation a step: a pure rotation leaves the direction free (A nearly singular)
-        d = d * (0.1 / d[:, :3].norm(dim=1, keepdim=True).clamp_min(0.1))
+        # at most 0.1 rad of rotation and 0.5 of direction a step: a pure rotation leaves the
+        # direction free (A nearly singular)
+        d = torch.cat([d[:, :3] * (0.1 / d[:, :3].norm(dim=1, keepdim=True).clamp_min(0.1)),
+                       d[:, 3:] * (0.5 / d[:, 3:].norm(dim=1, keepdim=True).clamp_min(0.5))], 1)
         R = axis_angle_to_matrix(d[:, :3]) @ R
         t = torch.nn.functional.normalize(t + (_tangent(t) @ d[:, 3:, None])[..., 0], dim=-1)
-    r = _epipolar(R, t, bt, bs)[0]
-    w = _trim(r.abs(), ok, keep)
-    return R, t, (w * r * r).sum(1) / w.sum(1).clamp_min(1)
+    a = _sampson(R, t, rt, rs, f)[0].abs()
+    cost = torch.where(a <= robust_px, 0.5 * a * a, robust_px * (a - 0.5 * robust_px))
+    return R, t, (ok * cost).sum(1) / ok.sum(1).clamp_min(1)
 
 
-def _joint_fit(R, t, bt, bs, ok, keep, iters):
-    """R and t together, from the rotation R and the linear direction t and from the rotation with
-    each of the directions in _STARTS (the valley has more than one minimum): the fit with the smallest
-    trimmed residual after a third of the steps, on a quarter of the points, wins and takes the
-    rest on all of them. All starts run as one batch."""
+def _joint_fit(R, t, rt, rs, f, ok, robust_px, iters):
+    """R and t together, from the rotation R with the linear direction t and with each direction of
+    _STARTS (the valley has more than one minimum): the fit with the smallest cost after half the
+    steps on a third of the points wins and takes ``iters`` steps on all of them. All starts run as
+    one batch."""
     if iters <= 0:
         return R, t
     B, S = ok.shape[0], 1 + len(_STARTS)
     t0 = torch.cat([t[:, None], _STARTS.to(t).expand(B, -1, -1)], 1).reshape(B * S, 3)
     rep = lambda x: x[:, None].expand(B, S, *x.shape[1:]).reshape(B * S, *x.shape[1:])
-    Rs, ts, cost = _gauss_newton(rep(R), t0, rep(bt[:, ::4]), rep(bs[:, ::4]), rep(ok[:, ::4]), keep, max(2, iters // 3))
+    Rs, ts, cost = _gauss_newton(rep(R), t0, rep(rt[:, ::3]), rep(rs[:, ::3]), rep(f), rep(ok[:, ::3]),
+                                 robust_px, max(2, iters // 2))
     best = cost.reshape(B, S).argmin(1) + torch.arange(B, device=ok.device) * S
-    return _gauss_newton(Rs[best], ts[best], bt, bs, ok, keep, iters)[:2]
+    return _gauss_newton(Rs[best], ts[best], rt, rs, f, ok, robust_px, iters)[:2]
 
 
 @torch.no_grad()
@@ -137,7 +172,7 @@ def flow_pose(
         stride: every ``stride``-th pixel in x and y is used.
         keep: the share of points each trimmed refit keeps.
         iters: refits of the rotation and of the translation direction; Gauss-Newton steps of the length.
-        huber_px: the Huber threshold of the length's fit, pixels.
+        huber_px: the Huber threshold of the epipolar fit's Sampson residuals and of the length's fit, pixels.
         length: without ``depth``, ``unit`` (a unit translation) or ``parallax`` (the translation in
             units of the mean inverse depth, from the flow the rotation leaves; no depth involved).
     """
@@ -173,8 +208,10 @@ def flow_pose(
     for _ in range(iters):
         t = torch.linalg.eigh(torch.einsum("bn,bni,bnj->bij", w, c, c)).eigenvectors[..., 0]  # (B, 3)
         w = _trim((c @ t[..., None])[..., 0].abs(), ok, keep)
-    R, t = _joint_fit(R, t, bt, bs, ok, keep, joint)
-    w = _trim(_epipolar(R, t, bt, bs)[0].abs(), ok, keep)
+    rays_s = torch.cat([q, ones], -1) @ K_inv.transpose(1, 2)
+    f = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1)
+    R, t = _joint_fit(R, t, rays_t, rays_s, f, ok.to(dt), huber_px, joint)
+    w = (ok & (_sampson(R, t, rays_t, rays_s, f)[0].abs() <= huber_px)).to(dt)
     Rbt = bt @ R.transpose(1, 2)
     # Sign: the depth z along b_s with z_s b_s = z_t R b_t + t is positive for most points.
     a = torch.linalg.cross(bs, Rbt, dim=-1)

@@ -3,7 +3,8 @@ the flow then implies (RESULTS.md, "Diagnosis").
 
 On the training pairs of a run's dataset that translate, models/flow_pose.py's pose from: the exact
 rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, and the
-refined SIFT seeds alone. For each: the rotation and translation-direction errors (medians; the
+refined SIFT seeds alone; and the rotation SF-Net's flow implies when the translation direction is
+the true one (Sampson residuals, Gauss-Newton from the truth). For each: the rotation and translation-direction errors (medians; the
 rotation's 90th percentile too), and the slope of the log depth triangulated from the run's SF-Net
 flow with that pose against the true log depth (median over pairs; 1 = the right relief, 0 = flat,
 negative = inside out). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
@@ -74,6 +75,31 @@ def _apart(root: Path, names: list[str], ks=(1, 2, 4, 8), noise: float = 0.3) ->
         flow = float((exact.norm(dim=1) * valid[:, 0]).sum() / valid.sum())
         print(f"| {k} | {len(T)} | {float(T[:, :3, 3].norm(dim=1).median()):.3f} | {flow:.1f} | "
               f"{float(ours.median()):.2f} | {float(np.median(cv)):.2f} |")
+
+
+def _rotation_given(flow: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """The rotation that best explains ``flow`` (Sampson residuals, Gauss-Newton from the truth) when
+    the translation direction is the true one: what the flow says of the rotation alone."""
+    from models.flow_pose import _sampson
+    from models.transforms import axis_angle_to_matrix
+
+    B, _, H, W = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(0, H, 2), torch.arange(0, W, 2), indexing="ij")
+    p = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1).to(flow).expand(B, -1, -1)
+    q = p + flow[:, :, ys.reshape(-1), xs.reshape(-1)].transpose(1, 2)
+    K_inv = torch.linalg.inv(K)
+    one = torch.ones_like(p[..., :1])
+    rt, rs = torch.cat([p, one], -1) @ K_inv.transpose(1, 2), torch.cat([q, one], -1) @ K_inv.transpose(1, 2)
+    f = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1)
+    R, t = T[:, :3, :3], torch.nn.functional.normalize(T[:, :3, 3], dim=-1)
+    for _ in range(10):
+        r, J = _sampson(R, t, rt, rs, f)
+        w = torch.where(r.abs() <= 1, torch.ones_like(r), 1 / r.abs())[..., None]
+        J = J[..., :3]
+        R = axis_angle_to_matrix(-torch.linalg.solve((w * J).transpose(1, 2) @ J, ((w * J) * r[..., None]).sum(1))) @ R
+    out = T.clone()
+    out[:, :3, :3] = R
+    return out
 
 
 def _relief(T_est: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, depth: torch.Tensor) -> float:
@@ -147,6 +173,7 @@ def main(argv=None) -> int:
     rows.append(("SF-Net's flow", flow_pose(F, K)))
     rows.append(("refined SIFT seeds only", flow_pose(S, K, valid=M, stride=1)))
     rows.append(("the true pose", T))
+    rows.append(("SF-Net's flow, rotation given the true direction", _rotation_given(F, K, T)))
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
     print(f"{len(T)} translating training pairs of {cfg.data.dataset}/{cfg.data.preset}; SF-Net EPE {epe:.2f} px "
           f"(all pixels, no occlusion test); relief = slope of log depth from SF-Net's flow with that pose")

@@ -123,3 +123,50 @@ def test_recovers_the_pose_in_a_planar_room():
     assert _rot_deg(est, T).max() < 0.01
     cos = torch.nn.functional.cosine_similarity(est[:, :3, 3], T[:, :3, 3], dim=1)
     assert torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).max() < 0.5
+
+
+def test_white_noise_costs_the_rotation_little_in_a_planar_room():
+    """The fit minimises the Sampson (first-order geometric) error: with 0.3 px of white noise on a
+    room's flow the rotation stays within about 0.1 deg of the truth (0.03-0.3 deg over these six
+    pairs). A fit of the algebraic epipolar residuals slides along the rotation-translation valley
+    instead (0.4-0.8 deg and 35-90 deg of direction here; 0.7 deg on the synthetic ``quick`` set)."""
+    depth, K, T, flow = _room(B=6, seed=7)
+    noisy = flow + 0.3 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0), dtype=flow.dtype)
+    est = flow_pose(noisy, K, stride=1)
+    assert _rot_deg(est, T).median() < 0.2 and _rot_deg(est, T).max() < 0.4
+    cos = torch.nn.functional.cosine_similarity(est[:, :3, 3], T[:, :3, 3], dim=1)
+    assert torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).median() < 15
+
+
+def test_sampson_residuals_and_jacobian_match_the_pixel_form_and_autograd():
+    """_sampson against an independent evaluation in pixel coordinates (the fundamental matrix
+    F = K^-T [t]x R K^-1, residual q^T F p over the norm of its four pixel derivatives), and its
+    Jacobian against torch.func.jacfwd of the residuals under the update it documents."""
+    from torch.func import jacfwd
+
+    from models.flow_pose import _sampson, _skew, _tangent
+    from models.transforms import axis_angle_to_matrix
+
+    g = torch.Generator().manual_seed(3)
+    B, N, dt = 3, 11, torch.float64
+    R = axis_angle_to_matrix(0.1 * torch.randn(B, 3, generator=g, dtype=dt))
+    t = torch.nn.functional.normalize(torch.randn(B, 3, generator=g, dtype=dt), dim=-1)
+    K = torch.tensor([[40.0, 0, 3.5], [0, 43.0, 2.5], [0, 0, 1]], dtype=dt)
+    p = torch.cat([30 * torch.randn(B, N, 2, generator=g, dtype=dt), torch.ones(B, N, 1, dtype=dt)], -1)
+    q = p + torch.cat([3 * torch.randn(B, N, 2, generator=g, dtype=dt), torch.zeros(B, N, 1, dtype=dt)], -1)
+    K_inv = torch.linalg.inv(K)
+    rt, rs = p @ K_inv.T, q @ K_inv.T
+    f = torch.tensor([[40.0, 43.0]], dtype=dt).expand(B, 2)
+    r, J = _sampson(R, t, rt, rs, f)
+    Fm = K_inv.T @ _skew(t) @ R @ K_inv
+    Fp, Ftq = p @ Fm.transpose(1, 2), torch.einsum("bni,bij->bnj", q, Fm)
+    ref = (q * Fp).sum(-1) / (Fp[..., :2].square().sum(-1) + Ftq[..., :2].square().sum(-1)).sqrt()
+    torch.testing.assert_close(r, ref)
+
+    def res(d):
+        Rn = axis_angle_to_matrix(d[:, :3]) @ R
+        tn = torch.nn.functional.normalize(t + (_tangent(t) @ d[:, 3:, None])[..., 0], dim=-1)
+        return _sampson(Rn, tn, rt, rs, f)[0]
+
+    Jr = jacfwd(res)(torch.zeros(B, 5, dtype=dt))  # (B, N, B, 5)
+    torch.testing.assert_close(J, torch.stack([Jr[b, :, b] for b in range(B)]))
