@@ -71,6 +71,7 @@ class SFNetConfig:
     base_channels: int = 32
     cspn_steps: int = 16
     seed_fill: bool = True  # coarse flow = learned residual on a dense fill of the seeds (off = the paper's)
+    fill_base: str = "none"  # none | homography: the fill rides on the seeds' homography flow (models/sfnet.py)
 
 
 @dataclass(frozen=True)
@@ -196,6 +197,7 @@ CHOICES = {
     "stage1.schedule": ("step", "cosine"),
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
+    "sfnet.fill_base": ("none", "homography"),
     "pose.source": ("net", "flow", "gt"),
     "pose.flow_length": ("parallax", "depth"),
     "filter.method": ("parallax", "homography"),

@@ -19,6 +19,41 @@ _FLOW_INIT_SCALE = 0.01
 _AFFINITY_CHANNELS = 8
 
 
+def homography_flow(seeds: torch.Tensor, seed_mask: torch.Tensor, iters: int = 5, huber_px: float = 1.0) -> torch.Tensor:
+    """The flow (B, 2, H, W) of the homography that best fits the seeds, zeros where fewer than 8.
+
+    A weighted DLT in coordinates centred on the image and scaled by half its larger side (float64),
+    refitted ``iters`` times with Huber weights on the transfer error (``huber_px``; none beyond four
+    times it, but never fewer than 8 points weighted). A homography is
+    what a rotation or one plane makes exactly, so it extends the seeds' flow to the image borders
+    where a smooth interpolation of them would flatten it; the parallax it leaves is small.
+    """
+    B, _, H, W = seeds.shape
+    dt = torch.float64
+    m = (seed_mask[:, 0] > 0.5).reshape(B, -1).to(dt)
+    c, sc = torch.tensor([(W - 1) / 2, (H - 1) / 2], dtype=dt, device=seeds.device), max(H, W) / 2
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=dt, device=seeds.device), torch.arange(W, dtype=dt, device=seeds.device), indexing="ij")
+    p = (torch.stack([xs.reshape(-1), ys.reshape(-1)], -1) - c) / sc  # (N, 2)
+    q = p + torch.where(m[..., None] > 0, seeds.to(dt).reshape(B, 2, -1).transpose(1, 2), torch.zeros((), dtype=dt, device=seeds.device)) / sc
+    one, zero = torch.ones_like(p[:, :1]), torch.zeros_like(p)
+    ph = torch.cat([p, one], -1).expand(B, -1, -1)  # (B, N, 3)
+    rows_u = torch.cat([ph, torch.zeros_like(ph), -q[..., :1] * ph], -1)  # (B, N, 9)
+    rows_v = torch.cat([torch.zeros_like(ph), ph, -q[..., 1:] * ph], -1)
+    w = m
+    for _ in range(max(iters, 1)):
+        A = torch.einsum("bn,bni,bnj->bij", w, rows_u, rows_u) + torch.einsum("bn,bni,bnj->bij", w, rows_v, rows_v)
+        Hm = torch.linalg.eigh(A).eigenvectors[..., 0].reshape(B, 3, 3)
+        P = ph @ Hm.transpose(1, 2)
+        proj = P[..., :2] / torch.where(P[..., 2:].abs() > 1e-9, P[..., 2:], torch.full_like(P[..., 2:], 1e-9))
+        err = (proj - q).norm(dim=-1) * sc
+        hub = m * torch.where(err <= huber_px, torch.ones_like(err), huber_px / err.clamp_min(1e-12))
+        cut = hub * (err <= 4 * huber_px)
+        w = torch.where(((cut > 0).sum(1, keepdim=True) >= 8), cut, hub)
+    flow = ((proj - p) * sc).transpose(1, 2).reshape(B, 2, H, W)
+    enough = (m.sum(1) >= 8) & torch.isfinite(flow).flatten(1).all(1)
+    return torch.where(enough[:, None, None, None], flow, torch.zeros((), dtype=dt, device=seeds.device)).to(seeds.dtype)
+
+
 def densify_seeds(seeds: torch.Tensor, seed_mask: torch.Tensor, levels: int = 7) -> torch.Tensor:
     """Dense flow (B, 2, H, W) from sparse seeds by normalised convolution on an image pyramid.
 
@@ -63,6 +98,9 @@ class SFNet(nn.Module):
         propagation: seeds as input, affinity output and CSPN refinement.
         cspn_steps: CSPN iterations (the paper: 16).
         max_flow: largest coarse flow as a fraction of the image width (x) and height (y).
+        seed_fill: the coarse flow is a residual on a dense fill of the seeds (off = the paper's head).
+        fill_base: "none" (the fill interpolates the seeds) or "homography" (it interpolates what the
+            seeds' homography flow leaves, on top of that flow; :func:`homography_flow`).
         ops: kernel backend of the propagation, "warp" or "torch" (see ``kernels.ops``).
     """
 
@@ -74,6 +112,7 @@ class SFNet(nn.Module):
         max_flow: float = 0.5,
         ops: str = "warp",
         seed_fill: bool = True,
+        fill_base: str = "none",
     ):
         super().__init__()
         if ops not in ("warp", "torch"):
@@ -84,6 +123,9 @@ class SFNet(nn.Module):
             )
         self.propagation = bool(propagation)
         self.seed_fill = bool(seed_fill) and self.propagation
+        if fill_base not in ("none", "homography"):
+            raise ValueError(f"fill_base must be 'none' or 'homography'; got {fill_base!r}")
+        self.fill_base = fill_base
         self.cspn_steps = int(cspn_steps)
         self.max_flow = float(max_flow)
         self.ops = ops
@@ -147,7 +189,12 @@ class SFNet(nn.Module):
             # The net predicts a residual on a dense interpolation of the seeds: photometric
             # gradients vanish on textureless walls, so without a prior there the coarse flow
             # stays at its initial zero and 16 CSPN steps spread the seeds only 16 pixels.
-            coarse = coarse + densify_seeds(seeds, seed_mask)
+            # fill_base "homography": the seeds' homography flow plus the fill of what it leaves.
+            if self.fill_base == "homography":
+                base = homography_flow(seeds, seed_mask)
+                coarse = coarse + base + densify_seeds((seeds - base) * seed_mask, seed_mask)
+            else:
+                coarse = coarse + densify_seeds(seeds, seed_mask)
         if not self.propagation:
             return {"flow": coarse, "coarse": coarse, "affinity": None}
         affinity = out[:, 2:]

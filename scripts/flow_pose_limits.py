@@ -7,7 +7,8 @@ refined SIFT seeds alone; and the rotation SF-Net's flow implies when the transl
 the true one (Sampson residuals, Gauss-Newton from the truth). For each: the rotation and translation-direction errors (medians; the
 rotation's 90th percentile too), and the slope of the log depth triangulated from the run's SF-Net
 flow with that pose against the true log depth (median over pairs; 1 = the right relief, 0 = flat,
-negative = inside out). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
+negative = inside out); and how SF-Net's error is made: its multiple of the exact flow and its mean
+vector per pair (errors that a white noise does not have). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
 of the training sequences): the rotation error from the exact flow with 0.3 px of white noise, by
 flow_pose and by OpenCV's essential matrix (RANSAC, every second pixel).
 
@@ -175,8 +176,15 @@ def main(argv=None) -> int:
     rows.append(("the true pose", T))
     rows.append(("SF-Net's flow, rotation given the true direction", _rotation_given(F, K, T)))
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
+    v = valid[:, 0] > 0
+    err = F - exact
+    scale = [float((exact[b][:, v[b]] * err[b][:, v[b]]).sum() / exact[b][:, v[b]].square().sum()) for b in range(len(F))]
+    bias = err.mul(v[:, None]).sum((2, 3)) / v.sum((1, 2))[:, None].clamp_min(1)
     print(f"{len(T)} translating training pairs of {cfg.data.dataset}/{cfg.data.preset}; SF-Net EPE {epe:.2f} px "
           f"(all pixels, no occlusion test); relief = slope of log depth from SF-Net's flow with that pose")
+    print(f"SF-Net's error against the exact flow, per pair: its least-squares multiple of the exact flow "
+          f"{torch.tensor(scale).median():+.3f} (median; p10 {torch.tensor(scale).quantile(0.1):+.3f}), "
+          f"its mean vector {bias.norm(dim=1).median():.2f} px (median length)")
     print("| pose from | rot. (deg) | rot. p90 (deg) | transl. (deg) | relief |\n|---|---|---|---|---|")
     for name, T_est in rows:
         r, r90, t = _errors(T_est, T)

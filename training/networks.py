@@ -16,6 +16,7 @@ def build_sfnet(cfg: Config):
         propagation=cfg.supervision != "flow_noprop",
         cspn_steps=cfg.sfnet.cspn_steps,
         seed_fill=cfg.sfnet.seed_fill,
+        fill_base=cfg.sfnet.fill_base,
         ops=cfg.ops,
     )
 

@@ -483,3 +483,49 @@ def test_sfnet_seed_fill_gives_the_seeds_prior():
     with_fill = SFNet(base_channels=4, cspn_steps=2, ops="torch")(img, img, seeds, mask)["coarse"]
     without = SFNet(base_channels=4, cspn_steps=2, ops="torch", seed_fill=False)(img, img, seeds, mask)["coarse"]
     assert (with_fill[:, 0] - 4.0).abs().mean() < 0.5 and without[:, 0].abs().mean() < 0.5
+
+
+def _rotation_flow(B=2, H=37, W=51, deg=3.0, seed=0):
+    """The exact flow of a camera rotation (a homography K R K^-1), from kernels.reference."""
+    from kernels.reference import rigid_flow_ref
+    from models.transforms import pose_vec_to_mat
+
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[0.8 * W, 0, (W - 1) / 2], [0, 0.8 * W, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+    rot = torch.deg2rad(torch.tensor(deg, dtype=torch.float64)) * torch.nn.functional.normalize(torch.randn(B, 3, generator=g, dtype=torch.float64), dim=1)
+    depth = 1 + 3 * torch.rand(B, 1, H, W, generator=g, dtype=torch.float64)  # no translation: depth-free
+    return rigid_flow_ref(depth, K, pose_vec_to_mat(rot, torch.zeros(B, 3, dtype=torch.float64)))[0].float(), g
+
+
+def test_homography_flow_recovers_a_rotation_from_seeds_with_outliers():
+    """homography_flow against the exact flow of a rotation: seeds at 3 % of the pixels, a tenth of
+    them moved by 5-10 px, give the flow everywhere (also at the borders, where the normalised-
+    convolution fill flattens it); fewer than 8 seeds give zeros."""
+    from models.sfnet import densify_seeds, homography_flow
+
+    flow, g = _rotation_flow()
+    mask = (torch.rand(flow[:, :1].shape, generator=g) < 0.03).float()
+    bad = (torch.rand(flow[:, :1].shape, generator=g) < 0.1).float() * mask
+    seeds = (flow + bad * (5 + 5 * torch.rand(flow.shape, generator=g))) * mask
+    est = homography_flow(seeds, mask)
+    assert (est - flow).norm(dim=1).max() < 0.02
+    assert (densify_seeds(seeds, mask) - flow).norm(dim=1).mean() > 10 * (est - flow).norm(dim=1).mean()
+    few = torch.zeros_like(mask)
+    few.view(-1)[:7] = 1
+    assert homography_flow(seeds * few, few).abs().max() == 0
+
+
+def test_sfnet_fill_base_homography_follows_a_rotation():
+    """With fill_base "homography" the untrained net's coarse flow is the rotation's flow up to its
+    small initial residual; with the plain fill it is flattened towards the seeds' mean."""
+    from models.sfnet import SFNet
+
+    flow, g = _rotation_flow(B=1, H=32, W=40, seed=1)
+    mask = (torch.rand(flow[:, :1].shape, generator=g) < 0.05).float()
+    img = torch.rand(1, 3, 32, 40, generator=g)
+    torch.manual_seed(0)
+    homog = SFNet(base_channels=4, cspn_steps=2, ops="torch", fill_base="homography")(img, img, flow * mask, mask)["coarse"]
+    torch.manual_seed(0)
+    plain = SFNet(base_channels=4, cspn_steps=2, ops="torch")(img, img, flow * mask, mask)["coarse"]
+    e_h, e_p = (homog - flow).norm(dim=1).mean(), (plain - flow).norm(dim=1).mean()
+    assert e_h < 0.1 and e_p > 3 * e_h
