@@ -2,17 +2,18 @@
 the flow then implies (RESULTS.md, "Diagnosis").
 
 On the training pairs of a run's dataset that translate, models/flow_pose.py's pose from: the exact
-rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, and the
-refined SIFT seeds alone; and the rotation SF-Net's flow implies when the translation direction is
+rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, the
+seeds' fill with and without the homography base, and the refined SIFT seeds alone; and the rotation SF-Net's flow implies when the translation direction is
 the true one (Sampson residuals, Gauss-Newton from the truth). For each: the rotation and translation-direction errors (medians; the
 rotation's 90th percentile too), and the slope of the log depth triangulated from the run's SF-Net
 flow with that pose against the true log depth (median over pairs; 1 = the right relief, 0 = flat,
-negative = inside out); and how SF-Net's error is made: its multiple of the exact flow and its mean
-vector per pair (errors that a white noise does not have). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
+negative = inside out); and how the error of SF-Net's flow, of the seeds' fill it is a residual on,
+and of that fill on the seeds' homography (``sfnet.fill_base``) is made: its multiple of the exact
+flow and its mean vector per pair (errors that a white noise does not have). Then, for a synthetic set, frames k apart (k = 1, 2, 4, 8; every third frame
 of the training sequences): the rotation error from the exact flow with 0.3 px of white noise, by
 flow_pose and by OpenCV's essential matrix (RANSAC, every second pixel).
 
-    python scripts/flow_pose_limits.py --run runs/quick [--every 2]
+    python scripts/flow_pose_limits.py --run runs/quick [--every 2] [--no-apart]
 """
 from __future__ import annotations
 
@@ -133,6 +134,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with config.yaml and stage1.pt (SF-Net)")
     ap.add_argument("--every", type=int, default=2, help="use every n-th training sample")
+    ap.add_argument("--no-apart", action="store_true", help="skip the table of frames k apart")
     ap.add_argument("--noise", type=float, nargs="*", default=[0.05, 0.15, 0.3], help="white noise levels, px")
     a = ap.parse_args(argv)
 
@@ -172,24 +174,34 @@ def main(argv=None) -> int:
         noisy = exact + n * torch.randn(exact.shape, generator=g, dtype=exact.dtype)
         rows.append((f"exact + {n} px white noise", flow_pose(noisy, K, valid=valid)))
     rows.append(("SF-Net's flow", flow_pose(F, K)))
+    from models.sfnet import densify_seeds, homography_flow
+
+    Sf, Mf = S.float(), M.float()
+    fill = densify_seeds(Sf, Mf).double()
+    base = homography_flow(Sf, Mf)
+    hfill = (base + densify_seeds((Sf - base) * Mf, Mf)).double()
+    rows.append(("the seeds' fill (SF-Net's prior)", flow_pose(fill, K)))
+    rows.append(("the seeds' homography + the fill of its residual", flow_pose(hfill, K)))
     rows.append(("refined SIFT seeds only", flow_pose(S, K, valid=M, stride=1)))
     rows.append(("the true pose", T))
     rows.append(("SF-Net's flow, rotation given the true direction", _rotation_given(F, K, T)))
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
     v = valid[:, 0] > 0
-    err = F - exact
-    scale = [float((exact[b][:, v[b]] * err[b][:, v[b]]).sum() / exact[b][:, v[b]].square().sum()) for b in range(len(F))]
-    bias = err.mul(v[:, None]).sum((2, 3)) / v.sum((1, 2))[:, None].clamp_min(1)
     print(f"{len(T)} translating training pairs of {cfg.data.dataset}/{cfg.data.preset}; SF-Net EPE {epe:.2f} px "
           f"(all pixels, no occlusion test); relief = slope of log depth from SF-Net's flow with that pose")
-    print(f"SF-Net's error against the exact flow, per pair: its least-squares multiple of the exact flow "
-          f"{torch.tensor(scale).median():+.3f} (median; p10 {torch.tensor(scale).quantile(0.1):+.3f}), "
-          f"its mean vector {bias.norm(dim=1).median():.2f} px (median length)")
+    for name, flow in (("SF-Net's flow", F), ("the seeds' fill", fill), ("the seeds' homography + fill", hfill)):
+        err = flow - exact
+        scale = torch.tensor([float((exact[b][:, v[b]] * err[b][:, v[b]]).sum() / exact[b][:, v[b]].square().sum())
+                              for b in range(len(F))])
+        bias = err.mul(v[:, None]).sum((2, 3)) / v.sum((1, 2))[:, None].clamp_min(1)
+        print(f"{name}: EPE {float(err.norm(dim=1)[v].mean()):.3f} px; per pair, the error's least-squares multiple "
+              f"of the exact flow {scale.median():+.3f} (median; p10 {scale.quantile(0.1):+.3f}) and its mean "
+              f"vector {bias.norm(dim=1).median():.2f} px (median length)")
     print("| pose from | rot. (deg) | rot. p90 (deg) | transl. (deg) | relief |\n|---|---|---|---|---|")
     for name, T_est in rows:
         r, r90, t = _errors(T_est, T)
         print(f"| {name} | {r:.3f} | {r90:.3f} | {t:.1f} | {_relief(T_est, F, K, D):.2f} |")
-    if cfg.data.dataset == "synthetic":
+    if cfg.data.dataset == "synthetic" and not a.no_apart:
         from data.synthetic_reader import read_splits
 
         _apart(Path(root), read_splits(root)["train"])
