@@ -35,7 +35,7 @@ def homography_flow(seeds: torch.Tensor, seed_mask: torch.Tensor, iters: int = 5
     ys, xs = torch.meshgrid(torch.arange(H, dtype=dt, device=seeds.device), torch.arange(W, dtype=dt, device=seeds.device), indexing="ij")
     p = (torch.stack([xs.reshape(-1), ys.reshape(-1)], -1) - c) / sc  # (N, 2)
     q = p + torch.where(m[..., None] > 0, seeds.to(dt).reshape(B, 2, -1).transpose(1, 2), torch.zeros((), dtype=dt, device=seeds.device)) / sc
-    one, zero = torch.ones_like(p[:, :1]), torch.zeros_like(p)
+    one = torch.ones_like(p[:, :1])
     ph = torch.cat([p, one], -1).expand(B, -1, -1)  # (B, N, 3)
     rows_u = torch.cat([ph, torch.zeros_like(ph), -q[..., :1] * ph], -1)  # (B, N, 9)
     rows_v = torch.cat([torch.zeros_like(ph), ph, -q[..., 1:] * ph], -1)
