@@ -79,6 +79,15 @@ def densify_seeds(seeds: torch.Tensor, seed_mask: torch.Tensor, levels: int = 7)
     return fill
 
 
+def seed_prior(seeds: torch.Tensor, seed_mask: torch.Tensor, fill_base: str = "none") -> torch.Tensor:
+    """SF-Net's prior flow (B, 2, H, W) from the seeds: their fill (``fill_base`` "none"), or the seeds'
+    homography flow plus the fill of what it leaves (``"homography"``)."""
+    if fill_base == "homography":
+        base = homography_flow(seeds, seed_mask)
+        return base + densify_seeds(seeds - base, seed_mask)
+    return densify_seeds(seeds, seed_mask)
+
+
 class SFNet(nn.Module):
     """U-Net predicting the target-to-source flow from an RGB pair and sparse seed matches.
 
@@ -189,12 +198,7 @@ class SFNet(nn.Module):
             # The net predicts a residual on a dense interpolation of the seeds: photometric
             # gradients vanish on textureless walls, so without a prior there the coarse flow
             # stays at its initial zero and 16 CSPN steps spread the seeds only 16 pixels.
-            # fill_base "homography": the seeds' homography flow plus the fill of what it leaves.
-            if self.fill_base == "homography":
-                base = homography_flow(seeds, seed_mask)
-                coarse = coarse + base + densify_seeds((seeds - base) * seed_mask, seed_mask)
-            else:
-                coarse = coarse + densify_seeds(seeds, seed_mask)
+            coarse = coarse + seed_prior(seeds, seed_mask, self.fill_base)
         if not self.propagation:
             return {"flow": coarse, "coarse": coarse, "affinity": None}
         affinity = out[:, 2:]

@@ -174,12 +174,10 @@ def main(argv=None) -> int:
         noisy = exact + n * torch.randn(exact.shape, generator=g, dtype=exact.dtype)
         rows.append((f"exact + {n} px white noise", flow_pose(noisy, K, valid=valid)))
     rows.append(("SF-Net's flow", flow_pose(F, K)))
-    from models.sfnet import densify_seeds, homography_flow
+    from models.sfnet import seed_prior
 
-    Sf, Mf = S.float(), M.float()
-    fill = densify_seeds(Sf, Mf).double()
-    base = homography_flow(Sf, Mf)
-    hfill = (base + densify_seeds((Sf - base) * Mf, Mf)).double()
+    fill = seed_prior(S.float(), M.float()).double()
+    hfill = seed_prior(S.float(), M.float(), "homography").double()
     rows.append(("the seeds' fill (SF-Net's prior)", flow_pose(fill, K)))
     rows.append(("the seeds' homography + the fill of its residual", flow_pose(hfill, K)))
     rows.append(("refined SIFT seeds only", flow_pose(S, K, valid=M, stride=1)))
