@@ -26,8 +26,7 @@ On the synthetic ``quick`` set's translating training pairs (scripts/flow_pose_l
 "What sets the pose"): 0.000 deg from the exact rigid flow, 0.01 / 0.03 / 0.09 deg (median) and
 0.4 / 1.3 / 5.0 deg of direction with 0.05 / 0.15 / 0.3 px of white noise on it (the algebraic fit:
 0.5 / 0.6 / 0.7 deg and 29-42 deg), but 1.2 deg and 61 deg from SF-Net's flow, whose errors are
-not white. Everything runs under ``no_grad``: the pose is a constant
-for the losses.
+not white. Everything runs under ``no_grad``: the pose is a constant for the losses.
 """
 from __future__ import annotations
 
