@@ -124,6 +124,7 @@ class LossConfig:
     berhu_threshold: float = 0.2
     pose_distill: float = 1.0  # with pose.refine or pose.source flow: weight of PoseNet's L1 towards that pose (x 100)
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
+    flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,7 @@ BOUNDS = {
                   "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True)},
     DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
                  "val_fraction": (0, False), "val_gap": (-1, True), "stride": (1, True), "fov_deg": (0, True)},
+    LossConfig: {"flow_seed_radius": (0, True)},
 }
 # Upper bounds, in the same form.
 UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}}

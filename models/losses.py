@@ -12,7 +12,11 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import math
+
 import torch
+import torch.nn.functional as F
+
 from .layers import xy_constant
 
 
@@ -94,6 +98,20 @@ def depth_pose_loss(
     out = {k: v.detach() for k, v in terms.items()}
     out["loss"] = total
     return out
+
+
+def near_seeds(seed_mask: torch.Tensor, radius: float) -> torch.Tensor:
+    """1 where a seed (``seed_mask`` > 0.5, (B, 1, H, W)) lies within ``radius`` px (Euclidean) of the
+    pixel, else 0: where SF-Net's flow is its matches' rather than its fill's (``loss.flow_seed_radius``)."""
+    if seed_mask.dim() != 4 or seed_mask.shape[1] != 1:
+        raise ValueError(f"seed_mask must be (B, 1, H, W), got {tuple(seed_mask.shape)}")
+    if not radius >= 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    r = int(math.floor(radius))
+    offs = torch.arange(-r, r + 1, device=seed_mask.device, dtype=seed_mask.dtype)
+    disk = ((offs[:, None] ** 2 + offs[None, :] ** 2) <= radius * radius).to(seed_mask.dtype)
+    hits = F.conv2d((seed_mask > 0.5).to(seed_mask.dtype), disk[None, None], padding=r)
+    return (hits > 0.5).to(seed_mask.dtype)
 
 
 def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor) -> torch.Tensor:

@@ -241,3 +241,24 @@ def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
     swapped = {k: (v.flip(0) if torch.is_tensor(v) else v[::-1]) for k, v in batch.items()}
     for a, c in zip(want, cache(cfg, ops, sfnet, swapped)[0]):
         torch.testing.assert_close(c, a.flip(0), rtol=0, atol=0)
+
+
+def test_flow_seed_radius_reaches_the_stage3_flow_term(tiny_set, tmp_path):
+    """loss.flow_seed_radius changes stage 3's first berHu term from the same SF-Net and initialisation,
+    and a radius covering the whole image gives the unmasked term."""
+    import shutil
+
+    first = tmp_path / "first"
+    assert train.main(args(tiny_set, tmp_path, first, "--set", "stage3.steps=0", "--no-eval")) == 0
+    flow = {}
+    for radius in (0, 2, 1000):
+        out = tmp_path / f"r{radius}"
+        out.mkdir()
+        for name in ("stage1.pt", "filter.json"):
+            shutil.copy(first / name, out / name)
+        assert train.main(args(tiny_set, tmp_path, out, "--set", "stage3.steps=1", "--set", "stage3.log_every=1",
+                               "--set", f"loss.flow_seed_radius={radius}", "--no-eval")) == 0
+        rec = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        flow[radius] = [r["train/flow"] for r in rec if r.get("stage") == "stage3"][0]
+    assert flow[1000] == pytest.approx(flow[0], rel=1e-5)
+    assert abs(flow[2] - flow[0]) > 1e-3 * flow[0]

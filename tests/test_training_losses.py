@@ -83,3 +83,48 @@ def test_depth_variation():
     assert float(depth_variation(torch.ones(3, 1, 4, 4))) == 0.0
     valid = torch.tensor([[1.0, 1.0], [0.0, 0.0]]).view(1, 1, 2, 2)
     assert float(depth_variation(d, valid)) == pytest.approx(0.5)  # values 1, 3: std 1 (biased), mean 2
+
+
+@pytest.mark.parametrize("radius", [0.0, 1.0, 2.5, 4.2])
+def test_near_seeds_is_a_euclidean_distance_test(radius):
+    """Against a brute-force distance to the nearest seed, on a non-contiguous mask of odd size."""
+    from models.losses import near_seeds
+
+    g = torch.Generator().manual_seed(int(radius * 10))
+    mask = (torch.rand(3, 1, 17, 13, generator=g) < 0.03).double().transpose(2, 3)  # (3, 1, 13, 17)
+    mask[2] = 0  # an image without seeds
+    got = near_seeds(mask, radius)
+    ys, xs = torch.meshgrid(torch.arange(13.0), torch.arange(17.0), indexing="ij")
+    for b in range(3):
+        sy, sx = torch.nonzero(mask[b, 0] > 0.5, as_tuple=True)
+        if len(sy) == 0:
+            want = torch.zeros(13, 17)
+        else:
+            d2 = (ys[..., None] - sy.double()) ** 2 + (xs[..., None] - sx.double()) ** 2
+            want = (d2.min(-1).values <= radius * radius + 1e-9).double()
+        assert torch.equal(got[b, 0], want.to(got.dtype)), b
+    with pytest.raises(ValueError, match=r"seed_mask must be \(B, 1, H, W\), got \(3, 13, 17\)"):
+        near_seeds(mask[:, 0], radius)
+    with pytest.raises(ValueError, match="radius must be >= 0, got -1"):
+        near_seeds(mask, -1)
+
+
+def test_flow_loss_mask_keeps_the_teachers_mask_and_adds_the_seeds():
+    from configs import load_config
+    from models.losses import near_seeds
+    from training.networks import flow_loss_mask
+
+    mask = torch.zeros(2, 2, 1, 9, 11)
+    mask[0, 0, 0, 4, 5] = mask[1, 1, 0, 0, 0] = 1
+    valid = [torch.ones(2, 1, 9, 11), torch.ones(2, 1, 9, 11)]
+    valid[1][1, 0, 0, 1] = 0
+    off = load_config("configs/tiny.yaml")
+    assert flow_loss_mask(off, {"seed_mask": mask}, valid) is valid and flow_loss_mask(off, {}, None) is None
+    on = load_config("configs/tiny.yaml", ["loss.flow_seed_radius=1.5"])
+    got = flow_loss_mask(on, {"seed_mask": mask}, valid)
+    for s in range(2):
+        torch.testing.assert_close(got[s], valid[s] * near_seeds(mask[:, s], 1.5), rtol=0, atol=0)
+    assert got[1][1, 0, 0, 1] == 0 and got[1][1, 0, 1, 1] == 1 and got[0][0, 0, 4, 6] == 1 and got[0].sum() == 9
+    torch.testing.assert_close(flow_loss_mask(on, {"seed_mask": mask}, None)[0], near_seeds(mask[:, 0], 1.5))
+    with pytest.raises(ValueError, match="needs the batch's seed_mask"):
+        flow_loss_mask(on, {}, None)

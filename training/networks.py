@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from configs import Config
+from models.losses import near_seeds
 
 
 def build_sfnet(cfg: Config):
@@ -81,6 +82,18 @@ def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | No
         return None, None
     with torch.no_grad():
         return [f.detach() for f in sfnet_flows(sfnet, batch)], None
+
+
+def flow_loss_mask(cfg, batch: dict, valid: list[torch.Tensor] | None) -> list[torch.Tensor] | None:
+    """Per source, where the stage-3 berHu term counts: where the teacher is defined (``valid``; None =
+    everywhere) and, with ``loss.flow_seed_radius`` > 0, within that many px of one of the pair's seeds."""
+    radius = cfg.loss.flow_seed_radius
+    if radius <= 0:
+        return valid
+    if "seed_mask" not in batch:
+        raise ValueError("loss.flow_seed_radius > 0 needs the batch's seed_mask (B, S, 1, H, W); it has none")
+    near = [near_seeds(batch["seed_mask"][:, s], radius) for s in range(batch["seed_mask"].shape[1])]
+    return near if valid is None else [v * n for v, n in zip(valid, near)]
 
 
 class TeacherCache:

@@ -11,8 +11,8 @@ import kernels
 from models.augment import color_jitter, flip_batch
 from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet_loss
 from training.loop import Stage, make_loader, unwrap
-from training.networks import (TeacherCache, build_depth_pose, build_sfnet, full_res_depths, sfnet_flows,
-                               stage3_poses, teacher_flows)
+from training.networks import (TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths,
+                               sfnet_flows, stage3_poses, teacher_flows)
 
 
 def stage1_sfnet(cfg, rt, run, train_set, metrics):
@@ -46,6 +46,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
 
     def step(batch):
         flows, valid = teacher(cfg, ops, sfnet, batch)
+        if use_flow:
+            valid = flow_loss_mask(cfg, batch, valid)
         if cfg.augment.flip:
             batch, flows, valid = flip_batch(batch, flows, valid)
         tgt = batch["image_tgt"]
