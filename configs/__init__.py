@@ -125,6 +125,7 @@ class LossConfig:
     pose_distill: float = 1.0  # with pose.refine or pose.source flow: weight of PoseNet's L1 towards that pose (x 100)
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
+    flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
 
 
 @dataclass(frozen=True)
@@ -198,6 +199,7 @@ CHOICES = {
     "stage1.schedule": ("step", "cosine"),
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
+    "loss.flow_seed_scope": ("both", "depth"),
     "sfnet.fill_base": ("none", "homography"),
     "pose.source": ("net", "flow", "gt"),
     "pose.flow_length": ("parallax", "depth"),

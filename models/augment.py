@@ -67,7 +67,7 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
     B, W = tgt.shape[0], tgt.shape[-1]
     m = (torch.rand(B) < p).to(tgt.device)
     out = {k: v for k, v in batch.items() if k not in ("seeds", "seed_mask")}
-    for k in ("image_tgt", "images_src", "depth_tgt", "depths_src"):
+    for k in ("image_tgt", "images_src", "depth_tgt", "depths_src", "seed_mask"):
         if k in batch:
             out[k] = _where(m, batch[k].flip(-1), batch[k])
     K = batch["K"].clone()

@@ -56,6 +56,7 @@ def depth_pose_loss(
     teacher_flows: list[torch.Tensor] | None,
     weights,
     teacher_valid: list[torch.Tensor] | None = None,
+    depth_valid: list[torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Stage-3 loss over the depth scales (each upsampled to full resolution) and sources.
 
@@ -67,6 +68,9 @@ def depth_pose_loss(
         weights: a LossConfig (flow, photo, depth_smooth, normal_smooth, ssim_alpha, berhu_threshold).
         teacher_valid: per source, (B, 1, H, W) where the teacher's flow is defined (> 0.5), or None
             (everywhere).
+        depth_valid: per source, a mask for the flow term's gradient to the depth, or None (the same
+            term moves depth and pose). Given, the term is split: berHu with the depth held fixed over
+            ``teacher_valid`` (it moves the pose) plus berHu with the pose held fixed over ``depth_valid``.
     """
     K_inv = torch.linalg.inv_ex(K).inverse  # inv_ex: no host sync, so the step can be graph-captured
     terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
@@ -74,11 +78,18 @@ def depth_pose_loss(
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
         if teacher_flows is not None and weights.flow > 0:
             # flow_to_pose false: the flow term moves the depth only, the pose follows the photometric term
-            flow_rigid = rigid if weights.flow_to_pose else [ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt]
-            terms["flow"] = terms["flow"] + sum(
-                ops.berhu(r, f, None if teacher_valid is None else v, weights.berhu_threshold)
-                for r, f, v in zip(flow_rigid, teacher_flows, teacher_valid or [None] * len(rigid))
-            ) / len(rigid)
+            none = [None] * len(rigid)
+            if depth_valid is None:
+                flow_rigid = rigid if weights.flow_to_pose else [ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt]
+                pairs = [(flow_rigid, teacher_valid or none)]
+            else:  # the pose's gradient over teacher_valid, the depth's over depth_valid
+                pairs = [([ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt], depth_valid)]
+                if weights.flow_to_pose:
+                    pairs.append(([ops.rigid_flow(depth.detach(), K, T)[0] for T in T_src_tgt], teacher_valid or none))
+            for flow_rigid, masks in pairs:
+                terms["flow"] = terms["flow"] + sum(
+                    ops.berhu(r, f, v, weights.berhu_threshold) for r, f, v in zip(flow_rigid, teacher_flows, masks)
+                ) / len(rigid)
         if weights.photo > 0:
             warped = [ops.bilinear_warp(src, r, "border")[0] for src, r in zip(images_src, rigid)]
             terms["photo"] = terms["photo"] + photometric_min(ops, image_tgt, warped, weights.ssim_alpha).mean()

@@ -128,3 +128,34 @@ def test_flow_loss_mask_keeps_the_teachers_mask_and_adds_the_seeds():
     torch.testing.assert_close(flow_loss_mask(on, {"seed_mask": mask}, None)[0], near_seeds(mask[:, 0], 1.5))
     with pytest.raises(ValueError, match="needs the batch's seed_mask"):
         flow_loss_mask(on, {}, None)
+
+
+@pytest.mark.parametrize("name", ["torch", "warp"])
+def test_depth_valid_splits_the_flow_terms_gradients(name):
+    """With depth_valid, the depth's gradient is that of berHu over depth_valid and the pose's that of
+    berHu over teacher_valid (autograd of each plain term as the reference)."""
+    ops = OPS[name]
+    B, H, W = 2, 9, 11
+    g = torch.Generator().manual_seed(3)
+    w = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
+    teacher = [3 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
+    full = [(torch.rand(B, 1, H, W, generator=g) < 0.9).double()]
+    near = [(torch.rand(B, 1, H, W, generator=g) < 0.3).double()]
+    K = camera(B, H, W, 20.0)
+
+    def leaves():
+        depth = (1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(5))).requires_grad_()
+        T = translation(B, [0.1, -0.05, 0.02]).requires_grad_()
+        return depth, T
+
+    depth, T = leaves()
+    out = depth_pose_loss(ops, img, [img], [depth], [T], K, teacher, w, full, near)
+    gd, gT = torch.autograd.grad(out["loss"], (depth, T))
+    d_ref, T_ref = leaves()
+    ref_d = ops.berhu(ops.rigid_flow(d_ref, K, T_ref.detach())[0], teacher[0], near[0], w.berhu_threshold)
+    ref_T = ops.berhu(ops.rigid_flow(d_ref.detach(), K, T_ref)[0], teacher[0], full[0], w.berhu_threshold)
+    torch.testing.assert_close(gd, torch.autograd.grad(ref_d, d_ref)[0])
+    torch.testing.assert_close(gT, torch.autograd.grad(ref_T, T_ref)[0])
+    torch.testing.assert_close(out["flow"], (ref_d + ref_T).detach())
+    assert gd[(near[0] == 0).expand_as(gd)].abs().max() == 0 and gd.abs().max() > 0

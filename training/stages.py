@@ -46,17 +46,18 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
 
     def step(batch):
         flows, valid = teacher(cfg, ops, sfnet, batch)
-        if use_flow:
-            valid = flow_loss_mask(cfg, batch, valid)
         if cfg.augment.flip:
             batch, flows, valid = flip_batch(batch, flows, valid)
+        depth_valid = flow_loss_mask(cfg, batch, valid) if use_flow else None
+        if cfg.loss.flow_seed_scope == "both" or cfg.loss.flow_seed_radius <= 0:
+            valid, depth_valid = depth_valid, None
         tgt = batch["image_tgt"]
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
         out = depthnet(color_jitter(tgt, cfg.augment.color))
         depths = full_res_depths(out, tgt.shape[-2:])
         poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0])
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
-                                 valid if use_flow else None)
+                                 valid if use_flow else None, depth_valid)
         if net_poses is not None:  # PoseNet learns the pose from the flow
             distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
             losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill

@@ -15,7 +15,8 @@ def _batch(B=3, S=2, H=7, W=11, seed=0):
     depth = 1 + 2 * torch.rand(B, 1, H, W, generator=g, dtype=torch.float64)
     return {"image_tgt": torch.rand(B, 3, H, W, generator=g, dtype=torch.float64),
             "images_src": torch.rand(B, S, 3, H, W, generator=g, dtype=torch.float64),
-            "depth_tgt": depth, "K": K, "T_src_tgt": T, "seeds": torch.zeros(B, S, 2, H, W), "key": ["a"] * B}
+            "depth_tgt": depth, "K": K, "T_src_tgt": T, "seeds": torch.zeros(B, S, 2, H, W),
+            "seed_mask": (torch.rand(B, S, 1, H, W, generator=g) < 0.2).double(), "key": ["a"] * B}
 
 
 def test_flip_is_a_mirrored_scene():
@@ -32,6 +33,7 @@ def test_flip_is_a_mirrored_scene():
         want = b["image_tgt"][i].flip(-1) if mirror else b["image_tgt"][i]
         torch.testing.assert_close(out["image_tgt"][i], want)
         torch.testing.assert_close(out["images_src"][i], b["images_src"][i].flip(-1) if mirror else b["images_src"][i])
+        torch.testing.assert_close(out["seed_mask"][i], b["seed_mask"][i].flip(-1) if mirror else b["seed_mask"][i])
     for s in range(2):
         # the teacher flow of the mirrored sample is the rigid flow of the mirrored depth, K and pose
         ref = rigid_flow_ref(out["depth_tgt"], out["K"], out["T_src_tgt"][:, s])[0]
