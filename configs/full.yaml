@@ -1,7 +1,12 @@
 # GPU training on the `full` synthetic set at the paper's 192x256.
 name: full
 data: {dataset: synthetic, preset: full, height: 192, width: 256, batch_size: 8, num_workers: 4}
-sfnet: {base_channels: 32, cspn_steps: 16}
+sfnet: {base_channels: 32, cspn_steps: 16, fill_base: homography}
+# Measured on `medium` (RESULTS.md, "The homography teacher and the berHu term near the seeds"): with these
+# the full method's AbsRel is 0.125-0.127 against 0.455 without them (constant 0.143).
+loss: {flow_seed_radius: 8.0}
+depth: {coords: true}
+augment: {flip: true, color: 0.2}
 pose: {base_channels: 16}
 stage1: {steps: 4000, lr: 2.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
 stage3: {steps: 6000, lr: 1.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
