@@ -41,7 +41,7 @@ def _bound_cases():
 
     import configs
 
-    sections = {configs.StageConfig: ("stage1", "stage3"), configs.DataConfig: ("data",)}
+    sections = {configs.StageConfig: ("stage1", "stage3"), configs.DataConfig: ("data",), configs.LossConfig: ("loss",)}
     return [(f"{section}.{name}", lo, inclusive, typing.get_type_hints(cls)[name] is float)
             for cls, fields in configs.BOUNDS.items() for name, (lo, inclusive) in fields.items()
             for section in sections[cls]]
