@@ -118,7 +118,8 @@ def near_seeds(seed_mask: torch.Tensor, radius: float) -> torch.Tensor:
         raise ValueError(f"seed_mask must be (B, 1, H, W), got {tuple(seed_mask.shape)}")
     if not radius >= 0:
         raise ValueError(f"radius must be >= 0, got {radius}")
-    r = int(math.floor(radius))
+    H, W = seed_mask.shape[-2:]
+    r = min(int(math.floor(radius)), H + W)  # no pixel is further than H + W from another
     offs = torch.arange(-r, r + 1, device=seed_mask.device, dtype=seed_mask.dtype)
     disk = ((offs[:, None] ** 2 + offs[None, :] ** 2) <= radius * radius).to(seed_mask.dtype)
     hits = F.conv2d((seed_mask > 0.5).to(seed_mask.dtype), disk[None, None], padding=r)

@@ -159,3 +159,12 @@ def test_depth_valid_splits_the_flow_terms_gradients(name):
     torch.testing.assert_close(gT, torch.autograd.grad(ref_T, T_ref)[0])
     torch.testing.assert_close(out["flow"], (ref_d + ref_T).detach())
     assert gd[(near[0] == 0).expand_as(gd)].abs().max() == 0 and gd.abs().max() > 0
+
+
+def test_near_seeds_with_a_radius_beyond_the_image_covers_it():
+    from models.losses import near_seeds
+
+    mask = torch.zeros(2, 1, 5, 7)
+    mask[0, 0, 4, 6] = 1
+    got = near_seeds(mask, 1e6)
+    assert bool((got[0] == 1).all()) and bool((got[1] == 0).all())
