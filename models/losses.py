@@ -10,9 +10,8 @@ divided by the image size so that its weight does not depend on the resolution.
 """
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import math
+from types import SimpleNamespace
 
 import torch
 import torch.nn.functional as F
