@@ -48,9 +48,10 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
         flows, valid = teacher(cfg, ops, sfnet, batch)
         if cfg.augment.flip:
             batch, flows, valid = flip_batch(batch, flows, valid)
-        depth_valid = flow_loss_mask(cfg, batch, valid) if use_flow else None
-        if cfg.loss.flow_seed_scope == "both" or cfg.loss.flow_seed_radius <= 0:
-            valid, depth_valid = depth_valid, None
+        depth_valid = None  # flow_seed_scope depth: the pose's term over valid, the depth's near the seeds
+        if use_flow and cfg.loss.flow_seed_radius > 0:
+            near = flow_loss_mask(cfg, batch, valid)
+            valid, depth_valid = (valid, near) if cfg.loss.flow_seed_scope == "depth" else (near, None)
         tgt = batch["image_tgt"]
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
         out = depthnet(color_jitter(tgt, cfg.augment.color))
