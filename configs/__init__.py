@@ -384,6 +384,9 @@ def _checked(cfg: Config) -> Config:
     if cfg.depth.center_logits and cfg.depth.normalize == "none":
         raise ConfigError("depth.center_logits: true needs depth.normalize mean or mean_disp (centred "
                           "logits fix the depth's scale), got depth.normalize none; set one of them")
+    if cfg.loss.flow_seed_radius > 0 and cfg.supervision in ("flow_noprop", "flow_gt"):
+        raise ConfigError(f"loss.flow_seed_radius: {cfg.loss.flow_seed_radius} counts the berHu term near SF-Net's "
+                          f"seeds, but supervision {cfg.supervision} has no seeds; set loss.flow_seed_radius: 0")
     return cfg
 
 

@@ -152,3 +152,16 @@ def test_upper_bounds():
                 load_config(None, [f"{key}={bad!r}"])
         section, name = key.split(".")
         assert getattr(getattr(load_config(None, [f"{key}={hi - 0.5}"]), section), name) == hi - 0.5
+
+
+@pytest.mark.parametrize("supervision", ["flow_noprop", "flow_gt"])
+def test_seed_radius_needs_seeds(supervision):
+    """The berHu term near the seeds is refused where there are no seeds (no propagation, the true
+    flow); the ablation rows and diagnostics that run there set the radius to 0 over full.yaml's."""
+    with pytest.raises(ConfigError, match=rf"^loss\.flow_seed_radius: 8\.0 .*supervision {supervision} has no seeds"):
+        load_config("configs/full.yaml", [f"supervision={supervision}"])
+    load_config("configs/full.yaml", [f"supervision={supervision}", "loss.flow_seed_radius=0"])
+    for row in ("ablation/3_noprop_fposenet_nofilter", "ablation/4_noprop_fposenet_filter",
+                "diagnostic/oracle_gtflow_fposenet", "diagnostic/truepose_gtflow"):
+        assert load_config(["configs/full.yaml", f"configs/{row}.yaml"]).loss.flow_seed_radius == 0
+    assert load_config(["configs/full.yaml", "configs/ablation/1_rgb_rposenet_nofilter.yaml"]).loss.flow_seed_radius == 8

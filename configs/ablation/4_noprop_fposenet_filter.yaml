@@ -2,3 +2,5 @@
 supervision: flow_noprop
 pose: {input: flow}
 filter: {enabled: true}
+# No seeds without propagation, so the berHu term counts everywhere (configs/full.yaml sets a radius).
+loss: {flow_seed_radius: 0.0}

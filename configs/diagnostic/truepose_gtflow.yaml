@@ -4,3 +4,5 @@
 supervision: flow_gt
 pose: {input: flow, source: gt}
 filter: {enabled: false}
+# The true flow is right everywhere: the berHu term counts everywhere (configs/full.yaml sets a radius).
+loss: {flow_seed_radius: 0.0}
