@@ -130,12 +130,36 @@ def _relief(T_est: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, depth: tor
     return float(torch.tensor(slopes).median()) if slopes else float("nan")
 
 
+def _essential(S: torch.Tensor, M: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """T (N, 4, 4) with a unit translation from OpenCV's essential matrix (RANSAC, 0.5 px) and
+    recoverPose on each pair's seeds; the identity where a pair has fewer than 5 seeds or no model."""
+    import cv2
+    import numpy as np
+
+    out = torch.eye(4, dtype=torch.float64).repeat(len(S), 1, 1)
+    for b in range(len(S)):
+        ys, xs = torch.nonzero(M[b, 0] > 0.5, as_tuple=True)
+        if len(ys) < 5:
+            continue
+        p = torch.stack([xs, ys], -1).double()
+        q = p + S[b][:, ys, xs].T
+        p, q, Kb = p.numpy(), q.numpy(), K[b].numpy().astype(np.float64)
+        E, inl = cv2.findEssentialMat(p, q, Kb, method=cv2.RANSAC, prob=0.9999, threshold=0.5)
+        if E is None or E.shape != (3, 3):
+            continue
+        _, R, t, _ = cv2.recoverPose(E, p, q, Kb, mask=inl)
+        out[b, :3, :3], out[b, :3, 3] = torch.from_numpy(R), torch.from_numpy(t[:, 0])
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a run folder with config.yaml and stage1.pt (SF-Net)")
     ap.add_argument("--every", type=int, default=2, help="use every n-th training sample")
     ap.add_argument("--no-apart", action="store_true", help="skip the table of frames k apart")
     ap.add_argument("--noise", type=float, nargs="*", default=[0.05, 0.15, 0.3], help="white noise levels, px")
+    ap.add_argument("--radius", type=float, nargs="*", default=[2, 4, 8],
+                    help="SF-Net's flow only within these distances of a seed, px (loss.flow_seed_radius)")
     a = ap.parse_args(argv)
 
     from configs import load_run_config
@@ -181,6 +205,11 @@ def main(argv=None) -> int:
     rows.append(("the seeds' fill (SF-Net's prior)", flow_pose(fill, K)))
     rows.append(("the seeds' homography + the fill of its residual", flow_pose(hfill, K)))
     rows.append(("refined SIFT seeds only", flow_pose(S, K, valid=M, stride=1)))
+    from models.losses import near_seeds
+
+    for r in a.radius:  # the pixels the berHu term counts with loss.flow_seed_radius r
+        rows.append((f"SF-Net's flow within {r:g} px of a seed", flow_pose(F, K, valid=near_seeds(M, r), stride=1)))
+    rows.append(("refined SIFT seeds only, OpenCV essential matrix (RANSAC 0.5 px) + recoverPose", _essential(S, M, K)))
     rows.append(("the true pose", T))
     rows.append(("SF-Net's flow, rotation given the true direction", _rotation_given(F, K, T)))
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
