@@ -40,7 +40,6 @@ def _errors(T_est: torch.Tensor, T: torch.Tensor) -> tuple[float, float, float]:
 def _apart(root: Path, names: list[str], ks=(1, 2, 4, 8), noise: float = 0.3) -> None:
     """Frames k apart of the synthetic sequences ``names``: flow_pose and OpenCV's essential matrix
     on the exact flow with white noise."""
-    import cv2
     import numpy as np
 
     from data.synthetic_reader import load_sequence
@@ -71,8 +70,7 @@ def _apart(root: Path, names: list[str], ks=(1, 2, 4, 8), noise: float = 0.3) ->
         cv = []
         for b in range(len(T)):
             q = p + exact[b].numpy()[:, ys.ravel(), xs.ravel()].T + noise * rng.standard_normal(p.shape)
-            E, _ = cv2.findEssentialMat(p, q, K[b].numpy(), method=cv2.RANSAC, prob=0.999, threshold=1.0)
-            _, R, _, _ = cv2.recoverPose(E[:3], p, q, K[b].numpy())
+            R, _ = _opencv_pose(p, q, K[b].numpy(), prob=0.999, threshold=1.0)
             cv.append(np.degrees(np.arccos(np.clip((np.trace(R.T @ T[b, :3, :3].numpy()) - 1) / 2, -1, 1))))
         flow = float((exact.norm(dim=1) * valid[:, 0]).sum() / valid.sum())
         print(f"| {k} | {len(T)} | {float(T[:, :3, 3].norm(dim=1).median()):.3f} | {flow:.1f} | "
@@ -130,10 +128,21 @@ def _relief(T_est: torch.Tensor, flow: torch.Tensor, K: torch.Tensor, depth: tor
     return float(torch.tensor(slopes).median()) if slopes else float("nan")
 
 
+def _opencv_pose(p, q, K, prob: float, threshold: float, inliers: bool = False):
+    """R, t (unit) from OpenCV's essential matrix (RANSAC) and recoverPose on the matches p -> q (N, 2),
+    with recoverPose on RANSAC's inliers only when ``inliers``; (None, None) where no model is found."""
+    import cv2
+
+    E, inl = cv2.findEssentialMat(p, q, K, method=cv2.RANSAC, prob=prob, threshold=threshold)
+    if E is None or E.shape[0] < 3:
+        return None, None
+    _, R, t, _ = cv2.recoverPose(E[:3], p, q, K, mask=inl) if inliers else cv2.recoverPose(E[:3], p, q, K)
+    return R, t
+
+
 def _essential(S: torch.Tensor, M: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """T (N, 4, 4) with a unit translation from OpenCV's essential matrix (RANSAC, 0.5 px) and
     recoverPose on each pair's seeds; the identity where a pair has fewer than 5 seeds or no model."""
-    import cv2
     import numpy as np
 
     out = torch.eye(4, dtype=torch.float64).repeat(len(S), 1, 1)
@@ -143,12 +152,10 @@ def _essential(S: torch.Tensor, M: torch.Tensor, K: torch.Tensor) -> torch.Tenso
             continue
         p = torch.stack([xs, ys], -1).double()
         q = p + S[b][:, ys, xs].T
-        p, q, Kb = p.numpy(), q.numpy(), K[b].numpy().astype(np.float64)
-        E, inl = cv2.findEssentialMat(p, q, Kb, method=cv2.RANSAC, prob=0.9999, threshold=0.5)
-        if E is None or E.shape != (3, 3):
-            continue
-        _, R, t, _ = cv2.recoverPose(E, p, q, Kb, mask=inl)
-        out[b, :3, :3], out[b, :3, 3] = torch.from_numpy(R), torch.from_numpy(t[:, 0])
+        R, t = _opencv_pose(p.numpy(), q.numpy(), K[b].numpy().astype(np.float64), prob=0.9999, threshold=0.5,
+                            inliers=True)
+        if R is not None:
+            out[b, :3, :3], out[b, :3, 3] = torch.from_numpy(R), torch.from_numpy(t[:, 0])
     return out
 
 
