@@ -134,6 +134,8 @@ class FilterConfig:
     method: str = "parallax"  # parallax: residual of a rotation fit on refined matches of the widest pair
     #                         # (data/rotation.py) | homography: the paper's outlier ratio on SF-Net's flow
     parallax_px: float = 0.25  # parallax (median residual, px at the training size) under which a sample is a rotation
+    pairs: str = "widest"  # parallax: the pairs tested, widest (the sample's two outermost frames) | sources (each
+    #                      # target-source pair; a rotation when every pair is: for sources two or more frames away)
     threshold: float = 0.2  # outlier ratio under which a pair is a pure rotation (paper: 20%)
     use_intrinsics: bool = True  # also require a rotation-like homography (K^-1 H K); false = paper's test alone
     rotation_tol: float = 0.005  # largest s_max / s_min - 1 of K^-1 H K for a rotation
@@ -204,6 +206,7 @@ CHOICES = {
     "pose.source": ("net", "flow", "gt"),
     "pose.flow_length": ("parallax", "depth"),
     "filter.method": ("parallax", "homography"),
+    "filter.pairs": ("widest", "sources"),
     "eval.crop": ("none", "nyu", "garg"),
 }
 

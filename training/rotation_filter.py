@@ -36,10 +36,12 @@ def _homography_tests(cfg, rt, train_set, sfnet) -> dict[str, tuple[bool, list[f
     return out
 
 
-def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, float]]:
-    """The parallax test on each sample (data/rotation.py): refined matches between its two outermost
-    frames, the median residual of the best rotation. Returns {key: (decision, parallax px)}; a sample
-    with too few matches is kept (no decision)."""
+def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, list[float | None]]]:
+    """The parallax test on each sample (data/rotation.py): refined matches between a pair of its frames,
+    the median residual of the best rotation. ``filter.pairs`` widest tests its two outermost frames;
+    sources tests each target-source pair, and the sample is a rotation when every pair with a
+    decision is. Returns {key: (decision, parallax px per tested pair)}; a sample without a decision
+    (too few matches in every pair) is kept."""
     import dataclasses
     import math
     from concurrent.futures import ThreadPoolExecutor
@@ -50,14 +52,22 @@ def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, float]]:
 
     settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
     offsets = (0, *cfg.data.offsets)
-    lo, hi = offsets.index(min(offsets)), offsets.index(max(offsets))
+    if cfg.filter.pairs == "widest":
+        pairs = [(offsets.index(min(offsets)), offsets.index(max(offsets)))]
+    else:
+        pairs = [(0, s) for s in range(1, len(offsets))]
 
     def one(i):
         item = train_set[i]
         frames = [item["image_tgt"], *item["images_src"]]
-        info = match_points(frames[lo], frames[hi], settings)
-        v = parallax_px(info.pts_tgt, info.pts_src, item["K"].double().numpy())
-        return item["key"], (bool(v < cfg.filter.parallax_px), v if math.isfinite(v) else None)
+        K = item["K"].double().numpy()
+        values = []
+        for a, b in pairs:
+            info = match_points(frames[a], frames[b], settings)
+            values.append(parallax_px(info.pts_tgt, info.pts_src, K))
+        decided = [v for v in values if math.isfinite(v)]
+        rotation = bool(decided) and max(decided) < cfg.filter.parallax_px
+        return item["key"], (rotation, [v if math.isfinite(v) else None for v in values])
 
     # OpenCV's matching releases the GIL: threads overlap samples.
     with ThreadPoolExecutor(max(2, cfg.data.num_workers)) as pool:
