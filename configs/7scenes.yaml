@@ -9,11 +9,15 @@
 # first 31 frames (23 items) for training.
 # The intrinsics are camera-intrinsics.txt's (the depth camera's f = 585), which fit the colour images
 # only roughly (data/sevenscenes.py).
+# SF-Net's fill on the seeds' homography and the berHu term within 4 px of a seed (beyond the paper): on
+# the TUM and 7-Scenes samples they take the full method from AbsRel 0.172 / 0.179 to 0.123 / 0.159, three
+# seeds each (RESULTS.md, "Real video").
 name: 7scenes
 data: {dataset: 7scenes, root: ../shared/data/7scenes_chess, height: 96, width: 128, offsets: [-4, 4],
        batch_size: 4, val_fraction: 0.3}
 seeds: {upsample: 2.0}
-sfnet: {base_channels: 16}
+sfnet: {base_channels: 16, fill_base: homography}
+loss: {flow_seed_radius: 4.0}
 stage1: {steps: 300, lr: 5.0e-4, log_every: 20, ckpt_every: 100, vis_every: 100}
 stage3: {steps: 400, lr: 3.0e-4, log_every: 20, ckpt_every: 100, vis_every: 100}
 eval: {min_depth: 0.1, max_depth: 10.0}
