@@ -36,7 +36,10 @@ the homography test nor one on SF-Net's flow separates pure rotations from trans
 frames: twice the baseline of a target-source pair at offsets -1, +1), matches them with the
 project's refined SIFT matches (:mod:`data.seeds`, about 0.15 px of error), fits the best rotation
 to the matches (:func:`fit_rotation`) and calls the sample a pure rotation when the median
-residual (:func:`parallax_px`) is under ``filter.parallax_px``.
+residual (:func:`parallax_px`) is under ``filter.parallax_px``. With ``filter.pairs: sources`` it tests
+each target-source pair instead, and a sample is a rotation when every pair is: at offsets -2, +2 the
+outermost frames are four apart (too few matches, or residuals above the threshold under 9 deg of
+rotation) while each target-source pair is two apart, as the widest pair is at -1, +1.
 
 A plane seen under a translation also maps by one homography, ``H = K (R + t n^T / d) K^-1``, so a
 view filled by one wall or floor passes the paper's test although it does carry depth (on the
