@@ -131,7 +131,7 @@ class LossConfig:
 @dataclass(frozen=True)
 class FilterConfig:
     enabled: bool = True
-    method: str = "parallax"  # parallax: residual of a rotation fit on refined matches of the widest pair
+    method: str = "parallax"  # parallax: residual of a rotation fit on refined matches (of the pairs `pairs` names)
     #                         # (data/rotation.py) | homography: the paper's outlier ratio on SF-Net's flow
     parallax_px: float = 0.25  # parallax (median residual, px at the training size) under which a sample is a rotation
     pairs: str = "widest"  # parallax: the pairs tested, widest (the sample's two outermost frames) | sources (each
