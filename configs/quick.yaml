@@ -2,7 +2,7 @@
 # Beyond the paper (README, "Where this differs"; RESULTS.md, "The main result"): frames two apart, SF-Net's
 # fill on the seeds' homography, the berHu term within 4 px of a seed for the depth (the pose's from every
 # pixel), the filter's parallax test on each target-source pair, and CoordConv, flips and colour jitter in
-# stage 3: the full method's AbsRel 0.136 +- 0.003 against 0.190 +- 0.012 without them (constant 0.147).
+# stage 3: the full method's AbsRel 0.136 +- 0.002 against 0.190 +- 0.012 without them (constant 0.147).
 name: quick
 data: {dataset: synthetic, preset: quick, height: 96, width: 128, batch_size: 4, offsets: [-2, 2]}
 seeds: {upsample: 2.0}
