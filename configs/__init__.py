@@ -107,6 +107,7 @@ class StageConfig:
     weight_decay: float = 0.0
     grad_clip: float = 10.0
     schedule: str = "step"  # step: lr halved at 75% of the steps | cosine: cosine decay to 0
+    ema: float = 0.0  # > 0: the stage's result is the exponential moving average of its weights with this decay (0 = the last step's)
     cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use
     log_every: int = 20
     ckpt_every: int = 200
@@ -215,13 +216,13 @@ CHOICES = {
 # with the full key (stage1.ckpt_every, ...); NaN and infinity are outside every range.
 BOUNDS = {
     StageConfig: {"steps": (0, True), "lr": (0, False), "weight_decay": (0, True), "grad_clip": (0, False),
-                  "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True)},
+                  "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True), "ema": (0, True)},
     DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
                  "val_fraction": (0, False), "val_gap": (-1, True), "stride": (1, True), "fov_deg": (0, True)},
     LossConfig: {"flow_seed_radius": (0, True)},
 }
 # Upper bounds, in the same form.
-UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}}
+UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}, StageConfig: {"ema": (1, False)}}
 
 
 def _check_bound(value, bound: tuple, key: str, upper: bool = False) -> None:

@@ -1,4 +1,5 @@
 """Config loading: schema validation, overrides, merging, every shipped YAML file."""
+import typing
 from pathlib import Path
 
 import pytest
@@ -141,17 +142,20 @@ def test_old_checkpoints_load_with_their_saved_models(tmp_path):
 def test_upper_bounds():
     """``UPPER_BOUNDS``: the value at or past the bound is refused (the lower bounds are tested for every
     key in tests/reliability/test_hostile_cli.py), one just inside is kept."""
-    from configs import UPPER_BOUNDS, DataConfig
+    from configs import UPPER_BOUNDS, Config, DataConfig, StageConfig
 
-    assert set(UPPER_BOUNDS) == {DataConfig}
-    cases = [(f"data.{name}", hi, inclusive) for name, (hi, inclusive) in UPPER_BOUNDS[DataConfig].items()]
-    assert "data.val_fraction" in [c[0] for c in cases]
+    assert set(UPPER_BOUNDS) == {DataConfig, StageConfig}
+    sections = typing.get_type_hints(Config).items()
+    cases = [(f"{section}.{name}", hi, inclusive) for cls, bounds in UPPER_BOUNDS.items()
+             for section in [s for s, c in sections if c is cls] for name, (hi, inclusive) in bounds.items()]
+    assert {"data.val_fraction", "stage1.ema", "stage3.ema"} <= {c[0] for c in cases}
     for key, hi, inclusive in cases:
         for bad in [hi + 1.0] + ([] if inclusive else [float(hi)]):
             with pytest.raises(ConfigError, match=rf"^{key}: must be {'<=' if inclusive else '<'} {hi}, got {bad!r}$"):
                 load_config(None, [f"{key}={bad!r}"])
         section, name = key.split(".")
-        assert getattr(getattr(load_config(None, [f"{key}={hi - 0.5}"]), section), name) == hi - 0.5
+        inside = hi - 0.5 if hi > 1 else hi - 0.25
+        assert getattr(getattr(load_config(None, [f"{key}={inside}"]), section), name) == inside
 
 
 @pytest.mark.parametrize("supervision", ["flow_noprop", "flow_gt"])

@@ -73,6 +73,25 @@ class Stage:
         self.step = 0
         self.done = False
         self.path = run / f"{name}.pt"
+        # stage.ema > 0: a running average of every model's state (BatchNorm's statistics too), which
+        # replaces the weights when the stage ends.
+        self.ema = self._states() if scfg.ema > 0 else None
+
+    def _states(self) -> dict:
+        return {k: {n: v.detach().clone() for n, v in unwrap(m).state_dict().items()} for k, m in self.models.items()}
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """One step of the average, after optimizer step ``self.step`` (counted from 1). The decay
+        ramps up as min(ema, (1 + step) / (10 + step)), so the first weights fade out in short stages."""
+        decay = min(self.scfg.ema, (1 + self.step) / (10 + self.step))
+        for k, m in self.models.items():
+            for n, v in unwrap(m).state_dict().items():
+                avg = self.ema[k][n]
+                if avg.is_floating_point():
+                    avg.lerp_(v, 1 - decay)
+                else:
+                    avg.copy_(v)
 
     def state(self) -> dict:
         return {
@@ -84,6 +103,7 @@ class Stage:
             "stage": self.name,
             "config": to_dict(self.cfg),
             "rng": torch.get_rng_state(),
+            **({"ema": self.ema} if self.ema is not None and not self.done else {}),
         }
 
     def _log_param_sums(self) -> None:
@@ -111,6 +131,12 @@ class Stage:
         self.sched.load_state_dict(ckpt["scheduler"])
         self.step, self.done = int(ckpt["step"]), bool(ckpt["done"])
         torch.set_rng_state(ckpt["rng"])
+        if self.ema is not None and not self.done:
+            if "ema" not in ckpt:
+                raise UserError(f"{self.path}: {self.name}.ema is {self.scfg.ema} but the checkpoint holds no "
+                                f"average (it was written with {self.name}.ema 0); resume with --set "
+                                f"{self.name}.ema=0 or start a new --out folder")
+            self.ema = ckpt["ema"]
         log.info("%s: resumed at step %d%s", self.name, self.step, " (done)" if self.done else "")
         return True
 
@@ -159,6 +185,8 @@ class Stage:
             self.optimizer.step()
             self.sched.step()
             self.step += 1
+            if self.ema is not None:
+                self._update_ema()
             if SYNC_LOG:
                 self._log_param_sums()
             seen += batch["image_tgt"].shape[0] * self.rt.world_size
@@ -173,6 +201,9 @@ class Stage:
                 vis_fn(batch, self.step)
             if self.step % self.scfg.ckpt_every == 0 and self.step < self.scfg.steps:
                 self.save()
+        if self.ema is not None:  # the stage's result (and its checkpoint's models) is the average
+            for k, m in self.models.items():
+                unwrap(m).load_state_dict(self.ema[k])
         self.done = True
         self.save()
 
