@@ -28,11 +28,11 @@ def _model():
     return torch.nn.Sequential(torch.nn.Linear(12, 5), torch.nn.BatchNorm1d(5), torch.nn.Linear(5, 1))
 
 
-def _run(run, ema, steps=12, ckpt_every=1000, stop_at=None, model=None):
+def _run(run, ema, steps=12, ckpt_every=1000, stop_at=None, device="cpu"):
     run.mkdir(exist_ok=True)
     cfg = Config()
-    rt = train.Runtime("cpu")
-    model = model or _model()
+    rt = train.Runtime(device)
+    model = _model().to(device)
     scfg = StageConfig(steps=steps, lr=0.05, ema=ema, log_every=1, ckpt_every=ckpt_every, vis_every=1000)
     stage = train.Stage("stageX", {"m": model}, scfg, run, cfg, rt)
     stage.try_resume()
@@ -77,13 +77,16 @@ def test_result_is_the_moving_average_of_every_step(tmp_path):
         torch.testing.assert_close(ckpt["models"]["m"][k].double(), ref[k], rtol=1e-5, atol=1e-6)
 
 
-def test_killed_run_resumes_to_the_same_average(tmp_path):
-    _, whole, _ = _run(tmp_path / "whole", 0.9, ckpt_every=4)
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_killed_run_resumes_to_the_same_average(tmp_path, device):
+    """The checkpoint loads to the CPU: the resumed average must continue on the models' device."""
+    _, whole, _ = _run(tmp_path / "whole", 0.9, ckpt_every=4, device=device)
     with pytest.raises(KeyboardInterrupt):
-        _run(tmp_path / "cut", 0.9, ckpt_every=4, stop_at=7)
+        _run(tmp_path / "cut", 0.9, ckpt_every=4, stop_at=7, device=device)
     ckpt = torch.load(tmp_path / "cut" / "stageX.pt", weights_only=True)
     assert ckpt["step"] == 4 and not ckpt["done"] and "ema" in ckpt
-    stage, resumed, _ = _run(tmp_path / "cut", 0.9, ckpt_every=4)
+    stage, resumed, _ = _run(tmp_path / "cut", 0.9, ckpt_every=4, device=device)
     assert stage.step == 12
     for k, v in whole.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0, msg=k)

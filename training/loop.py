@@ -136,7 +136,8 @@ class Stage:
                 raise UserError(f"{self.path}: {self.name}.ema is {self.scfg.ema} but the checkpoint holds no "
                                 f"average (it was written with {self.name}.ema 0); resume with --set "
                                 f"{self.name}.ema=0 or start a new --out folder")
-            self.ema = ckpt["ema"]
+            # On the models' device (the checkpoint loads to the CPU).
+            self.ema = {k: {n: v.to(self.ema[k][n].device) for n, v in state.items()} for k, state in ckpt["ema"].items()}
         log.info("%s: resumed at step %d%s", self.name, self.step, " (done)" if self.done else "")
         return True
 
