@@ -104,3 +104,21 @@ def test_config_refuses_decays_outside_0_1(bad):
     with pytest.raises(ConfigError, match="stage3.ema"):
         load_config(None, [f"stage3.ema={bad}"])
     assert load_config(None, ["stage3.ema=0.99"]).stage3.ema == 0.99
+
+
+def test_last_picture_shows_the_average(tmp_path):
+    """The picture of the last step is drawn again once the average replaces the weights."""
+    (tmp_path / "r").mkdir()
+    cfg, rt, model = Config(), train.Runtime("cpu"), _model()
+    scfg = StageConfig(steps=12, lr=0.05, ema=0.8, log_every=1, ckpt_every=1000, vis_every=6)
+    stage = train.Stage("stageX", {"m": model}, scfg, tmp_path / "r", cfg, rt)
+    drawn = []
+
+    def vis_fn(batch, step):
+        drawn.append((step, model[0].weight.detach().clone()))
+
+    stage.train(train.make_loader(cfg, _Items(), rt), lambda b: {"loss": model(b["image_tgt"].flatten(1)).pow(2).mean()},
+                train.MetricsLog(tmp_path / "r" / "m.jsonl", True), vis_fn=vis_fn)
+    assert [s for s, _ in drawn] == [6, 12, 12]
+    assert torch.equal(drawn[-1][1], model[0].weight)  # the average
+    assert not torch.allclose(drawn[-2][1], drawn[-1][1], atol=1e-4)  # the last step's weights before it

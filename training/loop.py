@@ -167,6 +167,7 @@ class Stage:
                     f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
             self.step += 1
 
+        batch = None
         for _ in bar:
             batch = to_device(next(batches), self.rt.device)
             out = step_fn(batch)
@@ -205,6 +206,8 @@ class Stage:
         if self.ema is not None:  # the stage's result (and its checkpoint's models) is the average
             for k, m in self.models.items():
                 unwrap(m).load_state_dict(self.ema[k])
+            if vis_fn is not None and batch is not None and self.rt.is_main and self.step % self.scfg.vis_every == 0:
+                vis_fn(batch, self.step)  # the last picture shows the average, not the last step's weights
         self.done = True
         self.save()
 
