@@ -177,3 +177,17 @@ def finished_run(base: Path, name: str = "reference", sets=tuple(FULL_SHORT)) ->
     proc = run_script(train_cmd(out, tiny_dataset(base), Path(base) / "cache", sets), timeout=900)
     assert proc.returncode == 0, f"the reference run failed:\n{proc.stderr[-4000:]}"
     return out
+
+
+class TinyItems(torch.utils.data.Dataset):
+    """n fixed random 3x2x2 target images: a dataset for the training loop's own tests."""
+
+    def __init__(self, n=8):
+        g = torch.Generator().manual_seed(0)
+        self.x = torch.rand(n, 3, 2, 2, generator=g)
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return {"key": f"item{i}", "image_tgt": self.x[i]}

@@ -35,6 +35,7 @@ from reliability_support import (
     FULL_SHORT,
     ROOT,
     SHORT_RUN,
+    TinyItems,
     finished_run,
     run_script,
     script_env,
@@ -278,18 +279,6 @@ def test_resumed_stage_continues_the_random_stream(tmp_path):
 # non-finite losses
 
 
-class _Items(torch.utils.data.Dataset):
-    def __init__(self, n=8):
-        g = torch.Generator().manual_seed(0)
-        self.x = torch.rand(n, 3, 2, 2, generator=g)
-
-    def __len__(self):
-        return len(self.x)
-
-    def __getitem__(self, i):
-        return {"key": f"item{i}", "image_tgt": self.x[i]}
-
-
 def _stage(tmp_path, steps, lr=0.05, ckpt_every=1000):
     import train
     from configs import Config, StageConfig
@@ -299,7 +288,7 @@ def _stage(tmp_path, steps, lr=0.05, ckpt_every=1000):
     model = torch.nn.Linear(12, 1)
     scfg = StageConfig(steps=steps, lr=lr, log_every=1, ckpt_every=ckpt_every, vis_every=1000)
     stage = train.Stage("stageX", {"m": model}, scfg, tmp_path, cfg, rt)
-    loader = train.make_loader(cfg, _Items(), rt)
+    loader = train.make_loader(cfg, TinyItems(), rt)
     metrics = train.MetricsLog(tmp_path / "metrics.jsonl", True)
     return stage, model, loader, metrics
 

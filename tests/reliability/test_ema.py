@@ -9,18 +9,7 @@ import torch
 import train
 from cli import UserError
 from configs import Config, ConfigError, StageConfig, load_config
-
-
-class _Items(torch.utils.data.Dataset):
-    def __init__(self, n=8):
-        g = torch.Generator().manual_seed(0)
-        self.x = torch.rand(n, 3, 2, 2, generator=g)
-
-    def __len__(self):
-        return len(self.x)
-
-    def __getitem__(self, i):
-        return {"key": f"item{i}", "image_tgt": self.x[i]}
+from reliability_support import TinyItems
 
 
 def _model():
@@ -47,7 +36,7 @@ def _run(run, ema, steps=12, ckpt_every=1000, stop_at=None, device="cpu"):
             states.append({k: v.clone() for k, v in model.state_dict().items()})
         return {"loss": model(batch["image_tgt"].flatten(1)).pow(2).mean()}
 
-    stage.train(train.make_loader(cfg, _Items(), rt), step_fn, train.MetricsLog(run / "m.jsonl", True))
+    stage.train(train.make_loader(cfg, TinyItems(), rt), step_fn, train.MetricsLog(run / "m.jsonl", True))
     states.append({k: v.clone() for k, v in model.state_dict().items()})
     return stage, model, states
 
@@ -117,7 +106,7 @@ def test_last_picture_shows_the_average(tmp_path):
     def vis_fn(batch, step):
         drawn.append((step, model[0].weight.detach().clone()))
 
-    stage.train(train.make_loader(cfg, _Items(), rt), lambda b: {"loss": model(b["image_tgt"].flatten(1)).pow(2).mean()},
+    stage.train(train.make_loader(cfg, TinyItems(), rt), lambda b: {"loss": model(b["image_tgt"].flatten(1)).pow(2).mean()},
                 train.MetricsLog(tmp_path / "r" / "m.jsonl", True), vis_fn=vis_fn)
     assert [s for s, _ in drawn] == [6, 12, 12]
     assert torch.equal(drawn[-1][1], model[0].weight)  # the average
