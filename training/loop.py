@@ -75,23 +75,22 @@ class Stage:
         self.path = run / f"{name}.pt"
         # stage.ema > 0: a running average of every model's state (BatchNorm's statistics too), which
         # replaces the weights when the stage ends.
-        self.ema = self._states() if scfg.ema > 0 else None
-
-    def _states(self) -> dict:
-        return {k: {n: v.detach().clone() for n, v in unwrap(m).state_dict().items()} for k, m in self.models.items()}
+        self.ema = {k: {n: v.detach().clone() for n, v in unwrap(m).state_dict().items()}
+                    for k, m in models.items()} if scfg.ema > 0 else None
 
     @torch.no_grad()
     def _update_ema(self) -> None:
         """One step of the average, after optimizer step ``self.step`` (counted from 1). The decay
-        ramps up as min(ema, (1 + step) / (10 + step)), so the first weights fade out in short stages."""
+        ramps up as min(ema, (1 + step) / (10 + step)), so the first weights fade out in short stages.
+        One fused update for the floating-point entries, one copy for the counters."""
         decay = min(self.scfg.ema, (1 + self.step) / (10 + self.step))
-        for k, m in self.models.items():
-            for n, v in unwrap(m).state_dict().items():
-                avg = self.ema[k][n]
-                if avg.is_floating_point():
-                    avg.lerp_(v, 1 - decay)
-                else:
-                    avg.copy_(v)
+        pairs = [(self.ema[k][n], v) for k, m in self.models.items() for n, v in unwrap(m).state_dict().items()]
+        floats = [(a, v) for a, v in pairs if a.is_floating_point()]
+        counts = [(a, v) for a, v in pairs if not a.is_floating_point()]
+        if floats:
+            torch._foreach_lerp_([a for a, _ in floats], [v for _, v in floats], 1 - decay)
+        if counts:
+            torch._foreach_copy_([a for a, _ in counts], [v for _, v in counts])
 
     def state(self) -> dict:
         return {
