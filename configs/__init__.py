@@ -108,6 +108,7 @@ class StageConfig:
     grad_clip: float = 10.0
     schedule: str = "step"  # step: lr halved at 75% of the steps | cosine: cosine decay to 0
     ema: float = 0.0  # > 0: the stage's result is the exponential moving average of its weights with this decay (0 = the last step's)
+    depth_warmup: int = 0  # stage 3: DepthNet's lr rises linearly from lr / N to lr over the first N steps (PoseNet's starts at lr); 0 = off
     cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use
     log_every: int = 20
     ckpt_every: int = 200
@@ -216,7 +217,8 @@ CHOICES = {
 # with the full key (stage1.ckpt_every, ...); NaN and infinity are outside every range.
 BOUNDS = {
     StageConfig: {"steps": (0, True), "lr": (0, False), "weight_decay": (0, True), "grad_clip": (0, False),
-                  "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True), "ema": (0, True)},
+                  "log_every": (1, True), "ckpt_every": (1, True), "vis_every": (1, True), "ema": (0, True),
+                  "depth_warmup": (0, True)},
     DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
                  "val_fraction": (0, False), "val_gap": (-1, True), "stride": (1, True), "fov_deg": (0, True)},
     LossConfig: {"flow_seed_radius": (0, True)},
@@ -385,6 +387,9 @@ def _checked(cfg: Config) -> Config:
     """Constraints between fields."""
     if cfg.depth.prior and (len(cfg.depth.prior) != 2 or min(cfg.depth.prior) < 1):
         raise ConfigError(f"depth.prior: expected [] or [h, w] with h, w >= 1, got {list(cfg.depth.prior)}")
+    if cfg.stage1.depth_warmup:
+        raise ConfigError(f"stage1.depth_warmup: stage 1 trains SF-Net alone, it has no DepthNet to warm up; got "
+                          f"{cfg.stage1.depth_warmup}, set it to 0 (stage3.depth_warmup is the setting)")
     if cfg.depth.center_logits and cfg.depth.normalize == "none":
         raise ConfigError("depth.center_logits: true needs depth.normalize mean or mean_disp (centred "
                           "logits fix the depth's scale), got depth.normalize none; set one of them")

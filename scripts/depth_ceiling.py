@@ -54,7 +54,8 @@ def one(name: str, tokens: list[str], seed: int) -> dict:
     torch.manual_seed(cfg.seed + 3)
     net, _ = T.build_depth_pose(cfg)
     net = net.to(rt.device).train()
-    stage = T.Stage("ceiling", {"depth": net}, cfg.stage3, Path("/nonexistent"), cfg, rt)
+    stage = T.Stage("ceiling", {"depth": net}, cfg.stage3, Path("/nonexistent"), cfg, rt,
+                    warmup={"depth": cfg.stage3.depth_warmup})
     g = torch.Generator().manual_seed(cfg.seed)
     t0 = time.time()
     for _ in range(cfg.stage3.steps):
@@ -73,7 +74,12 @@ def one(name: str, tokens: list[str], seed: int) -> dict:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.stage3.grad_clip)
         stage.optimizer.step()
-        stage.sched.step()
+        stage.step += 1
+        stage.set_lr()
+        if stage.ema is not None:  # stage3.ema: the result is the weights' average, as in a run
+            stage._update_ema()
+    if stage.ema is not None:
+        net.load_state_dict(stage.ema["depth"])
     net.eval()
     e = cfg.eval
     rows = []

@@ -4,6 +4,7 @@ run see the batches an uninterrupted one would have."""
 from __future__ import annotations
 
 import json
+import math
 import logging
 import os
 import time
@@ -62,21 +63,44 @@ def make_loader(cfg: Config, dataset: Dataset, rt: Runtime, shuffle=True) -> Dat
 class Stage:
     """One training stage: its models, optimizer, checkpoint file and loop."""
 
-    def __init__(self, name: str, models: dict, scfg, run: Path, cfg: Config, rt: Runtime):
+    def __init__(self, name: str, models: dict, scfg, run: Path, cfg: Config, rt: Runtime,
+                 warmup: dict[str, int] | None = None):
+        """``warmup``: model name -> steps over which that model's learning rate rises linearly from
+        lr / steps to lr (the others start at lr); those models get their own parameter groups."""
         self.name, self.models, self.scfg, self.run, self.cfg, self.rt = name, models, scfg, run, cfg, rt
-        params = [p for m in models.values() for p in m.parameters()]
-        self.optimizer = torch.optim.Adam(params, lr=scfg.lr, weight_decay=scfg.weight_decay)
-        if scfg.schedule == "cosine":
-            self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, max(1, scfg.steps))
-        else:
-            self.sched = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [int(scfg.steps * 0.75)], 0.5)
+        warmup = {k: int(v) for k, v in (warmup or {}).items() if v > 0}
+        unknown = sorted(set(warmup) - set(models))
+        if unknown:
+            raise ValueError(f"warmup names {unknown}, which are not among the stage's models {sorted(models)}")
+        # One group for the models without a warmup (one group in all without any: the checkpoints of
+        # runs without a warmup keep their optimizer's layout), one for each warmed-up model.
+        plain = [p for k, m in models.items() if k not in warmup for p in m.parameters()]
+        groups = ([plain] if plain else []) + [list(models[k].parameters()) for k in warmup]
+        self.optimizer = torch.optim.Adam([{"params": g} for g in groups], lr=scfg.lr, weight_decay=scfg.weight_decay)
+        n = max(1, scfg.steps)
+
+        def schedule(step: int) -> float:  # the lr factor after ``step`` optimizer steps
+            if scfg.schedule == "cosine":
+                return 0.5 * (1 + math.cos(math.pi * min(step, n) / n))
+            return 0.5 if step >= int(scfg.steps * 0.75) else 1.0
+
+        self._warmed = list(warmup)  # the last groups' models
+        self._factors = ([schedule] if plain else []) + [
+            (lambda step, w=w: schedule(step) * min(1.0, (step + 1) / w)) for w in warmup.values()]
         self.step = 0
         self.done = False
+        self.set_lr()
         self.path = run / f"{name}.pt"
         # stage.ema > 0: a running average of every model's state (BatchNorm's statistics too), which
         # replaces the weights when the stage ends.
         self.ema = {k: {n: v.detach().clone() for n, v in unwrap(m).state_dict().items()}
                     for k, m in models.items()} if scfg.ema > 0 else None
+
+    def set_lr(self) -> None:
+        """Each parameter group's learning rate for the next step: a function of ``self.step`` alone
+        (the schedule, then any warmup), so a resumed run continues the schedule exactly."""
+        for g, f in zip(self.optimizer.param_groups, self._factors):
+            g["lr"] = self.scfg.lr * f(self.step)
 
     @torch.no_grad()
     def _update_ema(self) -> None:
@@ -96,7 +120,6 @@ class Stage:
         return {
             "models": {k: unwrap(m).state_dict() for k, m in self.models.items()},
             "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.sched.state_dict(),
             "step": self.step,
             "done": self.done,
             "stage": self.name,
@@ -127,8 +150,8 @@ class Stage:
         for k, m in self.models.items():
             unwrap(m).load_state_dict(ckpt["models"][k])
         self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.sched.load_state_dict(ckpt["scheduler"])
         self.step, self.done = int(ckpt["step"]), bool(ckpt["done"])
+        self.set_lr()
         torch.set_rng_state(ckpt["rng"])
         if self.ema is not None and not self.done:
             if "ema" not in ckpt:
@@ -165,6 +188,7 @@ class Stage:
                 raise FloatingPointError(
                     f"{self.name}: 20 consecutive non-finite losses or gradients at step {self.step}")
             self.step += 1
+            self.set_lr()
 
         batch = None
         for _ in bar:
@@ -184,8 +208,8 @@ class Stage:
                 continue
             nan_run = 0
             self.optimizer.step()
-            self.sched.step()
             self.step += 1
+            self.set_lr()
             if self.ema is not None:
                 self._update_ema()
             if SYNC_LOG:
@@ -194,7 +218,9 @@ class Stage:
             if self.step % self.scfg.log_every == 0 or self.step == self.scfg.steps:
                 out = self.rt.mean(out)  # the global batch's losses under torchrun
                 rate = seen / max(time.time() - t0, 1e-9)
-                record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.sched.get_last_lr()[0]}
+                record = {"stage": self.name, "step": self.step, "examples_per_s": rate, "lr": self.optimizer.param_groups[0]["lr"]}
+                groups = self.optimizer.param_groups[len(self.optimizer.param_groups) - len(self._warmed):]
+                record.update({f"lr/{k}": g["lr"] for k, g in zip(self._warmed, groups)})
                 record.update({f"train/{k}": float(v.detach()) for k, v in out.items()})
                 metrics.write(record)
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}", ex_s=f"{rate:.1f}")

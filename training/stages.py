@@ -39,7 +39,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     torch.manual_seed(cfg.seed + 3)  # as in stage 1: whether stage 1 and the filter ran or resumed
     depthnet, posenet = build_depth_pose(cfg)
     depthnet, posenet = rt.wrap(depthnet.to(rt.device)), rt.wrap(posenet.to(rt.device))
-    stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt)
+    stage = Stage("stage3", {"depth": depthnet, "pose": posenet}, cfg.stage3, run, cfg, rt,
+                  warmup={"depth": cfg.stage3.depth_warmup})
     stage.try_resume()
     use_flow = cfg.supervision != "photometric"
     teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
