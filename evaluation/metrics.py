@@ -158,6 +158,10 @@ def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
     rot_deg: angle of R_pred^T R_gt; trans_deg: angle between the translation directions;
     trans_rel: |s t_pred - t_gt| / |t_gt| with the least-squares scale s (monocular scale is
     unknown). Pure-rotation pairs (|t_gt| < 1 mm) are left out of the translation errors.
+    trans_deg_axis: the reference for trans_deg, what the translation direction scores without
+    looking at the images: one fixed axis for every pair (the principal axis of the true directions),
+    each pair given its true sign along it. A pose whose trans_deg is not below it has learned the
+    sign of the motion and little of its direction.
     """
     T_pred, T_gt = T_pred.double(), T_gt.double()
     R = T_pred[:, :3, :3].transpose(1, 2) @ T_gt[:, :3, :3]
@@ -172,6 +176,9 @@ def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
         s = (tp * tg).sum() / (tp * tp).sum().clamp(min=1e-12)
         out["trans_deg"] = float(torch.rad2deg(torch.acos(cos_t.clamp(-1, 1))).mean())
         out["trans_rel"] = float(((s * tp - tg).norm(dim=1) / tg.norm(dim=1)).mean())
+        dirs = tg / tg.norm(dim=1, keepdim=True)
+        axis = torch.linalg.svd(dirs, full_matrices=False).Vh[0]
+        out["trans_deg_axis"] = float(torch.rad2deg(torch.acos((dirs @ axis).abs().clamp(max=1))).mean())
     return out
 
 

@@ -70,6 +70,30 @@ def test_pose_errors():
     e = pose_errors(pred, gt)
     assert e["rot_deg"] == pytest.approx(1.5)  # (3 + 0) / 2
     assert e["trans_deg"] == pytest.approx(45.0)  # (0 + 90) / 2
+    assert e["trans_deg_axis"] == pytest.approx(0.0, abs=1e-6)  # both true directions lie on x
+
+
+def test_pose_errors_constant_axis_reference():
+    """trans_deg_axis against an independent numpy computation (the principal axis by an eigen-
+    decomposition of the directions' scatter), and exactly trans_deg for a predictor that says the
+    axis with each pair's true sign."""
+    g = torch.Generator().manual_seed(3)
+    t = torch.randn(41, 3, generator=g, dtype=torch.float64) * torch.tensor([0.3, 0.1, 1.0], dtype=torch.float64)
+    t[5] = 0.0  # a pure rotation: left out
+    gt = torch.eye(4, dtype=torch.float64).repeat(41, 1, 1)
+    gt[:, :3, 3] = t
+    d = (t / t.norm(dim=1, keepdim=True).clamp(min=1e-12)).numpy()
+    d = np.delete(d, 5, 0)
+    w, v = np.linalg.eigh(d.T @ d)
+    axis = v[:, -1]
+    ref = np.degrees(np.arccos(np.clip(np.abs(d @ axis), 0, 1))).mean()
+    pred = gt.clone()
+    sign = torch.from_numpy(np.insert(np.sign(d @ axis), 5, 1.0))
+    pred[:, :3, 3] = sign[:, None] * torch.from_numpy(axis)[None]
+    e = pose_errors(pred, gt)
+    assert e["trans_deg_axis"] == pytest.approx(ref, rel=1e-9)
+    assert e["trans_deg"] == pytest.approx(ref, rel=1e-9)
+    assert 10 < ref < 60
 
 
 def test_textureless_mask():
