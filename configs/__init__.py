@@ -98,6 +98,7 @@ class PoseConfig:
     source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth)
     flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
+    refine_dof: str = "all"  # pose.refine fits: all (rotation and translation) | translation (the rotation kept)
 
 
 @dataclass(frozen=True)
@@ -198,6 +199,7 @@ CHOICES = {
     "data.dataset": ("synthetic", "nyu_raw", "scannet", "kitti", "tum", "7scenes", "video"),
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),
+    "pose.refine_dof": ("all", "translation"),
     "depth.num_layers": (18, 34),
     "depth.norm": ("batch", "group"),
     "stage1.schedule": ("step", "cosine"),

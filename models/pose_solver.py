@@ -33,6 +33,7 @@ def solve_pose(
     huber_px: float = 1.0,
     damping: float = 1e-4,
     stride: int = 2,
+    dof: str = "all",
 ) -> torch.Tensor:
     """T_src_tgt (B, 4, 4) refined from ``T_init`` so that the rigid flow of ``depth`` fits ``flow``.
 
@@ -46,7 +47,12 @@ def solve_pose(
         huber_px: residual (pixels) above which a pixel's weight falls as huber_px / |r|.
         damping: Levenberg-Marquardt damping relative to the mean diagonal of J^T W J.
         stride: use every ``stride``-th pixel in each direction (the pose needs far fewer than all).
+        dof: ``"all"`` (rotation and translation) or ``"translation"``: the rotation of ``T_init`` is
+            kept and only the translation is fitted (given the rotation and the depth, the flow is
+            linear in the translation's direction up to the projection: a 3x3 system per step).
     """
+    if dof not in ("all", "translation"):
+        raise ValueError(f"dof must be 'all' or 'translation', got {dof!r}")
     B, _, H, W = depth.shape
     dt = torch.float64
     d = depth[:, 0, ::stride, ::stride].to(dt)
@@ -64,7 +70,7 @@ def solve_pose(
     if valid is not None:
         w_valid = w_valid * (valid[:, 0, ::stride, ::stride].reshape(B, -1) > 0.5).to(dt)
     T = T_init.to(dt).clone()
-    eye = torch.eye(6, dtype=dt, device=depth.device)
+    eye = torch.eye(6 if dof == "all" else 3, dtype=dt, device=depth.device)
     for _ in range(iters):
         Xp = X @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]  # (B, N, 3)
         z = Xp[..., 2].clamp(min=1e-3)
@@ -84,6 +90,8 @@ def solve_pose(
                             torch.stack([x1, -x0, zero], -1)], -2)  # = -[X']_x
         dX = torch.cat([skew, torch.eye(3, dtype=dt, device=depth.device).expand(B, X.shape[1], 3, 3)], -1)
         J = dpi @ dX  # (B, N, 2, 6)
+        if dof == "translation":
+            J = J[..., 3:]
         norm = r.norm(dim=-1)
         w = w_valid * torch.where(norm > huber_px, huber_px / norm.clamp(min=1e-12), torch.ones_like(norm))
         w = w * (z > 1e-3).to(dt)
@@ -92,5 +100,9 @@ def solve_pose(
         g = torch.einsum("bnki,bnk->bi", Jw, r)
         lam = damping * A.diagonal(dim1=1, dim2=2).mean(-1).clamp(min=1e-12)
         xi = -torch.linalg.solve(A + lam[:, None, None] * eye, g)
-        T = pose_vec_to_mat(xi[:, :3], xi[:, 3:]) @ T
+        if dof == "translation":  # exp([0, v]) T = [R, t + v]: the rotation stays exactly
+            T = T.clone()
+            T[:, :3, 3] = T[:, :3, 3] + xi
+        else:
+            T = pose_vec_to_mat(xi[:, :3], xi[:, 3:]) @ T
     return T.to(T_init.dtype)

@@ -176,7 +176,8 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
             if cfg.pose.source == "flow"
             else [T.detach() for T in poses])
     if cfg.pose.refine > 0:
-        init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine) for f, T in zip(flows, init)]
+        init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
+                for f, T in zip(flows, init)]
     return init, poses
 
 

@@ -46,3 +46,22 @@ def test_float32_odd_sizes_and_translation_units():
     # a depth twice as far explains the same flow with twice the translation
     T2 = solve_pose(2 * depth, flow, K, eye, iters=6)
     torch.testing.assert_close(T2[:, :3, 3], 2 * T[:, :3, 3], rtol=0, atol=2e-4)
+
+
+def test_translation_only_keeps_the_rotation_and_recovers_the_translation():
+    """dof="translation": started from the true rotation and a wrong translation, the exact flow gives
+    back the true translation, and the rotation is T_init's to the last bit; started from a wrong
+    rotation, the rotation stays wrong (it is not fitted)."""
+    depth, K, T, flow = _case(seed=3)
+    init = T.clone()
+    init[:, :3, 3] = 0.0
+    out = solve_pose(depth, flow, K, init, iters=8, stride=1, dof="translation")
+    assert torch.equal(out[:, :3, :3], T[:, :3, :3])
+    torch.testing.assert_close(out[:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-8)
+    tilted = pose_vec_to_mat(torch.tensor([[0.01, 0.0, 0.0]], dtype=T.dtype).expand(3, 3),
+                             torch.zeros(3, 3, dtype=T.dtype)) @ init
+    out2 = solve_pose(depth, flow, K, tilted, iters=8, dof="translation")
+    assert torch.equal(out2[:, :3, :3], tilted[:, :3, :3])
+    import pytest
+    with pytest.raises(ValueError, match="dof must be 'all' or 'translation', got 'rot'"):
+        solve_pose(depth, flow, K, init, dof="rot")
