@@ -178,6 +178,10 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]
+        if cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
+            # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
+            # the fitted translation is a constant, which PoseNet learns by distillation.
+            init = [torch.cat([torch.cat([P[:, :3, :3], T[:, :3, 3:]], 2), P[:, 3:]], 1) for P, T in zip(poses, init)]
     return init, poses
 
 

@@ -65,3 +65,29 @@ def test_translation_only_keeps_the_rotation_and_recovers_the_translation():
     import pytest
     with pytest.raises(ValueError, match="dof must be 'all' or 'translation', got 'rot'"):
         solve_pose(depth, flow, K, init, dof="rot")
+
+
+def test_stage3_translation_refine_keeps_posenet_rotation_differentiable():
+    """pose.refine with refine_dof translation in stage 3: the pose the losses use has PoseNet's
+    rotation (with its gradient, so the losses still teach it) and the translation fitted to the
+    flow given the depth (a constant)."""
+    from configs import load_config
+    from training.networks import stage3_poses
+
+    depth, K, T, flow = _case(B=2, seed=4)
+    cfg = load_config("configs/tiny.yaml", ["pose.refine=6", "pose.refine_dof=translation"])
+    angle = torch.zeros(2, 3, dtype=depth.dtype, requires_grad=True)
+
+    def posenet(tgt, src, flow):  # a stand-in PoseNet: the true rotation (times a learnable one), no translation
+        out = pose_vec_to_mat(angle, torch.zeros(2, 3, dtype=depth.dtype)) @ T
+        out = torch.cat([torch.cat([out[:, :3, :3], torch.zeros(2, 3, 1, dtype=depth.dtype)], 2), out[:, 3:]], 1)
+        return {"T_src_tgt": out}
+
+    batch = {"image_tgt": torch.zeros(2, 3, *depth.shape[-2:], dtype=depth.dtype),
+             "images_src": torch.zeros(2, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    poses, net = stage3_poses(cfg, posenet, batch, [flow], depth)
+    torch.testing.assert_close(poses[0][:, :3, :3], T[:, :3, :3], rtol=0, atol=1e-12)
+    torch.testing.assert_close(poses[0][:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-6)
+    assert float(net[0][:, :3, 3].detach().abs().max()) == 0.0
+    poses[0][:, :3, :3].sum().backward()
+    assert angle.grad is not None and float(angle.grad.abs().sum()) > 0
