@@ -160,6 +160,7 @@ def flow_pose(
     joint: int = 20,
     huber_px: float = 1.0,
     length: str = "unit",
+    rotation: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """T_src_tgt (B, 4, 4) from a flow: rotation, translation direction, and with ``depth`` its length.
 
@@ -174,6 +175,8 @@ def flow_pose(
         huber_px: the Huber threshold of the epipolar fit's Sampson residuals and of the length's fit, pixels.
         length: without ``depth``, ``unit`` (a unit translation) or ``parallax`` (the translation in
             units of the mean inverse depth, from the flow the rotation leaves; no depth involved).
+        rotation: optional (B, 3, 3) rotation to use as it is (steps 1 and the joint fit skipped): the
+            translation given that rotation (scripts/translation_given_rotation.py).
     """
     if flow.dim() != 4 or flow.shape[1] != 2:
         raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
@@ -194,10 +197,15 @@ def flow_pose(
     bt = torch.nn.functional.normalize(rays_t, dim=-1)
     bs = torch.nn.functional.normalize(torch.cat([q, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
 
-    w = ok.to(dt)
-    for _ in range(iters):
-        R = _kabsch(bt, bs, w)
-        w = _trim((bt @ R.transpose(1, 2) - bs).norm(dim=-1), ok, keep)
+    if rotation is not None:
+        if rotation.shape != (B, 3, 3):
+            raise ValueError(f"rotation must be (B, 3, 3) = ({B}, 3, 3); got {tuple(rotation.shape)}")
+        R, joint = rotation.to(dt), 0
+    else:
+        w = ok.to(dt)
+        for _ in range(iters):
+            R = _kabsch(bt, bs, w)
+            w = _trim((bt @ R.transpose(1, 2) - bs).norm(dim=-1), ok, keep)
     # Translation direction given R, then R and t together: Gauss-Newton on the epipolar residuals
     # r = t . (R b_t x b_s) over (dw, dt), R <- exp([dw]) R, t <- normalise(t + dt) (with dt . t = 0).
     # Rotation about an image axis and translation along the other move a narrow view's pixels alike

@@ -170,3 +170,23 @@ def test_sampson_residuals_and_jacobian_match_the_pixel_form_and_autograd():
 
     Jr = jacfwd(res)(torch.zeros(B, 5, dtype=dt))  # (B, N, B, 5)
     torch.testing.assert_close(J, torch.stack([Jr[b, :, b] for b in range(B)]))
+
+
+def test_translation_given_a_rotation():
+    """``rotation``: the rotation is used as given; from the exact flow and the true rotation the
+    translation direction (and, with the depth, the translation) is exact; with a rotation 0.5 deg
+    off it moves (the direction is that sensitive to the rotation); a wrong shape is refused."""
+    depth, K, T, flow = _case(seed=6)
+    unit = flow_pose(flow, K, rotation=T[:, :3, :3], stride=1)
+    assert torch.equal(unit[:, :3, :3], T[:, :3, :3])
+    torch.testing.assert_close(unit[:, :3, 3], T[:, :3, 3] / T[:, :3, 3].norm(dim=1, keepdim=True), rtol=0, atol=1e-6)
+    full = flow_pose(flow, K, depth, rotation=T[:, :3, :3], stride=1)
+    torch.testing.assert_close(full[:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-6)
+    off = pose_vec_to_mat(torch.tensor([0.0, math.radians(0.5), 0.0], dtype=T.dtype).expand(3, 3),
+                          torch.zeros(3, 3, dtype=T.dtype))[:, :3, :3] @ T[:, :3, :3]
+    moved = flow_pose(flow, K, rotation=off, stride=1)
+    cos = torch.nn.functional.cosine_similarity(moved[:, :3, 3], T[:, :3, 3], dim=1)
+    assert float(torch.rad2deg(torch.acos(cos.clamp(-1, 1))).max()) > 1.0
+    import pytest
+    with pytest.raises(ValueError, match=r"rotation must be \(B, 3, 3\) = \(3, 3, 3\); got \(3, 3\)"):
+        flow_pose(flow, K, rotation=T[0, :3, :3])
