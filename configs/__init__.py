@@ -99,6 +99,7 @@ class PoseConfig:
     flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
     refine_dof: str = "all"  # pose.refine fits: all (rotation and translation) | translation (the rotation kept)
+    translation: str = "net"  # net: PoseNet's | flow: the teacher flow's given PoseNet's rotation (epipolar, no depth; PoseNet learns it by distillation)
 
 
 @dataclass(frozen=True)
@@ -200,6 +201,7 @@ CHOICES = {
     "seeds.detector": ("sift", "surf", "auto", "orb", "akaze"),
     "depth.normalize": ("mean", "mean_disp", "none"),
     "pose.refine_dof": ("all", "translation"),
+    "pose.translation": ("net", "flow"),
     "depth.num_layers": (18, 34),
     "depth.norm": ("batch", "group"),
     "stage1.schedule": ("step", "cosine"),
@@ -389,6 +391,10 @@ def _checked(cfg: Config) -> Config:
     """Constraints between fields."""
     if cfg.depth.prior and (len(cfg.depth.prior) != 2 or min(cfg.depth.prior) < 1):
         raise ConfigError(f"depth.prior: expected [] or [h, w] with h, w >= 1, got {list(cfg.depth.prior)}")
+    if cfg.pose.translation == "flow" and (cfg.pose.source != "net" or cfg.pose.refine > 0):
+        raise ConfigError(f"pose.translation: flow takes PoseNet's rotation and the flow's translation; it needs "
+                          f"pose.source net and pose.refine 0, got pose.source {cfg.pose.source} and pose.refine "
+                          f"{cfg.pose.refine}")
     if cfg.stage1.depth_warmup:
         raise ConfigError(f"stage1.depth_warmup: stage 1 trains SF-Net alone, it has no DepthNet to warm up; got "
                           f"{cfg.stage1.depth_warmup}, set it to 0 (stage3.depth_warmup is the setting)")

@@ -162,6 +162,18 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     if cfg.pose.source == "gt":
         return true_poses(batch, cfg.depth.normalize), None
     poses = source_poses(posenet, batch, flows)
+    if cfg.pose.translation == "flow":
+        # PoseNet's rotation (differentiable, so the losses teach it) with the translation the teacher
+        # flow implies given that rotation (epipolar, no depth; in units of the mean inverse depth):
+        # a constant that PoseNet learns by distillation.
+        if flows is None:
+            raise ValueError("pose.translation: flow needs a teacher flow (a flow-supervised run)")
+        from models.flow_pose import flow_pose
+
+        fitted = [flow_pose(f.detach(), batch["K"], rotation=P[:, :3, :3].detach(), length="parallax").to(P.dtype)
+                  for f, P in zip(flows, poses)]
+        mixed = [torch.cat([torch.cat([P[:, :3, :3], T[:, :3, 3:]], 2), P[:, 3:]], 1) for P, T in zip(poses, fitted)]
+        return mixed, poses
     if cfg.pose.source == "net" and cfg.pose.refine <= 0:
         return poses, None
     if flows is None or depth is None:

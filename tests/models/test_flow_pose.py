@@ -190,3 +190,35 @@ def test_translation_given_a_rotation():
     import pytest
     with pytest.raises(ValueError, match=r"rotation must be \(B, 3, 3\) = \(3, 3, 3\); got \(3, 3\)"):
         flow_pose(flow, K, rotation=T[0, :3, :3])
+
+
+def test_stage3_translation_from_the_flow_given_posenets_rotation():
+    """pose.translation: flow: the losses get PoseNet's rotation (with its gradient) and the translation
+    the exact flow implies given it (its direction exact); PoseNet's own pose comes back for the
+    distillation; the config refuses it beside pose.source flow or pose.refine."""
+    import pytest
+
+    from configs import ConfigError, load_config
+    from training.networks import stage3_poses
+
+    depth, K, T, flow = _case(B=2, seed=7)
+    cfg = load_config("configs/tiny.yaml", ["pose.translation=flow"])
+    angle = torch.zeros(2, 3, dtype=depth.dtype, requires_grad=True)
+
+    def posenet(tgt, src, flow):  # the true rotation (times a learnable one), no translation
+        R = (pose_vec_to_mat(angle, torch.zeros(2, 3, dtype=depth.dtype)) @ T)[:, :3, :3]
+        out = torch.eye(4, dtype=depth.dtype).repeat(2, 1, 1)
+        return {"T_src_tgt": torch.cat([torch.cat([R, out[:, :3, 3:]], 2), out[:, 3:]], 1)}
+
+    batch = {"image_tgt": torch.zeros(2, 3, *depth.shape[-2:], dtype=depth.dtype),
+             "images_src": torch.zeros(2, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    poses, net = stage3_poses(cfg, posenet, batch, [flow], depth)
+    torch.testing.assert_close(poses[0][:, :3, :3], T[:, :3, :3], rtol=0, atol=1e-12)
+    cos = torch.nn.functional.cosine_similarity(poses[0][:, :3, 3], T[:, :3, 3], dim=1)
+    assert float(cos.detach().min()) > 1 - 1e-9
+    assert float(net[0][:, :3, 3].detach().abs().max()) == 0.0
+    poses[0][:, :3, :3].sum().backward()
+    assert float(angle.grad.abs().sum()) > 0
+    for bad in (["pose.source=flow"], ["pose.refine=2"]):
+        with pytest.raises(ConfigError, match="pose.translation: flow takes PoseNet's rotation"):
+            load_config("configs/tiny.yaml", ["pose.translation=flow", *bad])
