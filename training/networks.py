@@ -172,8 +172,7 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
 
         fitted = [flow_pose(f.detach(), batch["K"], rotation=P[:, :3, :3].detach(), length="parallax").to(P.dtype)
                   for f, P in zip(flows, poses)]
-        mixed = [torch.cat([torch.cat([P[:, :3, :3], T[:, :3, 3:]], 2), P[:, 3:]], 1) for P, T in zip(poses, fitted)]
-        return mixed, poses
+        return [_rotation_with_translation(P, T) for P, T in zip(poses, fitted)], poses
     if cfg.pose.source == "net" and cfg.pose.refine <= 0:
         return poses, None
     if flows is None or depth is None:
@@ -193,8 +192,13 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         if cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
             # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
             # the fitted translation is a constant, which PoseNet learns by distillation.
-            init = [torch.cat([torch.cat([P[:, :3, :3], T[:, :3, 3:]], 2), P[:, 3:]], 1) for P, T in zip(poses, init)]
+            init = [_rotation_with_translation(P, T) for P, T in zip(poses, init)]
     return init, poses
+
+
+def _rotation_with_translation(R_from: torch.Tensor, t_from: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4) poses with the rotation (and its gradient) of ``R_from`` and the translation of ``t_from``."""
+    return torch.cat([torch.cat([R_from[:, :3, :3], t_from[:, :3, 3:]], 2), R_from[:, 3:]], 1)
 
 
 def full_res_depths(out: dict, size) -> list[torch.Tensor]:
