@@ -113,7 +113,8 @@ FORMAT_VERSION = 1
 
 @dataclass(frozen=True)
 class Preset:
-    """A synthetic set's size. The last ``n_val`` sequences form the validation split."""
+    """A synthetic set's size. The last ``n_val`` sequences form the validation split. Sequence i's
+    room and path depend on (seed, i) and ``n_frames`` alone."""
 
     height: int
     width: int
@@ -121,6 +122,9 @@ class Preset:
     n_frames: int
     n_val: int
     supersample: int = 2  # rays per pixel side for the colour (2 -> 2x2 anti-aliasing)
+
+    def is_val(self, i: int) -> bool:
+        return i >= self.n_sequences - self.n_val
 
 
 PRESETS: dict[str, Preset] = {
@@ -164,6 +168,32 @@ def _imwrite(path: Path, image: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
+def _meta(preset: str, seed: int, device: str) -> dict:
+    """The meta.json of the set ``preset`` / ``seed``."""
+    p = PRESETS[preset]
+    names = [f"seq_{i:03d}" for i in range(p.n_sequences)]
+    return {
+        "format_version": FORMAT_VERSION,
+        "generator": "movingindoor data.synthetic",
+        "preset": preset,
+        "seed": int(seed),
+        "device": str(device),
+        **{k: v for k, v in asdict(p).items() if k != "n_val"},
+        "splits": {s: [n for i, n in enumerate(names) if p.is_val(i) == (s == "val")] for s in ("train", "val")},
+    }
+
+
+def holds(out: str | Path, preset: str, seed: int) -> bool:
+    """Whether the folder ``out`` holds the complete synthetic set ``preset`` / ``seed`` of this
+    format version and the preset's current size and splits (its meta.json; the render device aside)."""
+    f = Path(out) / "meta.json"
+    if not f.is_file():
+        return False
+    old, new = json.loads(f.read_text()), _meta(preset, seed, "cpu")
+    return all(old.get(k) == new[k] for k in ("format_version", "preset", "seed", "height", "width",
+                                               "n_sequences", "n_frames", "supersample", "splits"))
+
+
 def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progress: bool = True) -> Path:
     """Generate the synthetic set ``preset`` from ``seed`` into the folder ``out``.
 
@@ -185,25 +215,12 @@ def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progr
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    p = PRESETS[preset]
     out = Path(out)
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "generator": "movingindoor data.synthetic",
-        "preset": preset,
-        "seed": int(seed),
-        "device": str(device),
-        **{k: v for k, v in asdict(p).items() if k != "n_val"},
-    }
+    p, meta = PRESETS[preset], _meta(preset, seed, device)
     names = [f"seq_{i:03d}" for i in range(p.n_sequences)]
-    splits = {n: ("val" if i >= p.n_sequences - p.n_val else "train") for i, n in enumerate(names)}
-    meta["splits"] = {s: [n for n in names if splits[n] == s] for s in ("train", "val")}
-    if (out / "meta.json").is_file():
-        old = json.loads((out / "meta.json").read_text())
-        same = all(old.get(k) == meta[k] for k in ("format_version", "preset", "seed", "height", "width"))
-        if same:
-            log.info("%s already holds the synthetic '%s' set, seed %d; not regenerated", out, preset, seed)
-            return out
+    if holds(out, preset, seed):
+        log.info("%s already holds the synthetic '%s' set, seed %d; not regenerated", out, preset, seed)
+        return out
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"out = {out} exists and does not hold this set ({preset}, seed {seed}); "
                               "choose an empty or new folder")
@@ -227,7 +244,7 @@ def generate(preset: str, seed: int, out: str | Path, device: str = "cpu", progr
         renderer = Renderer(room, K, p.height, p.width, p.supersample, device)
         _write_sequence(tmp / name, renderer, K, poses, segments, noise_rng, bar)
     bar.close()
-    (tmp / "splits.txt").write_text("".join(f"{n} {splits[n]}\n" for n in names))
+    (tmp / "splits.txt").write_text("".join(f"{n} {'val' if p.is_val(i) else 'train'}\n" for i, n in enumerate(names)))
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     try:
         if out.exists():

@@ -1,8 +1,10 @@
 """The configured dataset at training resolution, its cached sparse seeds, and batches on the device."""
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -29,6 +31,10 @@ def dataset_root(cfg: Config, rt: Runtime) -> Path:
     from data import synthetic
 
     out = default_cache_dir(cfg) / "synthetic" / f"{cfg.data.preset}_seed{cfg.data.generate_seed}"
+    if rt.is_main and out.exists() and not synthetic.holds(out, cfg.data.preset, cfg.data.generate_seed):
+        # the cache of an older size of the preset (or an interrupted copy): the project's own folder
+        log.warning("%s holds another version of the synthetic '%s' set; regenerating it", out, cfg.data.preset)
+        shutil.rmtree(out)
     if rt.is_main and not (out / "meta.json").exists():
         device = cfg.data.device
         if device == "auto":
@@ -94,12 +100,16 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
 
     settings = SeedSettings(**dataclasses.asdict(cfg.seeds))
     cache = SeedCache(default_cache_dir(cfg) / "seeds", settings)
+    # A generated set's meta.json names its version: a set regenerated in the same folder (a preset
+    # resized) gets new keys, never the old set's seeds.
+    meta = Path(root) / "meta.json"
+    prefix = str(Path(root).resolve()) + (f"#{hashlib.sha1(meta.read_bytes()).hexdigest()[:12]}" if meta.is_file() else "")
 
     def one(i):
         item = dataset[i]
         flows, masks = [], []
         for s, off in enumerate(cfg.data.offsets):
-            f, m, _ = cache.get(f"{Path(root).resolve()}/{item['key']}@{off:+d}", item["image_tgt"], item["images_src"][s])
+            f, m, _ = cache.get(f"{prefix}/{item['key']}@{off:+d}", item["image_tgt"], item["images_src"][s])
             flows.append(f)
             masks.append(m)
         return item["key"], (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))

@@ -121,6 +121,47 @@ def test_existing_set_is_reused_and_a_different_one_refused(tiny):
         S.generate("tiny", 1, tiny, progress=False)
 
 
+
+def test_a_resized_preset_keeps_the_rooms_and_replaces_a_stale_cache(tiny, tmp_path, monkeypatch):
+    """A preset with more rooms and the same n_frames holds the smaller one's rooms byte for byte; its
+    cache under the old size is regenerated, and the seeds of the two versions have different cache keys."""
+    import train
+    from configs import load_config
+    from training.runtime import Runtime
+
+    monkeypatch.setitem(S.PRESETS, "tiny", S.Preset(height=PRESET.height, width=PRESET.width, n_sequences=3,
+                                                    n_frames=PRESET.n_frames, n_val=1))
+    assert not S.holds(tiny, "tiny", 0)  # the module's set has the old size
+    big = S.generate("tiny", 0, tmp_path / "big", progress=False)
+    old, new = files_of(tiny), files_of(big)
+    rooms = [k for k in old if k.startswith(("seq_000/", "seq_001/"))]
+    assert rooms and all(new[k] == old[k] for k in rooms)
+    assert S.read_splits(big) == {"train": ["seq_000", "seq_001"], "val": ["seq_002"]}
+    with pytest.raises(FileExistsError):
+        S.generate("tiny", 0, tiny, progress=False)  # a folder that is not the cache is never replaced
+    # the cache: a stale copy of the old size is replaced by the new one, and its seeds are not reused
+    import shutil
+
+    cache = tmp_path / "cache"
+    stale = cache / "synthetic" / "tiny_seed0"
+    shutil.copytree(tiny, stale)
+    cfg = load_config(["configs/tiny.yaml"], [f"data.cache_dir={cache}"])
+    rt = Runtime("cpu", single=True)
+    npz = lambda: {p.name for p in (cache / "seeds").rglob("*.npz")}
+
+    def seeds(root):  # the number of pairs whose seeds were computed
+        ds = train.build_dataset(cfg, root, "train")
+        assert len(train.compute_seeds(cfg, ds, root, rt)) == len(ds)
+        return len(ds) * len(cfg.data.offsets)
+
+    assert len(npz()) == 0 and seeds(stale) == len(npz()) > 0
+    before = npz()
+    root = train.dataset_root(cfg, rt)
+    assert root == stale and S.holds(root, "tiny", 0) and files_of(root) == new
+    computed = seeds(root)
+    assert len(npz()) == len(before) + computed  # none of the old set's seeds was reused
+
+
 def test_two_processes_generating_one_set_at_once(tiny, tmp_path):
     """Two runs that need the same set at once (the cache of two concurrent train.py calls) both get
     it, byte for byte the module's set; a partial folder left by a dead process is cleared."""
