@@ -95,6 +95,7 @@ class PoseConfig:
     input: str = "flow"  # flow (F-PoseNet) | rgb (R-PoseNet)
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
+    pose_scale: float = 0.01  # PoseNet's output multiplier (monodepth2's 0.01): the 6-vector is pose_scale x the head's mean
     source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth)
     flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)

@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from models.transforms import matrix_to_axis_angle
+
 DEPTH_KEYS = ("d1", "d2", "d3", "abs_rel", "sq_rel", "rms", "rms_log", "log10")
 
 
@@ -162,6 +164,10 @@ def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
     looking at the images: one fixed axis for every pair (the principal axis of the true directions),
     each pair given its true sign along it. A pose whose trans_deg is not below it has learned the
     sign of the motion and little of its direction.
+    rot_gain: the least-squares gain of the predicted rotation vectors (axis-angle) on the true ones,
+    sum(w_pred . w_gt) / sum(|w_gt|^2): 1 for rotations of the right size, under 1 for a pose that
+    turns too little. rot_deg_still: rot_deg over the pure-rotation pairs alone (where the
+    translation cannot take the rotation's place); both only where the pairs have them.
     """
     T_pred, T_gt = T_pred.double(), T_gt.double()
     R = T_pred[:, :3, :3].transpose(1, 2) @ T_gt[:, :3, :3]
@@ -170,6 +176,11 @@ def pose_errors(T_pred: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
     tp, tg = T_pred[:, :3, 3], T_gt[:, :3, 3]
     moving = tg.norm(dim=1) > 1e-3
     out = {"rot_deg": float(rot.mean()), "pairs": int(len(rot))}
+    wp, wg = matrix_to_axis_angle(T_pred[:, :3, :3]), matrix_to_axis_angle(T_gt[:, :3, :3])
+    if float((wg * wg).sum()) > 0:
+        out["rot_gain"] = float((wp * wg).sum() / (wg * wg).sum())
+    if not moving.all():
+        out["rot_deg_still"] = float(rot[~moving].mean())
     if moving.any():
         tp, tg = tp[moving], tg[moving]
         cos_t = (tp * tg).sum(1) / (tp.norm(dim=1) * tg.norm(dim=1)).clamp(min=1e-12)

@@ -66,8 +66,9 @@ class PoseNet(nn.Module):
         super().__init__()
         if input not in _INPUTS:
             raise ValueError(f"input must be one of {_INPUTS}, got {input!r}")
-        if not (math.isfinite(flow_scale) and flow_scale > 0):
-            raise ValueError(f"flow_scale must be a finite number > 0, got {flow_scale!r}")
+        for name, v in (("flow_scale", flow_scale), ("pose_scale", pose_scale)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if num_sources < 1 or base_channels < 1:
             raise ValueError(f"need num_sources >= 1 and base_channels >= 1, got {num_sources}, {base_channels}")
         self.input = input

@@ -49,12 +49,13 @@ def row(name: str, m: dict) -> dict:
     return {"run": name, "abs_rel": d.get("abs_rel"), "d1": d.get("d1"), "sq_rel": d.get("sq_rel"), "rms": d.get("rms"),
             "const_abs_rel": c.get("abs_rel"), "const_d1": c.get("d1"), "cv": m.get("depth_cv"),
             "rot_deg": p.get("rot_deg"), "trans_deg": p.get("trans_deg"), "trans_axis": p.get("trans_deg_axis"),
+            "rot_gain": p.get("rot_gain"), "rot_still": p.get("rot_deg_still"),
             "sfnet_epe": m.get("flow", {}).get("sfnet", {}).get("all"),
             "filter_p": f.get("precision"), "filter_r": f.get("recall")}
 
 
 def table(rows: list[dict]) -> str:
-    keys = ["abs_rel", "const_abs_rel", "d1", "const_d1", "cv", "rot_deg", "trans_deg", "trans_axis", "sfnet_epe", "filter_p", "filter_r"]
+    keys = ["abs_rel", "const_abs_rel", "d1", "const_d1", "cv", "rot_deg", "rot_gain", "rot_still", "trans_deg", "trans_axis", "sfnet_epe", "filter_p", "filter_r"]
     out = ["| run | " + " | ".join(keys) + " | AbsRel / const |", "|---" * (len(keys) + 2) + "|"]
     for r in rows:
         vals = ["-" if r[k] is None else f"{r[k]:.3f}" for k in keys]

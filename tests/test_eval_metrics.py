@@ -71,6 +71,34 @@ def test_pose_errors():
     assert e["rot_deg"] == pytest.approx(1.5)  # (3 + 0) / 2
     assert e["trans_deg"] == pytest.approx(45.0)  # (0 + 90) / 2
     assert e["trans_deg_axis"] == pytest.approx(0.0, abs=1e-6)  # both true directions lie on x
+    assert e["rot_gain"] == pytest.approx(10 / 13)  # (10 * 13 + 0) / 13^2
+    assert "rot_deg_still" not in e  # every pair translates
+
+
+def test_pose_errors_rotation_gain_and_pure_rotations():
+    """rot_gain against numpy's least squares of random rotation vectors scaled by a known 0.7 plus
+    noise (Rodrigues' formula written out here), and rot_deg_still, the pure-rotation pairs' mean error."""
+    rng = np.random.default_rng(5)
+
+    def rodrigues(w):
+        th = np.linalg.norm(w)
+        k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / th
+        return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * k @ k
+
+    wg = rng.normal(0, 0.05, (23, 3))
+    wp = 0.7 * wg + rng.normal(0, 0.005, (23, 3))
+    gt, pred = (torch.eye(4, dtype=torch.float64).repeat(23, 1, 1) for _ in range(2))
+    gt[:, :3, :3] = torch.from_numpy(np.stack([rodrigues(w) for w in wg]))
+    pred[:, :3, :3] = torch.from_numpy(np.stack([rodrigues(w) for w in wp]))
+    gt[:, :3, 3] = torch.from_numpy(rng.normal(0, 0.1, (23, 3)))
+    still = np.arange(23) % 4 == 0
+    gt[torch.from_numpy(still), :3, 3] = 0.0
+    e = pose_errors(pred, gt)
+    assert e["rot_gain"] == pytest.approx((wp * wg).sum() / (wg * wg).sum(), rel=1e-9)
+    assert 0.65 < e["rot_gain"] < 0.75
+    err = [np.degrees(np.arccos(np.clip((np.trace(rodrigues(a).T @ rodrigues(b)) - 1) / 2, -1, 1)))
+           for a, b in zip(wp[still], wg[still])]
+    assert e["rot_deg_still"] == pytest.approx(np.mean(err), rel=1e-9)
 
 
 def test_pose_errors_constant_axis_reference():

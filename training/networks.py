@@ -40,7 +40,8 @@ def build_depth_pose(cfg: Config):
         prior=tuple(cfg.depth.prior) or None,
         norm=cfg.depth.norm,
     )
-    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale)
+    pose = PoseNet(input=cfg.pose.input, base_channels=cfg.pose.base_channels, flow_scale=cfg.pose.flow_scale,
+                   pose_scale=cfg.pose.pose_scale)
     return depth, pose
 
 

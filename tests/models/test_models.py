@@ -394,6 +394,20 @@ def test_posenet_flow_input_normalisation(flow_scale):
     assert torch.allclose(seen[0], expected, atol=1e-5)
 
 
+def test_posenet_pose_scale_multiplies_the_output():
+    """pose.pose_scale: the same weights give pose_scale x the head's mean (config to net)."""
+    from configs import load_config
+    from training.networks import build_depth_pose
+
+    torch.manual_seed(0)
+    a = build_depth_pose(load_config(None, ["pose.pose_scale=0.1"]))[1].eval()
+    b = build_depth_pose(load_config(None, []))[1].eval()
+    b.load_state_dict(a.state_dict())
+    flow = torch.randn(2, 2, 24, 32)
+    assert a.pose_scale == 0.1 and b.pose_scale == 0.01
+    assert torch.allclose(a(flow=flow)["pose_vec"], 10 * b(flow=flow)["pose_vec"], rtol=1e-5, atol=1e-8)
+
+
 def test_posenet_several_sources_and_bad_input():
     net = PoseNet(input="rgb", num_sources=2, base_channels=2)
     tgt, s1, s2 = (torch.rand(2, 3, 32, 32) for _ in range(3))
@@ -403,6 +417,8 @@ def test_posenet_several_sources_and_bad_input():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="flow_scale must be a finite number > 0"):
             PoseNet(input="flow", flow_scale=bad)
+        with pytest.raises(ValueError, match="pose_scale must be a finite number > 0"):
+            PoseNet(input="flow", pose_scale=bad)
     with pytest.raises(ValueError, match="num_sources"):
         net(tgt, [s1])
     with pytest.raises(ValueError, match="flow"):
