@@ -78,9 +78,13 @@ def main(argv=None) -> int:
 
     sfnet = stage1_sfnet(cfg, rt, run, train_seeded, metrics) if cfg.needs_sfnet else None
     kept = stage2_filter(cfg, rt, run, train_seeded, sfnet) if sfnet is not None or cfg.filter.method == "parallax" else None
+    rotations = None  # the dropped samples, which teach PoseNet alone (loss.pure_rotation_pose)
     if kept is not None:
+        if cfg.loss.pure_rotation_pose > 0:
+            dropped = set(train_set.keys) - set(kept)
+            rotations = WithSeeds(build_dataset(cfg, root, "train", keep=dropped), seeds) if dropped else None
         train_seeded = WithSeeds(build_dataset(cfg, root, "train", keep=set(kept)), seeds)
-    stage3_depth_pose(cfg, rt, run, train_seeded, sfnet, metrics)
+    stage3_depth_pose(cfg, rt, run, train_seeded, sfnet, metrics, rotations)
 
     if rt.is_main and not args.no_eval:
         result = evaluate_run(run)

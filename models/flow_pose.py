@@ -34,7 +34,7 @@ import torch
 
 from .transforms import axis_angle_to_matrix
 
-__all__ = ["flow_pose"]
+__all__ = ["flow_pose", "flow_rotation"]
 
 
 def _trim(r: torch.Tensor, valid: torch.Tensor, keep: float) -> torch.Tensor:
@@ -148,6 +148,51 @@ def _joint_fit(R, t, rt, rs, f, ok, robust_px, iters):
     return _gauss_newton(Rs[best], ts[best], rt, rs, f, ok, robust_px, iters)[:2]
 
 
+def _points(flow: torch.Tensor, K: torch.Tensor, valid: torch.Tensor | None, stride: int):
+    """Every ``stride``-th target pixel p (B, N, 2), its source pixel q = p + F(p) (p where the flow is
+    not usable), the usable mask ok (B, N), their rows and columns, and K in the flow's dtype."""
+    if flow.dim() != 4 or flow.shape[1] != 2:
+        raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
+    B, _, H, W = flow.shape
+    if K.shape != (B, 3, 3):
+        raise ValueError(f"K must be (B, 3, 3) = ({B}, 3, 3); got {tuple(K.shape)}")
+    dev = flow.device
+    ys, xs = torch.meshgrid(torch.arange(0, H, stride, device=dev), torch.arange(0, W, stride, device=dev), indexing="ij")
+    ys, xs = ys.reshape(-1), xs.reshape(-1)
+    p = torch.stack([xs, ys], -1).to(flow.dtype).expand(B, -1, -1)
+    q = p + flow[:, :, ys, xs].transpose(1, 2)
+    ok = torch.isfinite(q).all(-1)
+    if valid is not None:
+        ok = ok & (valid[:, 0, ys, xs] > 0.5)
+    return K.to(flow.dtype), p, torch.where(ok[..., None], q, p), ok, ys, xs
+
+
+def _rotation(bt: torch.Tensor, bs: torch.Tensor, ok: torch.Tensor, keep: float, iters: int) -> torch.Tensor:
+    """The trimmed Kabsch fit of R b_t to b_s (step 1 of the module docstring)."""
+    w = ok.to(bt.dtype)
+    for _ in range(iters):
+        R = _kabsch(bt, bs, w)
+        w = _trim((bt @ R.transpose(1, 2) - bs).norm(dim=-1), ok, keep)
+    return R
+
+
+@torch.no_grad()
+def flow_rotation(flow: torch.Tensor, K: torch.Tensor, valid: torch.Tensor | None = None, stride: int = 2,
+                  keep: float = 0.7, iters: int = 5) -> torch.Tensor:
+    """T_src_tgt (B, 4, 4) = [R | 0] of a pair known to be a pure rotation: the rotation that maps the
+    target's bearings onto the source's (the trimmed Kabsch fit of step 1), no translation. Under a
+    pure rotation the flow is the homography K R K^-1 whatever the depth, so this R is exact for an
+    exact flow (``loss.pure_rotation_pose``: the pairs the filter drops teach PoseNet the rotation)."""
+    K, p, q, ok, _, _ = _points(flow, K, valid, stride)
+    K_inv = torch.linalg.inv(K)
+    ones = torch.ones_like(p[..., :1])
+    bt = torch.nn.functional.normalize(torch.cat([p, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
+    bs = torch.nn.functional.normalize(torch.cat([q, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
+    T = torch.eye(4, dtype=flow.dtype, device=flow.device).repeat(flow.shape[0], 1, 1)
+    T[:, :3, :3] = _rotation(bt, bs, ok, keep, iters)
+    return T
+
+
 @torch.no_grad()
 def flow_pose(
     flow: torch.Tensor,
@@ -178,19 +223,9 @@ def flow_pose(
         rotation: optional (B, 3, 3) rotation to use as it is (steps 1 and the joint fit skipped): the
             translation given that rotation (scripts/translation_given_rotation.py).
     """
-    if flow.dim() != 4 or flow.shape[1] != 2:
-        raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
-    B, _, H, W = flow.shape
+    B = flow.shape[0]
+    K, p, q, ok, ys, xs = _points(flow, K, valid, stride)
     dt, dev = flow.dtype, flow.device
-    K = K.to(dt)
-    ys, xs = torch.meshgrid(torch.arange(0, H, stride, device=dev), torch.arange(0, W, stride, device=dev), indexing="ij")
-    ys, xs = ys.reshape(-1), xs.reshape(-1)
-    p = torch.stack([xs, ys], -1).to(dt).expand(B, -1, -1)  # (B, N, 2)
-    q = p + flow[:, :, ys, xs].transpose(1, 2)
-    ok = torch.isfinite(q).all(-1)
-    if valid is not None:
-        ok = ok & (valid[:, 0, ys, xs] > 0.5)
-    q = torch.where(ok[..., None], q, p)
     K_inv = torch.linalg.inv(K)
     ones = torch.ones_like(p[..., :1])
     rays_t = torch.cat([p, ones], -1) @ K_inv.transpose(1, 2)  # (B, N, 3), z = 1
@@ -202,10 +237,7 @@ def flow_pose(
             raise ValueError(f"rotation must be (B, 3, 3) = ({B}, 3, 3); got {tuple(rotation.shape)}")
         R, joint = rotation.to(dt), 0
     else:
-        w = ok.to(dt)
-        for _ in range(iters):
-            R = _kabsch(bt, bs, w)
-            w = _trim((bt @ R.transpose(1, 2) - bs).norm(dim=-1), ok, keep)
+        R = _rotation(bt, bs, ok, keep, iters)
     # Translation direction given R, then R and t together: Gauss-Newton on the epipolar residuals
     # r = t . (R b_t x b_s) over (dw, dt), R <- exp([dw]) R, t <- normalise(t + dt) (with dt . t = 0).
     # Rotation about an image axis and translation along the other move a narrow view's pixels alike

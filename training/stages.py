@@ -3,6 +3,7 @@ by the frozen SF-Net's flow), each a :class:`training.loop.Stage`, and the pictu
 from __future__ import annotations
 
 import contextlib
+import logging
 from pathlib import Path
 
 import torch
@@ -10,9 +11,13 @@ import torch
 import kernels
 from models.augment import color_jitter, flip_batch
 from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet_loss
-from training.loop import Stage, make_loader, unwrap
+from models.flow_pose import flow_rotation
+from training.datasets import to_device
+from training.loop import Stage, infinite_batches, make_loader, unwrap
 from training.networks import (TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths,
-                               sfnet_flows, stage3_poses, teacher_flows)
+                               sfnet_flows, source_poses, stage3_poses, teacher_flows)
+
+log = logging.getLogger(__name__)
 
 
 def stage1_sfnet(cfg, rt, run, train_set, metrics):
@@ -34,7 +39,10 @@ def stage1_sfnet(cfg, rt, run, train_set, metrics):
     return sfnet
 
 
-def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
+def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
+    """``rotations``: the samples the filter dropped; with ``loss.pure_rotation_pose`` > 0 each step also
+    takes a batch of them, where PoseNet learns the rotation the teacher flow fits (flow_rotation) and no
+    translation, and DepthNet learns nothing (their depth is unobservable)."""
     ops = kernels.ops(cfg.ops)
     torch.manual_seed(cfg.seed + 3)  # as in stage 1: whether stage 1 and the filter ran or resumed
     depthnet, posenet = build_depth_pose(cfg)
@@ -44,6 +52,22 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
     stage.try_resume()
     use_flow = cfg.supervision != "photometric"
     teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
+    rotation_batches = None
+    if rotations is not None and cfg.loss.pure_rotation_pose > 0:
+        if len(rotations) < cfg.data.batch_size:
+            log.warning("loss.pure_rotation_pose: the filter dropped %d samples, fewer than one batch of %d; "
+                        "PoseNet learns from the kept ones alone", len(rotations), cfg.data.batch_size)
+        else:
+            # Its own order, a function of (seed, step) as the main loader's, so a resumed run sees the same.
+            rotation_batches = infinite_batches(make_loader(cfg, rotations, rt), stage.step, cfg.seed + 7)
+
+    def rotation_term(batch):
+        flows, valid = teacher(cfg, ops, sfnet, batch)
+        if cfg.augment.flip:
+            batch, flows, valid = flip_batch(batch, flows, valid)
+        net = source_poses(posenet, batch, flows if cfg.pose.input == "flow" else None)
+        valid = valid if valid is not None else [None] * len(flows)
+        return sum(pose_distance(P, flow_rotation(f.detach(), batch["K"], v)) for P, f, v in zip(net, flows, valid)) / len(net)
 
     def step(batch):
         flows, valid = teacher(cfg, ops, sfnet, batch)
@@ -64,6 +88,10 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics):
             distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
             losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill
             losses["pose_distill"] = distill.detach()
+        if rotation_batches is not None:
+            rot = rotation_term(to_device(next(rotation_batches), rt.device))
+            losses["loss"] = losses["loss"] + cfg.loss.pure_rotation_pose * rot
+            losses["pure_rotation_pose"] = rot.detach()
         losses["depth_cv"] = depth_variation(depths[0].detach())
         # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
         # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).

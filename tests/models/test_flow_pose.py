@@ -222,3 +222,39 @@ def test_stage3_translation_from_the_flow_given_posenets_rotation():
     for bad in (["pose.source=flow"], ["pose.refine=2"]):
         with pytest.raises(ConfigError, match="pose.translation: flow takes PoseNet's rotation"):
             load_config("configs/tiny.yaml", ["pose.translation=flow", *bad])
+
+
+def test_flow_rotation_of_a_pure_rotation():
+    """flow_rotation: the rotation of an exact pure-rotation flow (the homography K R K^-1 whatever the
+    depth) with no translation; the numpy fit of data.rotation (the parallax filter's) agrees on a noisy
+    flow; a flow with parallax on a third of the pixels keeps the rotation close (the trimmed refits);
+    a K of the wrong shape is refused by name."""
+    import numpy as np
+    import pytest
+
+    from data.rotation import fit_rotation
+    from models.flow_pose import flow_rotation
+
+    depth, K, T, _ = _case(B=3, seed=11, t_scale=0.0)
+    flow = rigid_flow_ref(depth, K, T)[0]
+    est = flow_rotation(flow, K, stride=1)
+    assert _rot_deg(est, T).max() < 1e-4
+    assert float(est[:, :3, 3].abs().max()) == 0.0 and est.shape == (3, 4, 4)
+    g = torch.Generator().manual_seed(2)
+    noisy = flow + 0.2 * torch.randn(flow.shape, generator=g, dtype=flow.dtype)
+    est = flow_rotation(noisy, K, stride=1, keep=1.0, iters=1)  # one plain fit, as the numpy reference below
+    H, W = flow.shape[-2:]
+    ys, xs = np.mgrid[0:H, 0:W]
+    p = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    for b in range(3):
+        q = p + noisy[b].reshape(2, -1).T.numpy()
+        R_np, _ = fit_rotation(p, q, K[b].numpy(), keep=1.0, iters=1)
+        assert np.degrees(np.arccos(np.clip((np.trace(R_np.T @ est[b, :3, :3].numpy()) - 1) / 2, -1, 1))) < 1e-3
+    assert _rot_deg(est, T).max() < 0.05
+    moved = T.clone()
+    moved[:, :3, 3] = torch.tensor([0.3, 0.0, 0.0], dtype=T.dtype)
+    mixed = flow.clone()
+    mixed[:, :, : H // 3] = rigid_flow_ref(depth, K, moved)[0][:, :, : H // 3]
+    assert _rot_deg(flow_rotation(mixed, K, stride=1), T).max() < 0.5 * _rot_deg(flow_rotation(mixed, K, stride=1, keep=1.0), T).min()
+    with pytest.raises(ValueError, match=r"K must be \(B, 3, 3\)"):
+        flow_rotation(flow, K[0])
