@@ -2,7 +2,7 @@
 # A sweep of train.py configurations on one GPU (scripts/sweep.py). Warp comes from the wheel's two
 # parts, /tmp/wp/part0 on the machine and .wpx2/part1 beside the project, unpacked into /tmp/site. Runs live
 # in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep.
-#   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
+#   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] [ONLY=NAME,NAME] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail
 jobs=${1:?jobs file}; par=${2:-8}; budget=${3:-420}
 [ -d /tmp/site/warp ] || { mkdir -p /tmp/site && cat /tmp/wp/part0 .wpx2/part1 | xz -dc | tar -x -C /tmp/site; }
@@ -22,7 +22,7 @@ if [ -n "${CEILING:-}" ]; then  # DepthNet's supervised ceiling (scripts/depth_c
 fi
 # DEADLINE: seconds after which the sweep stops (its runs are killed with the call; the next call with the
 # same jobs file resumes them from their checkpoints).
-timeout "${DEADLINE:-550}" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT"
+timeout "${DEADLINE:-550}" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"}
 wait
 tail -n 20 "$OUT/depth_ceiling.log" 2>/dev/null
 tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */filter.json 2>/dev/null) 2>/dev/null
