@@ -125,14 +125,16 @@ def near_seeds(seed_mask: torch.Tensor, radius: float) -> torch.Tensor:
     return (hits > 0.5).to(seed_mask.dtype)
 
 
-def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor) -> torch.Tensor:
+def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor, rotation_only: bool = False) -> torch.Tensor:
     """100 x the mean L1 distance of the (axis-angle, translation) 6-vectors of two (B, 4, 4) poses
-    (x 100: PoseNet's outputs are 0.01 x its head's, so this is the distance in the head's units).
-    ``T_target`` is a constant (no gradient)."""
+    (x 100: PoseNet's outputs are 0.01 x its head's, so this is the distance in the head's units), or
+    with ``rotation_only`` of their axis-angle 3-vectors alone. ``T_target`` is a constant (no gradient)."""
     from .transforms import mat_to_pose_vec
 
     w_p, t_p = mat_to_pose_vec(T_pred)
     w_t, t_t = mat_to_pose_vec(T_target.detach())
+    if rotation_only:
+        return 100.0 * (w_p - w_t).abs().mean()
     return 100.0 * torch.cat([w_p - w_t, t_p - t_t], -1).abs().mean()
 
 

@@ -1,6 +1,6 @@
 """loss.pure_rotation_pose: the samples the filter drops stay in stage 3 for PoseNet alone, which learns
 the rotation their teacher flow fits (models.flow_pose.flow_rotation, tested against the numpy fit in
-tests/models/test_flow_pose.py) and no translation. Here: a tiny run where the filter drops half of the
+tests/models/test_flow_pose.py) (its translation left free). Here: a tiny run where the filter drops half of the
 samples (its test replaced by a fixed decision) logs the term at every step, PoseNet's weights move
 with it, and the first step's loss is the plain one plus the term; the config refusals."""
 from __future__ import annotations
@@ -59,3 +59,21 @@ def test_config_refusals():
             load_config("configs/tiny.yaml", ["loss.pure_rotation_pose=1.0", *bad])
     with pytest.raises(ConfigError, match="loss.pure_rotation_pose"):
         load_config("configs/tiny.yaml", ["loss.pure_rotation_pose=-1"])
+
+
+def test_pose_distance_rotation_only():
+    """pose_distance against the 6-vectors it was built from: 100 x the mean |difference| of all six, or
+    of the three rotation components alone; the target carries no gradient."""
+    from models.losses import pose_distance
+    from models.transforms import pose_vec_to_mat
+
+    g = torch.Generator().manual_seed(4)
+    wa, ta, wb, tb = (0.05 * torch.randn(5, 3, generator=g, dtype=torch.float64) for _ in range(4))
+    wa.requires_grad_(True)
+    A, B = pose_vec_to_mat(wa, ta), pose_vec_to_mat(wb, tb).requires_grad_(True)
+    full = pose_distance(A, B)
+    assert float(full.detach()) == pytest.approx(100 * float(torch.cat([wa - wb, ta - tb], 1).abs().mean().detach()), rel=1e-9)
+    rot = pose_distance(A, B, rotation_only=True)
+    assert float(rot.detach()) == pytest.approx(100 * float((wa - wb).abs().mean().detach()), rel=1e-9)
+    rot.backward()
+    assert wa.grad.abs().sum() > 0 and B.grad is None

@@ -41,8 +41,9 @@ def stage1_sfnet(cfg, rt, run, train_set, metrics):
 
 def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
     """``rotations``: the samples the filter dropped; with ``loss.pure_rotation_pose`` > 0 each step also
-    takes a batch of them, where PoseNet learns the rotation the teacher flow fits (flow_rotation) and no
-    translation, and DepthNet learns nothing (their depth is unobservable)."""
+    takes a batch of them, where PoseNet learns the rotation the teacher flow fits (flow_rotation; its
+    translation is left free: a pull towards zero there shrinks every translation, measured), and
+    DepthNet learns nothing (their depth is unobservable)."""
     ops = kernels.ops(cfg.ops)
     torch.manual_seed(cfg.seed + 3)  # as in stage 1: whether stage 1 and the filter ran or resumed
     depthnet, posenet = build_depth_pose(cfg)
@@ -67,7 +68,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
             batch, flows, valid = flip_batch(batch, flows, valid)
         net = source_poses(posenet, batch, flows if cfg.pose.input == "flow" else None)
         valid = valid if valid is not None else [None] * len(flows)
-        return sum(pose_distance(P, flow_rotation(f.detach(), batch["K"], v)) for P, f, v in zip(net, flows, valid)) / len(net)
+        return sum(pose_distance(P, flow_rotation(f.detach(), batch["K"], v), rotation_only=True)
+                   for P, f, v in zip(net, flows, valid)) / len(net)
 
     def step(batch):
         flows, valid = teacher(cfg, ops, sfnet, batch)
