@@ -98,7 +98,7 @@ class SevenScenesDataset(SequenceDataset):
             if intr is None:
                 raise FileNotFoundError(
                     f"7-Scenes / 3DMatch sequence {d}: camera-intrinsics.txt is missing (looked in {d} and {d.parent}); "
-                    f"write the 3x3 matrix there (7-Scenes' own release has none: its depth camera is "
+                    f"write the 3x3 matrix there (7-Scenes' own download has none: its depth camera is "
                     f"'585 0 320 / 0 585 240 / 0 0 1' at 640x480)"
                 )
             K = check_intrinsics(read_matrix(intr, (3, 3), SEVENSCENES_LAYOUT), str(intr))

@@ -115,7 +115,7 @@ def compute_seeds(cfg: Config, dataset: Dataset, root: Path, rt: Runtime) -> dic
         return item["key"], (torch.from_numpy(np.stack(flows)), torch.from_numpy(np.stack(masks)))
 
     def collect() -> dict:
-        # OpenCV's matching releases the GIL: threads (data.num_workers of them) overlap pairs.
+        # OpenCV's matching runs outside the GIL: threads (data.num_workers of them) overlap pairs.
         from concurrent.futures import ThreadPoolExecutor
 
         t0 = time.time()

@@ -69,7 +69,7 @@ def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, list[float | None]]
         rotation = bool(decided) and max(decided) < cfg.filter.parallax_px
         return item["key"], (rotation, [v if math.isfinite(v) else None for v in values])
 
-    # OpenCV's matching releases the GIL: threads overlap samples.
+    # OpenCV's matching runs outside the GIL: threads overlap samples.
     with ThreadPoolExecutor(max(2, cfg.data.num_workers)) as pool:
         return dict(progress(pool.map(one, range(len(train_set))), desc="filter", total=len(train_set)))
 
