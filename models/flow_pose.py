@@ -149,8 +149,9 @@ def _joint_fit(R, t, rt, rs, f, ok, robust_px, iters):
 
 
 def _points(flow: torch.Tensor, K: torch.Tensor, valid: torch.Tensor | None, stride: int):
-    """Every ``stride``-th target pixel p (B, N, 2), its source pixel q = p + F(p) (p where the flow is
-    not usable), the usable mask ok (B, N), their rows and columns, and K in the flow's dtype."""
+    """For every ``stride``-th target pixel p: K in the flow's dtype, the source pixel q = p + F(p)
+    (B, N, 2; p where the flow is not usable), the usable mask ok (B, N), the rows and columns, and the
+    rays K^-1 [p, 1] and K^-1 [q, 1] (B, N, 3; z = 1)."""
     if flow.dim() != 4 or flow.shape[1] != 2:
         raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
     B, _, H, W = flow.shape
@@ -164,7 +165,11 @@ def _points(flow: torch.Tensor, K: torch.Tensor, valid: torch.Tensor | None, str
     ok = torch.isfinite(q).all(-1)
     if valid is not None:
         ok = ok & (valid[:, 0, ys, xs] > 0.5)
-    return K.to(flow.dtype), p, torch.where(ok[..., None], q, p), ok, ys, xs
+    q = torch.where(ok[..., None], q, p)
+    K = K.to(flow.dtype)
+    K_inv_t = torch.linalg.inv(K).transpose(1, 2)
+    ones = torch.ones_like(p[..., :1])
+    return K, q, ok, ys, xs, torch.cat([p, ones], -1) @ K_inv_t, torch.cat([q, ones], -1) @ K_inv_t
 
 
 def _rotation(bt: torch.Tensor, bs: torch.Tensor, ok: torch.Tensor, keep: float, iters: int) -> torch.Tensor:
@@ -183,13 +188,10 @@ def flow_rotation(flow: torch.Tensor, K: torch.Tensor, valid: torch.Tensor | Non
     target's bearings onto the source's (the trimmed Kabsch fit of step 1), no translation. Under a
     pure rotation the flow is the homography K R K^-1 whatever the depth, so this R is exact for an
     exact flow (``loss.pure_rotation_pose``: the pairs the filter drops teach PoseNet the rotation)."""
-    K, p, q, ok, _, _ = _points(flow, K, valid, stride)
-    K_inv = torch.linalg.inv(K)
-    ones = torch.ones_like(p[..., :1])
-    bt = torch.nn.functional.normalize(torch.cat([p, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
-    bs = torch.nn.functional.normalize(torch.cat([q, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
+    _, _, ok, _, _, rays_t, rays_s = _points(flow, K, valid, stride)
+    unit = torch.nn.functional.normalize
     T = torch.eye(4, dtype=flow.dtype, device=flow.device).repeat(flow.shape[0], 1, 1)
-    T[:, :3, :3] = _rotation(bt, bs, ok, keep, iters)
+    T[:, :3, :3] = _rotation(unit(rays_t, dim=-1), unit(rays_s, dim=-1), ok, keep, iters)
     return T
 
 
@@ -224,13 +226,10 @@ def flow_pose(
             translation given that rotation (scripts/translation_given_rotation.py).
     """
     B = flow.shape[0]
-    K, p, q, ok, ys, xs = _points(flow, K, valid, stride)
+    K, q, ok, ys, xs, rays_t, rays_s = _points(flow, K, valid, stride)
     dt, dev = flow.dtype, flow.device
-    K_inv = torch.linalg.inv(K)
-    ones = torch.ones_like(p[..., :1])
-    rays_t = torch.cat([p, ones], -1) @ K_inv.transpose(1, 2)  # (B, N, 3), z = 1
     bt = torch.nn.functional.normalize(rays_t, dim=-1)
-    bs = torch.nn.functional.normalize(torch.cat([q, ones], -1) @ K_inv.transpose(1, 2), dim=-1)
+    bs = torch.nn.functional.normalize(rays_s, dim=-1)
 
     if rotation is not None:
         if rotation.shape != (B, 3, 3):
@@ -247,7 +246,6 @@ def flow_pose(
     for _ in range(iters):
         t = torch.linalg.eigh(torch.einsum("bn,bni,bnj->bij", w, c, c)).eigenvectors[..., 0]  # (B, 3)
         w = _trim((c @ t[..., None])[..., 0].abs(), ok, keep)
-    rays_s = torch.cat([q, ones], -1) @ K_inv.transpose(1, 2)
     f = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1)
     R, t = _joint_fit(R, t, rays_t, rays_s, f, ok.to(dt), huber_px, joint)
     w = (ok & (_sampson(R, t, rays_t, rays_s, f)[0].abs() <= huber_px)).to(dt)
