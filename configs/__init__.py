@@ -121,6 +121,7 @@ class StageConfig:
 @dataclass(frozen=True)
 class LossConfig:
     ssim_alpha: float = 0.85  # photometric: alpha * SSIM + (1 - alpha) * L1 (the paper states 0.5)
+    automask: bool = False  # stage 3: the photometric term counts a pixel only where its warped error is below the unwarped sources' (monodepth2's auto-masking)
     sf_smooth: float = 0.1  # SF-Net edge-aware flow smoothness (stage 1, on flow / image size)
     flow: float = 1.0  # lambda1: berHu rigid flow vs SF-Net flow (stage 3)
     photo: float = 1.0  # lambda2: photometric (stage 3)

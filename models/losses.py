@@ -72,6 +72,10 @@ def depth_pose_loss(
             ``teacher_valid`` (it moves the pose) plus berHu with the pose held fixed over ``depth_valid``.
     """
     K_inv = torch.linalg.inv_ex(K).inverse  # inv_ex: no host sync, so the step can be graph-captured
+    identity = None  # automask: the error of the unwarped sources (monodepth2's auto-masking)
+    if weights.photo > 0 and weights.automask:
+        with torch.no_grad():
+            identity = photometric_min(ops, image_tgt, images_src, weights.ssim_alpha)
     terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
     for depth in depths:
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
@@ -91,7 +95,10 @@ def depth_pose_loss(
                 ) / len(rigid)
         if weights.photo > 0:
             warped = [ops.bilinear_warp(src, r, "border")[0] for src, r in zip(images_src, rigid)]
-            terms["photo"] = terms["photo"] + photometric_min(ops, image_tgt, warped, weights.ssim_alpha).mean()
+            photo = photometric_min(ops, image_tgt, warped, weights.ssim_alpha)
+            if identity is not None:  # a pixel counts where the warp explains it better than no motion does
+                photo = photo * (photo.detach() < identity).to(photo.dtype)
+            terms["photo"] = terms["photo"] + photo.mean()
         norm_depth = depth / depth.mean(dim=(2, 3), keepdim=True)
         terms["depth_smooth"] = terms["depth_smooth"] + ops.edge_aware_smoothness(norm_depth, image_tgt)
         if weights.normal_smooth > 0:

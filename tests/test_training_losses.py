@@ -168,3 +168,36 @@ def test_near_seeds_with_a_radius_beyond_the_image_covers_it():
     mask[0, 0, 4, 6] = 1
     got = near_seeds(mask, 1e6)
     assert bool((got[0] == 1).all()) and bool((got[1] == 0).all())
+
+
+@pytest.mark.parametrize("name", ["torch", "warp"])
+def test_automask_counts_the_pixels_the_warp_explains_better_than_no_motion(name):
+    """loss.automask: the photometric term is the mean of the warped per-pixel minimum where it is
+    below the unwarped sources' minimum (monodepth2), zero elsewhere, computed here by hand from the
+    ops' photometric_error; its gradient reaches the depth through the counted pixels only."""
+    ops = OPS[name]
+    torch.manual_seed(3)
+    B, H, W = 2, 9, 11
+    K = camera(B, H, W, f=20.0)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64)
+    still_half = torch.rand(B, 3, H, W, dtype=torch.float64)
+    still_half[..., : W // 2] = img[..., : W // 2]  # no motion explains the left half: masked there
+    srcs = [torch.rand(B, 3, H, W, dtype=torch.float64), still_half]
+    T = [translation(B, [0.1, 0.0, 0.0]), translation(B, [-0.05, 0.02, 0.0])]
+    depth = (torch.rand(B, 1, H, W, dtype=torch.float64) + 1).requires_grad_()
+    w = LossConfig(flow=0.0, photo=1.0, depth_smooth=0.0, normal_smooth=0.0, automask=True)
+    got = depth_pose_loss(ops, img, srcs, [depth], T, K, None, w)["photo"]
+    ref = kernels.ops("torch")
+    warped = [ref.bilinear_warp(s, ref.rigid_flow(depth, K, t)[0], "border")[0] for s, t in zip(srcs, T)]
+    err = torch.minimum(*(ref.photometric_error(img, x, w.ssim_alpha) for x in warped))
+    still = torch.minimum(*(ref.photometric_error(img, s, w.ssim_alpha) for s in srcs))
+    keep = err < still
+    assert 0 < int(keep.sum()) < keep.numel()  # both kinds of pixel occur
+    want = (err * keep).mean()
+    torch.testing.assert_close(got, want.detach(), rtol=1e-9, atol=1e-12)
+    g_got, = torch.autograd.grad(depth_pose_loss(ops, img, srcs, [depth], T, K, None, w)["loss"], depth)
+    g_want, = torch.autograd.grad(want, depth)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-7, atol=1e-10)
+    plain = depth_pose_loss(ops, img, srcs, [depth], T, K, None, LossConfig(flow=0.0, photo=1.0, depth_smooth=0.0,
+                                                                            normal_smooth=0.0))["photo"]
+    torch.testing.assert_close(plain, err.mean().detach(), rtol=1e-9, atol=1e-12)
