@@ -35,7 +35,7 @@ def one(run: Path) -> dict:
     from training.runtime import Runtime
 
     cfg = load_run_config(run)
-    rt = Runtime("cpu", single=True)
+    rt = Runtime(cfg.device, single=True)  # the run's device: on a GPU machine Warp has no CPU compiler
     root = dataset_root(cfg, rt)
     val = build_dataset(cfg, root, "val")
     depthnet, posenet, sfnet = load_models(cfg, run, rt.device)
