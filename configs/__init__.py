@@ -130,6 +130,7 @@ class LossConfig:
     berhu_threshold: float = 0.2
     pose_distill: float = 1.0  # with pose.refine or pose.source flow: weight of PoseNet's L1 towards that pose (x 100)
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
+    teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
     pure_rotation_pose: float = 0.0  # > 0: the samples the filter drops teach PoseNet alone in stage 3, its L1 (x 100) towards the rotation their teacher flow fits (the translation free), with this weight (0: dropped, the paper's)
@@ -413,6 +414,9 @@ def _checked(cfg: Config) -> Config:
                           f"filter drops, from their teacher flow; it needs filter.enabled true, a flow supervision and "
                           f"pose.source net, got filter.enabled {cfg.filter.enabled}, supervision {cfg.supervision}, "
                           f"pose.source {cfg.pose.source}")
+    if cfg.loss.teacher_fb and cfg.supervision in ("photometric", "flow_gt"):
+        raise ConfigError(f"loss.teacher_fb: true tests SF-Net's flow forward-backward, but supervision "
+                          f"{cfg.supervision} has no SF-Net teacher; set loss.teacher_fb: false")
     return cfg
 
 

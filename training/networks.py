@@ -65,7 +65,8 @@ def sfnet_flows(sfnet, batch: dict) -> list[torch.Tensor]:
 
 def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | None, list[torch.Tensor] | None]:
     """The flow_tgt_src per source that supervises stage 3 and feeds F-PoseNet, and where it is
-    defined: SF-Net's (no gradient; defined everywhere, masks None), or with ``supervision: flow_gt``
+    defined: SF-Net's (no gradient; defined everywhere, masks None; with ``loss.teacher_fb`` where it
+    passes the forward-backward test), or with ``supervision: flow_gt``
     (a diagnostic) the rigid flow of the ground-truth depth and pose, defined where the depth is
     (> 0; a hole would backproject to the camera centre), zero elsewhere. (None, None) when there
     is neither."""
@@ -82,7 +83,57 @@ def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | No
     if sfnet is None:
         return None, None
     with torch.no_grad():
-        return [f.detach() for f in sfnet_flows(sfnet, batch)], None
+        flows = [f.detach() for f in sfnet_flows(sfnet, batch)]
+        if not cfg.loss.teacher_fb:
+            return flows, None
+        return flows, [forward_backward_mask(ops, f, b) for f, b in zip(flows, sfnet_backward_flows(sfnet, batch))]
+
+
+def backward_seeds(seeds: torch.Tensor, seed_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The seeds of the reversed pair (flow_src_tgt) from those of a pair (flow_tgt_src, (B, 2, H, W) and
+    (B, 1, H, W)): a seed f at target pixel p becomes -f at the source pixel nearest p + f; seeds landing
+    outside the image are dropped, and where several land on one pixel the first in row-major order of
+    p wins (deterministic)."""
+    B, _, H, W = seeds.shape
+    b, y, x = (seed_mask[:, 0] > 0.5).nonzero(as_tuple=True)
+    f = seeds[b, :, y, x]
+    xs, ys = torch.round(x.to(f.dtype) + f[:, 0]), torch.round(y.to(f.dtype) + f[:, 1])
+    inside = torch.isfinite(f).all(1) & (xs >= 0) & (xs <= W - 1) & (ys >= 0) & (ys <= H - 1)
+    b, y, x, f, xs, ys = b[inside], y[inside], x[inside], f[inside], xs[inside].long(), ys[inside].long()
+    dst = (b * H + ys) * W + xs
+    src = (b * H + y) * W + x
+    first = torch.full((B * H * W,), B * H * W, dtype=torch.long, device=seeds.device)
+    first = first.scatter_reduce(0, dst, src, "amin")
+    win = first[dst] == src
+    out = torch.zeros(B * H * W, 2, dtype=seeds.dtype, device=seeds.device)
+    mask = torch.zeros(B * H * W, dtype=seed_mask.dtype, device=seed_mask.device)
+    out[dst[win]] = -f[win]
+    mask[dst[win]] = 1
+    return out.view(B, H, W, 2).permute(0, 3, 1, 2).contiguous(), mask.view(B, 1, H, W)
+
+
+def sfnet_backward_flows(sfnet, batch: dict) -> list[torch.Tensor]:
+    """SF-Net's flow_src_tgt for each source of the batch: the reversed pairs, with the seeds reversed
+    (:func:`backward_seeds`)."""
+    S = batch["images_src"].shape[1]
+    tgt = batch["image_tgt"].repeat(S, 1, 1, 1)
+    seeds, mask = _stack_sources(batch, "seeds"), _stack_sources(batch, "seed_mask")
+    if seeds is not None:  # (SF-Net without propagation takes none)
+        seeds, mask = backward_seeds(seeds, mask)
+    return list(sfnet(_stack_sources(batch, "images_src"), tgt, seeds, mask)["flow"].chunk(S))
+
+
+FB_ALPHA = (0.01, 0.5)  # UnFlow's (Meister et al. 2018) forward-backward test: |f + b|^2 < a1 (|f|^2 + |b|^2) + a2
+
+
+def forward_backward_mask(ops, fwd: torch.Tensor, bwd: torch.Tensor, alpha=FB_ALPHA) -> torch.Tensor:
+    """(B, 1, H, W): 1 where the flow_tgt_src ``fwd`` and the flow_src_tgt ``bwd`` (each (B, 2, H, W))
+    agree, the backward flow read at p + fwd(p) by bilinear sampling, and p + fwd(p) is inside the
+    image; 0 elsewhere (an occlusion, or a flow the teacher is unsure of)."""
+    back, inside = ops.bilinear_warp(bwd, fwd, "border")
+    diff = (fwd + back).square().sum(1, keepdim=True)
+    mag = fwd.square().sum(1, keepdim=True) + back.square().sum(1, keepdim=True)
+    return ((diff < alpha[0] * mag + alpha[1]) & (inside > 0.5)).to(fwd.dtype)
 
 
 def flow_loss_mask(cfg, batch: dict, valid: list[torch.Tensor] | None) -> list[torch.Tensor] | None:
@@ -100,10 +151,12 @@ def flow_loss_mask(cfg, batch: dict, valid: list[torch.Tensor] | None) -> list[t
 class TeacherCache:
     """SF-Net's flows of each training sample, kept after their first computation (SF-Net is frozen
     in stage 3 and the flow of a sample depends on its frames and seeds alone): from the second
-    epoch on, a step runs no SF-Net. Per sample (S, 2, H, W) on the training device."""
+    epoch on, a step runs no SF-Net. Per sample (S, 2, H, W) on the training device, and with
+    ``loss.teacher_fb`` the forward-backward masks beside them."""
 
     def __init__(self):
         self.flows: dict[str, torch.Tensor] = {}
+        self.valid: dict[str, torch.Tensor] = {}  # with loss.teacher_fb: the masks, (S, 1, H, W)
 
     def __call__(self, cfg, ops, sfnet, batch: dict):
         keys = batch.get("key")
@@ -111,11 +164,15 @@ class TeacherCache:
             flows, valid = teacher_flows(cfg, ops, sfnet, batch)
             if flows is not None and cfg.supervision != "flow_gt" and keys is not None:
                 stacked = torch.stack(flows, 1)
+                masks = torch.stack(valid, 1) if valid is not None else None
                 for b, k in enumerate(keys):
                     self.flows[k] = stacked[b].clone()
+                    if masks is not None:
+                        self.valid[k] = masks[b].clone()
             return flows, valid
         stacked = torch.stack([self.flows[k] for k in keys])
-        return list(stacked.unbind(1)), None
+        valid = list(torch.stack([self.valid[k] for k in keys]).unbind(1)) if cfg.loss.teacher_fb else None
+        return list(stacked.unbind(1)), valid
 
 
 def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list[torch.Tensor]:

@@ -75,6 +75,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
         flows, valid = teacher(cfg, ops, sfnet, batch)
         if cfg.augment.flip:
             batch, flows, valid = flip_batch(batch, flows, valid)
+        fb_share = torch.stack([v.mean() for v in valid]).mean() if cfg.loss.teacher_fb else None
         depth_valid = None  # flow_seed_scope depth: the pose's term over valid, the depth's near the seeds
         if use_flow and cfg.loss.flow_seed_radius > 0:
             near = flow_loss_mask(cfg, batch, valid)
@@ -94,6 +95,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
             rot = rotation_term(to_device(next(rotation_batches), rt.device))
             losses["loss"] = losses["loss"] + cfg.loss.pure_rotation_pose * rot
             losses["pure_rotation_pose"] = rot.detach()
+        if fb_share is not None:  # the share of pixels whose teacher flow passes the forward-backward test
+            losses["teacher_fb"] = fb_share
         losses["depth_cv"] = depth_variation(depths[0].detach())
         # The shares of sigmoid disparities at the far end (< 0.01) and at the near end (> 0.99), where
         # their gradient vanishes: a depth that collapses there cannot come back (RESULTS.md section 0).
