@@ -6,8 +6,8 @@ run's depth shrunk towards its own mean over the training frames (no ground trut
     python scripts/depth_structure.py RUN [RUN ...]
 
 Prints one line per run: corr / slope of the run, of the template, the template's AbsRel, and the AbsRel
-of exp(a * log d + (1 - a) * mean_train log d) for a = 1 (the run as eval.py scores it, up to its depth
-caps) down to 0 (its own layout alone), median-scaled as eval.py does.
+of exp(a * log d + (1 - a) * mean_train log d) for a = 1 (the run as eval.py scores it) down to 0 (its
+own layout alone), each scored by evaluation.metrics.depth_metrics with the run's protocol.
 """
 from __future__ import annotations
 
@@ -27,15 +27,10 @@ def _centred_log(x: np.ndarray) -> np.ndarray:
     return lx - lx.mean()
 
 
-def _abs_rel(log_pred: np.ndarray, gt: np.ndarray, lo: float, hi: float) -> float:
-    p = np.exp(log_pred)
-    p = np.clip(p * np.median(gt) / np.median(p), lo, hi)
-    return float(np.mean(np.abs(p - gt) / gt))
-
-
 def one(run: Path) -> str:
     from configs import load_run_config
     from evaluation.evaluate import load_models
+    from evaluation.metrics import depth_metrics
     from training.datasets import build_dataset, dataset_root
     from training.networks import full_res_depths
     from training.runtime import Runtime
@@ -46,6 +41,9 @@ def one(run: Path) -> str:
     train, val = build_dataset(cfg, root, "train"), build_dataset(cfg, root, "val")
     depthnet = load_models(cfg, run, rt.device)[0]
     lo, hi = cfg.eval.min_depth, cfg.eval.max_depth
+
+    def abs_rel(log_pred: np.ndarray, gt: np.ndarray) -> float:  # as eval.py scores it
+        return depth_metrics(np.exp(log_pred), gt, lo, hi, cfg.eval.crop, cfg.eval.median_scaling)["abs_rel"]
 
     def predict(item) -> np.ndarray:
         img = item["image_tgt"][None].to(rt.device)
@@ -66,9 +64,9 @@ def one(run: Path) -> str:
                 x = x - x.mean()
                 stats[name + "corr"].append(np.corrcoef(x, lg)[0, 1])
                 stats[name + "slope"].append((x * lg).sum() / (lg * lg).sum())
-            stats["t_abs_rel"].append(_abs_rel(template[m], gt[m], lo, hi))
+            stats["t_abs_rel"].append(abs_rel(template, gt))
             for a in SHRINK:
-                stats[a].append(_abs_rel(a * lp[m] + (1 - a) * layout[m], gt[m], lo, hi))
+                stats[a].append(abs_rel(a * lp + (1 - a) * layout, gt))
     s = {k: float(np.mean(v)) for k, v in stats.items()}
     shrunk = " ".join(f"a={a}: {s[a]:.4f}" for a in SHRINK)
     return (f"{run.name}: corr {s['corr']:.3f} slope {s['slope']:.3f} | template corr {s['t_corr']:.3f} "
