@@ -133,6 +133,7 @@ class LossConfig:
     teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
+    min_seeds: int = 0  # stage 3: the berHu term of a target-source pair counts only when the pair has at least this many seeds (its depth's and its pose's; 0 = every pair)
     pure_rotation_pose: float = 0.0  # > 0: the samples the filter drops teach PoseNet alone in stage 3, its L1 (x 100) towards the rotation their teacher flow fits (the translation free), with this weight (0: dropped, the paper's)
 
 
@@ -229,7 +230,7 @@ BOUNDS = {
                   "depth_warmup": (0, True)},
     DataConfig: {"height": (1, True), "width": (1, True), "batch_size": (1, True), "num_workers": (0, True),
                  "val_fraction": (0, False), "val_gap": (-1, True), "stride": (1, True), "fov_deg": (0, True)},
-    LossConfig: {"flow_seed_radius": (0, True), "pure_rotation_pose": (0, True)},
+    LossConfig: {"flow_seed_radius": (0, True), "pure_rotation_pose": (0, True), "min_seeds": (0, True)},
 }
 # Upper bounds, in the same form.
 UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}, StageConfig: {"ema": (1, False)}}
@@ -408,6 +409,9 @@ def _checked(cfg: Config) -> Config:
     if cfg.loss.flow_seed_radius > 0 and cfg.supervision in ("flow_noprop", "flow_gt"):
         raise ConfigError(f"loss.flow_seed_radius: {cfg.loss.flow_seed_radius} counts the berHu term near SF-Net's "
                           f"seeds, but supervision {cfg.supervision} has no seeds; set loss.flow_seed_radius: 0")
+    if cfg.loss.min_seeds > 0 and cfg.supervision in ("photometric", "flow_noprop", "flow_gt"):
+        raise ConfigError(f"loss.min_seeds: {cfg.loss.min_seeds} counts the berHu term of the pairs with that many "
+                          f"SF-Net seeds, but supervision {cfg.supervision} has no seeds; set loss.min_seeds: 0")
     if cfg.loss.pure_rotation_pose > 0 and (not cfg.filter.enabled or cfg.supervision == "photometric"
                                             or cfg.pose.source != "net"):
         raise ConfigError(f"loss.pure_rotation_pose: {cfg.loss.pure_rotation_pose} teaches PoseNet on the samples the "

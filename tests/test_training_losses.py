@@ -130,6 +130,37 @@ def test_flow_loss_mask_keeps_the_teachers_mask_and_adds_the_seeds():
         flow_loss_mask(on, {}, None)
 
 
+def test_seeded_pairs_zero_the_pairs_with_too_few_seeds():
+    """loss.min_seeds: a pair's masks are kept whole where it has at least N seeds (counted here by a
+    loop over the pixels) and zeroed where it has fewer; None means everywhere."""
+    from configs import ConfigError, load_config
+    from training.networks import seeded_pairs
+
+    g = torch.Generator().manual_seed(4)
+    B, S, H, W = 3, 2, 7, 9
+    counts = [[0, 5], [4, 6], [9, 1]]
+    mask = torch.zeros(B, S, 1, H, W)
+    for b in range(B):
+        for s in range(S):
+            mask[b, s, 0].view(-1)[torch.randperm(H * W, generator=g)[:counts[b][s]]] = 1
+    mask[0, 1, 0, 0, 0] = 0.4 if mask[0, 1, 0, 0, 0] == 0 else mask[0, 1, 0, 0, 0]  # not a seed (<= 0.5)
+    masks = [torch.rand(B, 1, H, W, generator=g) for _ in range(S)]
+    for given in (masks, None):
+        got = seeded_pairs({"seed_mask": mask}, 5, given)
+        for b in range(B):
+            for s in range(S):
+                n = sum(int(mask[b, s, 0, y, x] > 0.5) for y in range(H) for x in range(W))
+                base = torch.ones(1, H, W) if given is None else given[s][b]
+                torch.testing.assert_close(got[s][b], base * float(n >= 5), rtol=0, atol=0)
+    assert [int(got[s][b].sum() > 0) for b in range(B) for s in range(S)] == [0, 1, 0, 1, 1, 0]
+    with pytest.raises(ValueError, match="loss.min_seeds > 0 needs the batch's seed_mask"):
+        seeded_pairs({}, 5, None)
+    with pytest.raises(ConfigError, match="loss.min_seeds: 8 .* supervision photometric has no seeds"):
+        load_config("configs/tiny.yaml", ["loss.min_seeds=8", "supervision=photometric"])
+    with pytest.raises(ConfigError, match="min_seeds"):
+        load_config("configs/tiny.yaml", ["loss.min_seeds=-1"])
+
+
 @pytest.mark.parametrize("name", ["torch", "warp"])
 def test_depth_valid_splits_the_flow_terms_gradients(name):
     """With depth_valid, the depth's gradient is that of berHu over depth_valid and the pose's that of

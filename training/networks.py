@@ -148,6 +148,22 @@ def flow_loss_mask(cfg, batch: dict, valid: list[torch.Tensor] | None) -> list[t
     return near if valid is None else [v * n for v, n in zip(valid, near)]
 
 
+def seeded_pairs(batch: dict, min_seeds: int, masks: list[torch.Tensor] | None) -> list[torch.Tensor]:
+    """``masks`` (per source, (B, 1, H, W); None = everywhere) with every pair that has fewer than
+    ``min_seeds`` seeds zeroed (``loss.min_seeds``): where SIFT finds next to nothing (a textureless
+    room), SF-Net's flow is its fill of a few matches or none, zero or a homography thrown far off, and a
+    teacher there teaches a wrong motion. Float masks, (B, 1, H, W) each."""
+    if "seed_mask" not in batch:
+        raise ValueError("loss.min_seeds > 0 needs the batch's seed_mask (B, S, 1, H, W); it has none")
+    seed_mask = batch["seed_mask"]
+    out = []
+    for s in range(seed_mask.shape[1]):
+        m = seed_mask[:, s]
+        enough = ((m > 0.5).flatten(1).sum(1) >= min_seeds).to(m.dtype)[:, None, None, None]
+        out.append(enough.expand_as(m) if masks is None else masks[s] * enough)
+    return out
+
+
 class TeacherCache:
     """SF-Net's flows of each training sample, kept after their first computation (SF-Net is frozen
     in stage 3 and the flow of a sample depends on its frames and seeds alone): from the second

@@ -15,7 +15,7 @@ from models.flow_pose import flow_rotation
 from training.datasets import to_device
 from training.loop import Stage, infinite_batches, make_loader, unwrap
 from training.networks import (TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths,
-                               sfnet_flows, source_poses, stage3_poses, teacher_flows)
+                               seeded_pairs, sfnet_flows, source_poses, stage3_poses, teacher_flows)
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,11 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
         if use_flow and cfg.loss.flow_seed_radius > 0:
             near = flow_loss_mask(cfg, batch, valid)
             valid, depth_valid = (valid, near) if cfg.loss.flow_seed_scope == "depth" else (near, None)
+        seeded_share = None  # loss.min_seeds: the share of the batch's pairs whose berHu term counts
+        if use_flow and cfg.loss.min_seeds > 0:
+            valid = seeded_pairs(batch, cfg.loss.min_seeds, valid)
+            depth_valid = None if depth_valid is None else seeded_pairs(batch, cfg.loss.min_seeds, depth_valid)
+            seeded_share = torch.stack([v.flatten(1).amax(1) > 0 for v in seeded_pairs(batch, cfg.loss.min_seeds, None)]).float().mean()
         tgt = batch["image_tgt"]
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
         out = depthnet(color_jitter(tgt, cfg.augment.color))
@@ -95,6 +100,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
             rot = rotation_term(to_device(next(rotation_batches), rt.device))
             losses["loss"] = losses["loss"] + cfg.loss.pure_rotation_pose * rot
             losses["pure_rotation_pose"] = rot.detach()
+        if seeded_share is not None:
+            losses["seeded_pairs"] = seeded_share
         if fb_share is not None:  # the share of pixels whose teacher flow passes the forward-backward test
             losses["teacher_fb"] = fb_share
         losses["depth_cv"] = depth_variation(depths[0].detach())
