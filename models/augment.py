@@ -60,8 +60,8 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
         flows, valid: per source, the teacher's flow_tgt_src (B, 2, H, W) and its mask, or None.
 
     Returns:
-        The batch (a new dict; keys it does not know are dropped, e.g. the seeds, which are spent
-        once the teacher has run), flows and valid, mirrored where drawn.
+        The batch (a new dict without the seeds, which are spent once the teacher has run, and with
+        ``flipped``, (B,) bool, the samples mirrored), flows and valid, mirrored where drawn.
     """
     tgt = batch["image_tgt"]
     B, W = tgt.shape[0], tgt.shape[-1]
@@ -74,6 +74,7 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
     K[:, 0, 2] = torch.where(m, (W - 1) - K[:, 0, 2], K[:, 0, 2])
     K[:, 0, 1] = torch.where(m, -K[:, 0, 1], K[:, 0, 1])
     out["K"] = K
+    out["flipped"] = m  # (B,) bool: which samples are mirrored (training.networks.FlowPoseCache)
     if "T_src_tgt" in batch:
         M = torch.ones(4, dtype=K.dtype, device=K.device)
         M[0] = -1

@@ -224,8 +224,36 @@ def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
     return out
 
 
+class FlowPoseCache:
+    """The poses the teacher flow implies (``pose.source: flow`` with ``pose.flow_length: parallax``,
+    which needs no depth) of each training sample, mirrored or not (``batch["flipped"]``, set by
+    models.augment.flip_batch): the flows of a sample are the same at every epoch, so its fit runs once
+    per orientation instead of at every step. (S, 4, 4) per (key, flipped)."""
+
+    def __init__(self):
+        self.poses: dict[tuple[str, bool], torch.Tensor] = {}
+
+    def __call__(self, batch: dict, flows: list[torch.Tensor], fit) -> list[torch.Tensor]:
+        """``fit(flow, rows)``: the poses (n, 4, 4) of ``flow`` (n, 2, H, W), the batch's ``rows``."""
+        keys = batch.get("key")
+        if keys is None:
+            every = torch.arange(flows[0].shape[0], device=flows[0].device)
+            return [fit(f, every) for f in flows]
+        flipped = batch.get("flipped")
+        flipped = [False] * len(keys) if flipped is None else [bool(x) for x in flipped.tolist()]
+        ids = list(zip(keys, flipped))
+        missing = [b for b, i in enumerate(ids) if i not in self.poses]
+        if missing:
+            sel = torch.tensor(missing, device=flows[0].device)
+            fitted = torch.stack([fit(f.index_select(0, sel), sel) for f in flows], 1)
+            for j, b in enumerate(missing):
+                self.poses[ids[b]] = fitted[j].clone()
+        return list(torch.stack([self.poses[i] for i in ids]).unbind(1))
+
+
 def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
-                 depth: torch.Tensor | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+                 depth: torch.Tensor | None = None,
+                 flow_pose_cache: FlowPoseCache | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
     """The T_src_tgt per source that stage 3 trains with, and PoseNet's own where they differ:
     PoseNet's pose; the pose the teacher flow implies by geometry, its translation's length fitted
     given ``depth`` (``pose.source: flow``, models/flow_pose.py); the truth (``pose.source: gt``, a
@@ -257,9 +285,12 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
 
     depth = depth.detach()
     by_depth = cfg.pose.flow_length == "depth"
-    init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
-            if cfg.pose.source == "flow"
-            else [T.detach() for T in poses])
+    if cfg.pose.source == "flow" and flow_pose_cache is not None and not by_depth:
+        init = flow_pose_cache(batch, flows, lambda f, sel: flow_pose(f, batch["K"].index_select(0, sel), length="parallax"))
+    else:
+        init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
+                if cfg.pose.source == "flow"
+                else [T.detach() for T in poses])
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]

@@ -14,8 +14,8 @@ from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet
 from models.flow_pose import flow_rotation
 from training.datasets import to_device
 from training.loop import Stage, infinite_batches, make_loader, unwrap
-from training.networks import (TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths,
-                               seeded_pairs, sfnet_flows, source_poses, stage3_poses, teacher_flows)
+from training.networks import (FlowPoseCache, TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask,
+                               full_res_depths, seeded_pairs, sfnet_flows, source_poses, stage3_poses, teacher_flows)
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
     stage.try_resume()
     use_flow = cfg.supervision != "photometric"
     teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
+    flow_poses = FlowPoseCache() if cfg.stage3.cache_teacher else None  # pose.source flow: each sample's fit once
     rotation_batches = None
     if rotations is not None and cfg.loss.pure_rotation_pose > 0:
         if len(rotations) < cfg.data.batch_size:
@@ -89,7 +90,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
         src = [batch["images_src"][:, s] for s in range(batch["images_src"].shape[1])]
         out = depthnet(color_jitter(tgt, cfg.augment.color))
         depths = full_res_depths(out, tgt.shape[-2:])
-        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0])
+        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths[0], flow_poses)
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
                                  valid if use_flow else None, depth_valid)
         if net_poses is not None:  # PoseNet learns the pose from the flow

@@ -88,6 +88,32 @@ def test_stage3_uses_it_and_posenet_learns_it():
     torch.testing.assert_close(poses[0][:, :3, 3], T[:, :3, 3], rtol=0, atol=1e-5)
 
 
+def test_flow_pose_cache_gives_the_fit_of_each_sample_and_orientation_once():
+    """pose.source flow with the parallax length: the cached poses equal flow_pose of the batch's own
+    flows (mirrored by flip_batch, K with them), and a sample's fit runs once per orientation."""
+    from configs import load_config
+    from models.augment import flip_batch
+    from training.networks import FlowPoseCache, stage3_poses
+
+    depth, K, T, flow = _case(B=3, seed=4)
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow"])
+    posenet = lambda tgt, src, f: {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
+    batch = {"image_tgt": torch.zeros(3, 3, *depth.shape[-2:], dtype=depth.dtype), "key": ["a", "b", "c"],
+             "images_src": torch.zeros(3, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    cache, fitted = FlowPoseCache(), []
+
+    def counting(b, flows, fit):  # the cache, counting the rows it fits
+        return cache(b, flows, lambda f, rows: fitted.extend(rows.tolist()) or fit(f, rows))
+
+    torch.manual_seed(0)
+    for step in range(5):
+        fb, flows, _ = flip_batch(batch, [flow], None)
+        got, _ = stage3_poses(cfg, posenet, fb, flows, depth, counting)
+        # the fit of a sub-batch differs from the whole batch's in the last bit of float64
+        torch.testing.assert_close(got[0], flow_pose(flows[0], fb["K"], length="parallax"), rtol=0, atol=1e-12)
+    assert 3 < len(cache.poses) <= 6 and len(fitted) == len(cache.poses)  # each (key, orientation) once
+
+
 def _room(B=4, H=48, W=64, seed=5):
     """A box room seen from inside (back wall, side walls, floor, ceiling: five planes), NYU-like
     intrinsics, handheld motion of adjacent frames (3-4 deg of turn, 3-5 cm of travel): the case where
