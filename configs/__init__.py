@@ -112,7 +112,7 @@ class StageConfig:
     schedule: str = "step"  # step: lr halved at 75% of the steps | cosine: cosine decay to 0
     ema: float = 0.0  # > 0: the stage's result is the exponential moving average of its weights with this decay (0 = the last step's)
     depth_warmup: int = 0  # stage 3: DepthNet's lr rises linearly from lr / N to lr over the first N steps (PoseNet's starts at lr); 0 = off
-    cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use
+    cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use (and with pose.source flow the pose it implies, per orientation)
     log_every: int = 20
     ckpt_every: int = 200
     vis_every: int = 500
