@@ -61,9 +61,10 @@ def pairs(run: Path) -> dict:
     T_pred, T_true = torch.cat(T_pred), torch.cat(T_true)
     kept_m = torch.tensor([r["kept"] for r in rows])
     seeded = torch.tensor([r["seeds"] >= n for r in rows])
+    none = {"pairs": 0, "rot_deg": float("nan")}
     return {"run": str(run), "min_seeds": n, "pairs": rows,
-            "pose_kept": pose_errors(T_pred[kept_m], T_true[kept_m]),
-            "pose_kept_seeded": pose_errors(T_pred[kept_m & seeded], T_true[kept_m & seeded])}
+            **{name: pose_errors(T_pred[m], T_true[m]) if m.any() else none
+               for name, m in (("pose_kept", kept_m), ("pose_kept_seeded", kept_m & seeded))}}
 
 
 def report(res: dict) -> str:
@@ -78,7 +79,7 @@ def report(res: dict) -> str:
             k = sum(r["kept"] for r, x in zip(rows, m) if x)
             out.append(f"| {lo}-{hi - 1 if hi < 10**9 else ''} | {int(m.sum())} | {k} | {epe[m].mean():.2f} | "
                        f"{np.median(epe[m]):.2f} | {epe[m].max():.1f} | {int((epe[m] > 2).sum())} |")
-    for name in ("pose_kept", f"pose_kept_seeded"):
+    for name in ("pose_kept", "pose_kept_seeded"):
         p = res[name]
         label = "kept pairs" if name == "pose_kept" else f"kept pairs with >= {res['min_seeds']} seeds"
         out.append(f"\nPoseNet on the {label} ({p['pairs']}): rotation {p['rot_deg']:.2f} deg, rot_gain "
