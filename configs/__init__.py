@@ -96,7 +96,7 @@ class PoseConfig:
     base_channels: int = 16
     flow_scale: float = 50.0  # F-PoseNet's multiplier of its normalised-coordinate flow input (RESULTS 0b)
     pose_scale: float = 0.01  # PoseNet's output multiplier (monodepth2's 0.01): the 6-vector is pose_scale x the head's mean
-    source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth)
+    source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth) | gt_rotation: the true rotation with the translation the teacher flow implies given it (a diagnostic)
     flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
     refine_dof: str = "all"  # pose.refine fits: all (rotation and translation) | translation (the rotation kept)
@@ -214,7 +214,7 @@ CHOICES = {
     "pose.input": ("flow", "rgb"),
     "loss.flow_seed_scope": ("both", "depth"),
     "sfnet.fill_base": ("none", "homography"),
-    "pose.source": ("net", "flow", "gt"),
+    "pose.source": ("net", "flow", "gt", "gt_rotation"),
     "pose.flow_length": ("parallax", "depth"),
     "filter.method": ("parallax", "homography"),
     "filter.pairs": ("widest", "sources"),
@@ -400,6 +400,10 @@ def _checked(cfg: Config) -> Config:
         raise ConfigError(f"pose.translation: flow takes PoseNet's rotation and the flow's translation; it needs "
                           f"pose.source net and pose.refine 0, got pose.source {cfg.pose.source} and pose.refine "
                           f"{cfg.pose.refine}")
+    if cfg.pose.source == "gt_rotation" and (cfg.supervision == "photometric" or cfg.pose.refine > 0):
+        raise ConfigError(f"pose.source: gt_rotation takes the translation from the teacher flow given the true "
+                          f"rotation; it needs a flow supervision and pose.refine 0, got supervision "
+                          f"{cfg.supervision} and pose.refine {cfg.pose.refine}")
     if cfg.stage1.depth_warmup:
         raise ConfigError(f"stage1.depth_warmup: stage 1 trains SF-Net alone, it has no DepthNet to warm up; got "
                           f"{cfg.stage1.depth_warmup}, set it to 0 (stage3.depth_warmup is the setting)")

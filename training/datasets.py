@@ -59,9 +59,10 @@ def build_dataset(cfg: Config, root: Path, split: str, keep=None) -> Dataset:
 
 def check_ground_truth(cfg: Config, dataset: Dataset) -> None:
     """Refuse, before any training, a diagnostic that needs ground-truth depth and poses on a
-    dataset without them (``supervision: flow_gt``, ``pose.source: gt``)."""
+    dataset without them (``supervision: flow_gt``, ``pose.source: gt`` or ``gt_rotation``)."""
     wants = [k for k, on in (("supervision: flow_gt", cfg.supervision == "flow_gt"),
-                             ("pose.source: gt", cfg.pose.source == "gt")) if on]
+                             ("pose.source: gt", cfg.pose.source == "gt"),
+                             ("pose.source: gt_rotation", cfg.pose.source == "gt_rotation")) if on]
     lacks = [k for k in ("depth", "poses") if not getattr(dataset, f"has_{k}", False)]
     if wants and lacks:
         raise UserError(f"{wants[0]} needs a dataset with ground-truth depth and poses; {cfg.data.dataset} at "

@@ -264,6 +264,17 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     if cfg.pose.source == "gt":
         return true_poses(batch, cfg.depth.normalize), None
     poses = source_poses(posenet, batch, flows)
+    if cfg.pose.source == "gt_rotation":
+        # A diagnostic: the true rotation with the translation the teacher flow implies given it
+        # (epipolar, in units of the mean inverse depth), both constants; PoseNet learns them by distillation.
+        if flows is None or "T_src_tgt" not in batch:
+            raise ValueError("pose.source: gt_rotation needs a teacher flow and the true poses (T_src_tgt)")
+        from models.flow_pose import flow_pose
+
+        true = [batch["T_src_tgt"][:, s].to(P.dtype) for s, P in enumerate(poses)]
+        fitted = [flow_pose(f.detach(), batch["K"], rotation=T[:, :3, :3], length="parallax").to(T.dtype)
+                  for f, T in zip(flows, true)]
+        return [_rotation_with_translation(T, t) for T, t in zip(true, fitted)], poses
     if cfg.pose.translation == "flow":
         # PoseNet's rotation (differentiable, so the losses teach it) with the translation the teacher
         # flow implies given that rotation (epipolar, no depth; in units of the mean inverse depth):

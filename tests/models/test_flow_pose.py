@@ -3,6 +3,7 @@ recovered (rotation, translation direction, and its length given the depth), mas
 bend it, a pure rotation gets no translation, and stage 3 uses it with ``pose.source: flow``."""
 import math
 
+import pytest
 import torch
 
 from kernels.reference import rigid_flow_ref
@@ -112,6 +113,28 @@ def test_flow_pose_cache_gives_the_fit_of_each_sample_and_orientation_once():
         # the fit of a sub-batch differs from the whole batch's in the last bit of float64
         torch.testing.assert_close(got[0], flow_pose(flows[0], fb["K"], length="parallax"), rtol=0, atol=1e-12)
     assert 3 < len(cache.poses) <= 6 and len(fitted) == len(cache.poses)  # each (key, orientation) once
+
+
+def test_gt_rotation_diagnostic_keeps_the_true_rotation_and_fits_the_translation():
+    """pose.source gt_rotation: the true rotation as it is and the translation the exact rigid flow
+    implies given it, whose direction is the true one; PoseNet's poses come back for distillation."""
+    from configs import ConfigError, load_config
+    from training.networks import stage3_poses
+
+    depth, K, T, flow = _case(B=2, seed=6)
+    cfg = load_config("configs/tiny.yaml", ["pose.source=gt_rotation"])
+    posenet = lambda tgt, src, f: {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
+    batch = {"image_tgt": torch.zeros(2, 3, *depth.shape[-2:], dtype=depth.dtype), "T_src_tgt": T[:, None],
+             "images_src": torch.zeros(2, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    poses, net = stage3_poses(cfg, posenet, batch, [flow], depth)
+    torch.testing.assert_close(poses[0][:, :3, :3], T[:, :3, :3], rtol=0, atol=0)
+    t, t_true = poses[0][:, :3, 3], T[:, :3, 3]
+    cos = (t * t_true).sum(1) / (t.norm(dim=1) * t_true.norm(dim=1))
+    assert cos.min() > 1 - 1e-8 and torch.equal(net[0], torch.eye(4, dtype=depth.dtype).repeat(2, 1, 1))
+    with pytest.raises(ValueError, match="needs a teacher flow and the true poses"):
+        stage3_poses(cfg, posenet, {k: v for k, v in batch.items() if k != "T_src_tgt"}, [flow], depth)
+    with pytest.raises(ConfigError, match="gt_rotation .* supervision photometric"):
+        load_config("configs/tiny.yaml", ["pose.source=gt_rotation", "supervision=photometric"])
 
 
 def _room(B=4, H=48, W=64, seed=5):
