@@ -65,7 +65,8 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
     """
     tgt = batch["image_tgt"]
     B, W = tgt.shape[0], tgt.shape[-1]
-    m = (torch.rand(B) < p).to(tgt.device)
+    drawn = torch.rand(B) < p  # on the host: ``flipped`` below is read there without a device sync
+    m = drawn.to(tgt.device)
     out = {k: v for k, v in batch.items() if k not in ("seeds", "seed_mask")}
     for k in ("image_tgt", "images_src", "depth_tgt", "depths_src", "seed_mask"):
         if k in batch:
@@ -74,7 +75,7 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
     K[:, 0, 2] = torch.where(m, (W - 1) - K[:, 0, 2], K[:, 0, 2])
     K[:, 0, 1] = torch.where(m, -K[:, 0, 1], K[:, 0, 1])
     out["K"] = K
-    out["flipped"] = m  # (B,) bool: which samples are mirrored (training.networks.FlowPoseCache)
+    out["flipped"] = drawn  # (B,) bool on the host: which samples are mirrored (training.networks.FlowPoseCache)
     if "T_src_tgt" in batch:
         M = torch.ones(4, dtype=K.dtype, device=K.device)
         M[0] = -1

@@ -270,23 +270,15 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         # (epipolar, in units of the mean inverse depth), both constants; PoseNet learns them by distillation.
         if flows is None or "T_src_tgt" not in batch:
             raise ValueError("pose.source: gt_rotation needs a teacher flow and the true poses (T_src_tgt)")
-        from models.flow_pose import flow_pose
-
         true = [batch["T_src_tgt"][:, s].to(P.dtype) for s, P in enumerate(poses)]
-        fitted = [flow_pose(f.detach(), batch["K"], rotation=T[:, :3, :3], length="parallax").to(T.dtype)
-                  for f, T in zip(flows, true)]
-        return [_rotation_with_translation(T, t) for T, t in zip(true, fitted)], poses
+        return _with_flow_translation(true, flows, batch["K"]), poses
     if cfg.pose.translation == "flow":
         # PoseNet's rotation (differentiable, so the losses teach it) with the translation the teacher
         # flow implies given that rotation (epipolar, no depth; in units of the mean inverse depth):
         # a constant that PoseNet learns by distillation.
         if flows is None:
             raise ValueError("pose.translation: flow needs a teacher flow (a flow-supervised run)")
-        from models.flow_pose import flow_pose
-
-        fitted = [flow_pose(f.detach(), batch["K"], rotation=P[:, :3, :3].detach(), length="parallax").to(P.dtype)
-                  for f, P in zip(flows, poses)]
-        return [_rotation_with_translation(P, T) for P, T in zip(poses, fitted)], poses
+        return _with_flow_translation(poses, flows, batch["K"]), poses
     if cfg.pose.source == "net" and cfg.pose.refine <= 0:
         return poses, None
     if flows is None or depth is None:
@@ -311,6 +303,16 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
             # the fitted translation is a constant, which PoseNet learns by distillation.
             init = [_rotation_with_translation(P, T) for P, T in zip(poses, init)]
     return init, poses
+
+
+def _with_flow_translation(poses: list[torch.Tensor], flows: list[torch.Tensor], K: torch.Tensor) -> list[torch.Tensor]:
+    """Per source, ``poses``' rotation (and its gradient) with the translation the teacher flow implies
+    given that rotation (epipolar, no depth; in units of the mean inverse depth), a constant."""
+    from models.flow_pose import flow_pose
+
+    fitted = [flow_pose(f.detach(), K, rotation=P[:, :3, :3].detach(), length="parallax").to(P.dtype)
+              for f, P in zip(flows, poses)]
+    return [_rotation_with_translation(P, T) for P, T in zip(poses, fitted)]
 
 
 def _rotation_with_translation(R_from: torch.Tensor, t_from: torch.Tensor) -> torch.Tensor:
