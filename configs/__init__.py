@@ -132,6 +132,7 @@ class LossConfig:
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
     teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
+    depth_pose_fit: str = "none"  # stage 3: the depth's berHu term uses the pose (PoseNet's or pose.source's) refit to the teacher flow given the full-resolution depth: none | rotation (a turn of the source camera) | all (models/pose_solver.py, 2 Gauss-Newton steps), so a wrong pose bends the depth less
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
     min_seeds: int = 0  # stage 3: the berHu term of a target-source pair counts only when the pair has at least this many seeds (its depth's and its pose's; 0 = every pair)
     pure_rotation_pose: float = 0.0  # > 0: the samples the filter drops teach PoseNet alone in stage 3, its L1 (x 100) towards the rotation their teacher flow fits (the translation free), with this weight (0: dropped, the paper's)
@@ -213,6 +214,7 @@ CHOICES = {
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
     "loss.flow_seed_scope": ("both", "depth"),
+    "loss.depth_pose_fit": ("none", "rotation", "all"),
     "sfnet.fill_base": ("none", "homography"),
     "pose.source": ("net", "flow", "gt", "gt_rotation"),
     "pose.flow_length": ("parallax", "depth"),
@@ -416,6 +418,9 @@ def _checked(cfg: Config) -> Config:
     if cfg.loss.min_seeds > 0 and cfg.supervision in ("photometric", "flow_noprop", "flow_gt"):
         raise ConfigError(f"loss.min_seeds: {cfg.loss.min_seeds} counts the berHu term of the pairs with that many "
                           f"SF-Net seeds, but supervision {cfg.supervision} has no seeds; set loss.min_seeds: 0")
+    if cfg.loss.depth_pose_fit != "none" and cfg.supervision == "photometric":
+        raise ConfigError(f"loss.depth_pose_fit: {cfg.loss.depth_pose_fit} refits the pose of the depth's berHu term "
+                          f"to the teacher flow, but supervision photometric has no flow term; set loss.depth_pose_fit: none")
     if cfg.loss.pure_rotation_pose > 0 and (not cfg.filter.enabled or cfg.supervision == "photometric"
                                             or cfg.pose.source != "net"):
         raise ConfigError(f"loss.pure_rotation_pose: {cfg.loss.pure_rotation_pose} teaches PoseNet on the samples the "

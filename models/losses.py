@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from .layers import xy_constant
+from .pose_solver import solve_pose
 
 
 def photometric_min(
@@ -77,16 +78,22 @@ def depth_pose_loss(
         with torch.no_grad():
             identity = photometric_min(ops, image_tgt, images_src, weights.ssim_alpha)
     terms = {"flow": 0.0, "photo": 0.0, "depth_smooth": 0.0, "normal_smooth": 0.0}
+    depth_poses = None  # the poses of the depth's flow term (weights.depth_pose_fit), kept for every scale
     for depth in depths:
         rigid = [ops.rigid_flow(depth, K, T)[0] for T in T_src_tgt]
         if teacher_flows is not None and weights.flow > 0:
             # flow_to_pose false: the flow term moves the depth only, the pose follows the photometric term
             none = [None] * len(rigid)
-            if depth_valid is None:
+            if depth_valid is None and weights.depth_pose_fit == "none":
                 flow_rigid = rigid if weights.flow_to_pose else [ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt]
                 pairs = [(flow_rigid, teacher_valid or none)]
             else:  # the pose's gradient over teacher_valid, the depth's over depth_valid
-                pairs = [([ops.rigid_flow(depth, K, T.detach())[0] for T in T_src_tgt], depth_valid)]
+                depth_masks = depth_valid if depth_valid is not None else (teacher_valid or none)
+                if depth_poses is None:  # PoseNet's, or refit to the teacher given the full-resolution depth
+                    depth_poses = [T.detach() for T in T_src_tgt] if weights.depth_pose_fit == "none" else [
+                        solve_pose(depth.detach(), f, K, T.detach(), valid=v, iters=2, dof=weights.depth_pose_fit)
+                        for T, f, v in zip(T_src_tgt, teacher_flows, depth_masks)]
+                pairs = [([ops.rigid_flow(depth, K, T)[0] for T in depth_poses], depth_masks)]
                 if weights.flow_to_pose:
                     pairs.append(([ops.rigid_flow(depth.detach(), K, T)[0] for T in T_src_tgt], teacher_valid or none))
             for flow_rigid, masks in pairs:

@@ -47,12 +47,14 @@ def solve_pose(
         huber_px: residual (pixels) above which a pixel's weight falls as huber_px / |r|.
         damping: Levenberg-Marquardt damping relative to the mean diagonal of J^T W J.
         stride: use every ``stride``-th pixel in each direction (the pose needs far fewer than all).
-        dof: ``"all"`` (rotation and translation) or ``"translation"``: the rotation of ``T_init`` is
+        dof: ``"all"`` (rotation and translation); ``"translation"``: the rotation of ``T_init`` is
             kept and only the translation is fitted (given the rotation and the depth, the flow is
-            linear in the translation's direction up to the projection: a 3x3 system per step).
+            linear in the translation's direction up to the projection: a 3x3 system per step);
+            ``"rotation"``: only a turn of the source camera about its centre is fitted (``T_init``'s
+            camera centre is kept).
     """
-    if dof not in ("all", "translation"):
-        raise ValueError(f"dof must be 'all' or 'translation', got {dof!r}")
+    if dof not in ("all", "translation", "rotation"):
+        raise ValueError(f"dof must be 'all', 'translation' or 'rotation', got {dof!r}")
     B, _, H, W = depth.shape
     dt = torch.float64
     d = depth[:, 0, ::stride, ::stride].to(dt)
@@ -92,6 +94,8 @@ def solve_pose(
         J = dpi @ dX  # (B, N, 2, 6)
         if dof == "translation":
             J = J[..., 3:]
+        elif dof == "rotation":
+            J = J[..., :3]
         norm = r.norm(dim=-1)
         w = w_valid * torch.where(norm > huber_px, huber_px / norm.clamp(min=1e-12), torch.ones_like(norm))
         w = w * (z > 1e-3).to(dt)
@@ -103,6 +107,8 @@ def solve_pose(
         if dof == "translation":  # exp([0, v]) T = [R, t + v]: the rotation stays exactly
             T = T.clone()
             T[:, :3, 3] = T[:, :3, 3] + xi
+        elif dof == "rotation":  # exp([w, 0]) T: the source camera turns about its centre
+            T = pose_vec_to_mat(xi, torch.zeros_like(xi)) @ T
         else:
             T = pose_vec_to_mat(xi[:, :3], xi[:, 3:]) @ T
     return T.to(T_init.dtype)

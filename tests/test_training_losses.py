@@ -232,3 +232,53 @@ def test_automask_counts_the_pixels_the_warp_explains_better_than_no_motion(name
     plain = depth_pose_loss(ops, img, srcs, [depth], T, K, None, LossConfig(flow=0.0, photo=1.0, depth_smooth=0.0,
                                                                             normal_smooth=0.0))["photo"]
     torch.testing.assert_close(plain, err.mean().detach(), rtol=1e-9, atol=1e-12)
+
+
+def _turned(T: torch.Tensor, w) -> torch.Tensor:
+    """T_src_tgt with the source camera turned by the rotation vector ``w`` (Rodrigues, float64)."""
+    w = torch.tensor(w, dtype=torch.float64)
+    th = w.norm()
+    k = w / th
+    Kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=torch.float64)
+    R = torch.eye(3, dtype=torch.float64) + torch.sin(th) * Kx + (1 - torch.cos(th)) * Kx @ Kx
+    out = T.clone()
+    out[:, :3, :] = R @ T[:, :3, :]
+    return out
+
+
+@pytest.mark.parametrize("name", ["torch", "warp"])
+@pytest.mark.parametrize("fit", ["rotation", "all"])
+def test_depth_pose_fit_ignores_a_rotation_error_of_the_pose(name, fit):
+    """loss.depth_pose_fit: the depth's term of a pose whose source camera is turned by 1 deg is that
+    of the true pose (a noisy teacher: the refit pose fits the noise too, so a little below it), where
+    the plain term is far above it; the pose's own term is the plain one."""
+    ops = OPS[name]
+    B, H, W = 2, 13, 17
+    g = torch.Generator().manual_seed(4)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
+    K = camera(B, H, W, 100.0)
+    depth = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
+    T = translation(B, [0.02, -0.01, 0.04])
+    teacher = [ops.rigid_flow(depth, K, T)[0] + 0.1 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
+    full = [torch.ones(B, 1, H, W, dtype=torch.float64)]
+    wrong = _turned(T, [0.0, 0.0175, 0.0])
+    on = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, depth_pose_fit=fit, flow_to_pose=False)
+    off = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, flow_to_pose=False)
+    true_term = float(depth_pose_loss(ops, img, [img], [depth], [T], K, teacher, off, full)["flow"])
+    free_wrong = float(depth_pose_loss(ops, img, [img], [depth], [wrong], K, teacher, on, full)["flow"])
+    plain_wrong = float(depth_pose_loss(ops, img, [img], [depth], [wrong], K, teacher, off, full)["flow"])
+    assert 0.9 * true_term < free_wrong <= true_term * 1.001 and plain_wrong > 10 * true_term
+    # With flow_to_pose the pose's term is the plain one: the sum less the depth's term.
+    both = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, depth_pose_fit=fit)
+    total = float(depth_pose_loss(ops, img, [img], [depth], [wrong], K, teacher, both, full)["flow"])
+    assert total == pytest.approx(free_wrong + plain_wrong, rel=1e-9)
+
+
+def test_depth_pose_fit_is_checked():
+    from configs import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="loss.depth_pose_fit: rotation .* supervision photometric has no flow term"):
+        load_config("configs/tiny.yaml", ["loss.depth_pose_fit=rotation", "supervision=photometric"])
+    with pytest.raises(ConfigError, match="depth_pose_fit"):
+        load_config("configs/tiny.yaml", ["loss.depth_pose_fit=translation"])
+    assert load_config("configs/tiny.yaml", ["loss.depth_pose_fit=all"]).loss.depth_pose_fit == "all"

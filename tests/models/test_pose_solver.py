@@ -63,8 +63,25 @@ def test_translation_only_keeps_the_rotation_and_recovers_the_translation():
     out2 = solve_pose(depth, flow, K, tilted, iters=8, dof="translation")
     assert torch.equal(out2[:, :3, :3], tilted[:, :3, :3])
     import pytest
-    with pytest.raises(ValueError, match="dof must be 'all' or 'translation', got 'rot'"):
+    with pytest.raises(ValueError, match="dof must be 'all', 'translation' or 'rotation', got 'rot'"):
         solve_pose(depth, flow, K, init, dof="rot")
+
+
+def test_rotation_only_turns_the_source_camera_about_its_centre():
+    """dof="rotation": the true pose with its source camera turned by about 1.4 deg comes back from
+    the exact flow, the camera centre (-R^T t) kept to the last bits; a wrong centre stays wrong."""
+    depth, K, T, flow = _case(seed=5)
+    turn = pose_vec_to_mat(torch.tensor([[0.01, -0.02, 0.005]], dtype=T.dtype).expand(3, 3), torch.zeros(3, 3, dtype=T.dtype))
+    init = turn @ T
+    out = solve_pose(depth, flow, K, init, iters=6, stride=1, dof="rotation")
+    torch.testing.assert_close(out, T, rtol=0, atol=1e-9)
+    centre = lambda P: -(P[:, :3, :3].transpose(1, 2) @ P[:, :3, 3:])[..., 0]  # noqa: E731
+    torch.testing.assert_close(centre(out), centre(init), rtol=0, atol=1e-12)
+    moved = init.clone()
+    moved[:, :3, 3] += 0.05
+    out2 = solve_pose(depth, flow, K, moved, iters=6, dof="rotation")
+    torch.testing.assert_close(centre(out2), centre(moved), rtol=0, atol=1e-12)
+    assert (out2 - T).abs().max() > 1e-3
 
 
 def test_stage3_translation_refine_keeps_posenet_rotation_differentiable():
