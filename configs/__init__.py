@@ -133,6 +133,7 @@ class LossConfig:
     teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
     depth_pose_fit: str = "none"  # stage 3: the depth's berHu term uses the pose (PoseNet's or pose.source's) refit to the teacher flow given the full-resolution depth: none | rotation (a turn of the source camera) | all (models/pose_solver.py, 2 Gauss-Newton steps), so a wrong pose bends the depth less
+    depth_pose_fit_damping: float = 1e-4  # the refit's Levenberg-Marquardt damping relative to the mean diagonal of its normal equations: larger keeps more of the pose where the flow determines it weakly
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
     min_seeds: int = 0  # stage 3: the berHu term of a target-source pair counts only when the pair has at least this many seeds (its depth's and its pose's; 0 = every pair)
     pure_rotation_pose: float = 0.0  # > 0: the samples the filter drops teach PoseNet alone in stage 3, its L1 (x 100) towards the rotation their teacher flow fits (the translation free), with this weight (0: dropped, the paper's)
@@ -418,6 +419,8 @@ def _checked(cfg: Config) -> Config:
     if cfg.loss.min_seeds > 0 and cfg.supervision in ("photometric", "flow_noprop", "flow_gt"):
         raise ConfigError(f"loss.min_seeds: {cfg.loss.min_seeds} counts the berHu term of the pairs with that many "
                           f"SF-Net seeds, but supervision {cfg.supervision} has no seeds; set loss.min_seeds: 0")
+    if not cfg.loss.depth_pose_fit_damping > 0:
+        raise ConfigError(f"loss.depth_pose_fit_damping must be > 0, got {cfg.loss.depth_pose_fit_damping}")
     if cfg.loss.depth_pose_fit != "none" and cfg.supervision == "photometric":
         raise ConfigError(f"loss.depth_pose_fit: {cfg.loss.depth_pose_fit} refits the pose of the depth's berHu term "
                           f"to the teacher flow, but supervision photometric has no flow term; set loss.depth_pose_fit: none")

@@ -91,7 +91,8 @@ def depth_pose_loss(
                 depth_masks = depth_valid if depth_valid is not None else (teacher_valid or none)
                 if depth_poses is None:  # PoseNet's, or refit to the teacher given the full-resolution depth
                     depth_poses = [T.detach() for T in T_src_tgt] if weights.depth_pose_fit == "none" else [
-                        solve_pose(depth.detach(), f, K, T.detach(), valid=v, iters=2, dof=weights.depth_pose_fit)
+                        solve_pose(depth.detach(), f, K, T.detach(), valid=v, iters=2,
+                                   damping=weights.depth_pose_fit_damping, dof=weights.depth_pose_fit)
                         for T, f, v in zip(T_src_tgt, teacher_flows, depth_masks)]
                 pairs = [([ops.rigid_flow(depth, K, T)[0] for T in depth_poses], depth_masks)]
                 if weights.flow_to_pose:

@@ -282,3 +282,35 @@ def test_depth_pose_fit_is_checked():
     with pytest.raises(ConfigError, match="depth_pose_fit"):
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit=translation"])
     assert load_config("configs/tiny.yaml", ["loss.depth_pose_fit=all"]).loss.depth_pose_fit == "all"
+    with pytest.raises(ConfigError, match="loss.depth_pose_fit_damping must be > 0, got 0.0"):
+        load_config("configs/tiny.yaml", ["loss.depth_pose_fit_damping=0"])
+
+
+@pytest.mark.parametrize("fit", ["rotation", "all"])
+def test_depth_pose_fit_damping_keeps_the_pose(fit):
+    """A very large damping leaves the pose as it is: the depth's term is the plain one (mode none,
+    its gradient too); a moderate one corrects part of a 1 deg turn."""
+    ops = OPS["torch"]
+    B, H, W = 2, 13, 17
+    g = torch.Generator().manual_seed(6)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
+    K = camera(B, H, W, 100.0)
+    T = translation(B, [0.02, -0.01, 0.04])
+    depth0 = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
+    teacher = [ops.rigid_flow(depth0, K, T)[0]]
+    wrong = _turned(T, [0.0, 0.0175, 0.0])
+    base = dict(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, flow_to_pose=False)
+
+    def term(**kw):
+        depth = depth0.clone().requires_grad_()
+        out = depth_pose_loss(ops, img, [img], [depth], [wrong], K, teacher, LossConfig(**base, **kw),
+                              [torch.ones(B, 1, H, W, dtype=torch.float64)])
+        return out["flow"], torch.autograd.grad(out["loss"], depth)[0]
+
+    plain, g_plain = term()
+    kept, g_kept = term(depth_pose_fit=fit, depth_pose_fit_damping=1e8)
+    torch.testing.assert_close(kept, plain, rtol=1e-6, atol=0)
+    torch.testing.assert_close(g_kept, g_plain, rtol=1e-5, atol=1e-12)
+    part, _ = term(depth_pose_fit=fit, depth_pose_fit_damping=1.0)
+    full, _ = term(depth_pose_fit=fit)
+    assert float(full) < 0.05 * float(plain) and float(full) < float(part) < float(plain)
