@@ -71,6 +71,9 @@ def depth_pose_loss(
         depth_valid: per source, a mask for the flow term's gradient to the depth, or None (the same
             term moves depth and pose). Given, the term is split: berHu with the depth held fixed over
             ``teacher_valid`` (it moves the pose) plus berHu with the pose held fixed over ``depth_valid``.
+            With ``weights.depth_pose_fit`` rotation or all the term is split the same way, and the
+            depth's half uses each pose refit to the teacher flow given the full-resolution depth
+            (models/pose_solver.py, kept for every scale), so an error of the pose bends the depth less.
     """
     K_inv = torch.linalg.inv_ex(K).inverse  # inv_ex: no host sync, so the step can be graph-captured
     identity = None  # automask: the error of the unwarped sources (monodepth2's auto-masking)
