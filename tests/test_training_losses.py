@@ -282,7 +282,7 @@ def test_depth_pose_fit_is_checked():
     with pytest.raises(ConfigError, match="depth_pose_fit"):
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit=translation"])
     assert load_config("configs/tiny.yaml", ["loss.depth_pose_fit=all"]).loss.depth_pose_fit == "all"
-    with pytest.raises(ConfigError, match="loss.depth_pose_fit_damping must be > 0, got 0.0"):
+    with pytest.raises(ConfigError, match="loss.depth_pose_fit_damping: must be > 0, got 0"):
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit_damping=0"])
 
 
