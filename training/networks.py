@@ -258,8 +258,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     PoseNet's pose; the pose the teacher flow implies by geometry, its translation's length fitted
     given ``depth`` (``pose.source: flow``, models/flow_pose.py; ``flow_pose_cache`` keeps each sample's
     fit); the truth (``pose.source: gt``, a diagnostic); the true rotation with the teacher flow's
-    translation given it (``pose.source: gt_rotation``, a diagnostic); with ``pose.refine`` > 0 the net's or the flow's pose refined by Gauss-Newton to fit
-    the teacher flow given ``depth`` (models/pose_solver.py). A pose from the flow is a constant for
+    translation given it (``pose.source: gt_rotation``, a diagnostic); with ``pose.refine`` > 0 the
+    net's or the flow's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
+    (models/pose_solver.py). A pose from the flow is a constant for
     the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
