@@ -203,6 +203,9 @@ def _checked(cfg: Config) -> Config:
         raise ConfigError(f"pose.source: gt_rotation takes the translation from the teacher flow given the true "
                           f"rotation; it needs a flow supervision and pose.refine 0, got supervision "
                           f"{cfg.supervision} and pose.refine {cfg.pose.refine}")
+    if (cfg.pose.gt_error_deg > 0 or cfg.pose.gt_length_error > 0) and cfg.pose.source != "gt":
+        raise ConfigError(f"pose.gt_error_deg {cfg.pose.gt_error_deg} / pose.gt_length_error {cfg.pose.gt_length_error} "
+                          f"perturb the true pose; they need pose.source gt, got pose.source {cfg.pose.source}")
     if cfg.stage1.depth_warmup:
         raise ConfigError(f"stage1.depth_warmup: stage 1 trains SF-Net alone, it has no DepthNet to warm up; got "
                           f"{cfg.stage1.depth_warmup}, set it to 0 (stage3.depth_warmup is the setting)")

@@ -215,6 +215,57 @@ def test_true_poses_match_normalised_depth(normalize):
         torch.testing.assert_close(poses[s][:, :3, :3], T[:, s, :3, :3])
 
 
+
+def test_perturbed_true_poses_turn_by_the_error_and_refit_the_translation():
+    """pose.gt_error_deg: each pose is turned by exactly that angle (from its key and source: the same
+    batch gives the same poses, another key another axis) and its translation refit to the true rigid
+    flow given the true depth, so that flow is explained better than with the turned pose and the true
+    translation (plain-torch references); pose.gt_length_error scales the length alone, by a factor
+    drawn per key (a different one for another key) with the rotation kept."""
+    from configs import ConfigError, load_config
+    from evaluation.metrics import pose_errors
+    from kernels.reference import rigid_flow_ref
+    from models.transforms import matrix_to_axis_angle, pose_vec_to_mat
+
+    g = torch.Generator().manual_seed(3)
+    B, H, W = 3, 17, 23
+    depth = 2.0 + 2.0 * torch.rand(B, 1, H, W, generator=g, dtype=torch.float64)
+    K = torch.tensor([[20.0, 0, 11.0], [0, 20.0, 8.0], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+    T = pose_vec_to_mat(0.03 * torch.randn(B, 2, 3, generator=g, dtype=torch.float64),
+                        0.1 * torch.randn(B, 2, 3, generator=g, dtype=torch.float64))
+    batch = {"depth_tgt": depth, "T_src_tgt": T, "K": K, "key": ["a", "b", "c"]}
+    exact = train.true_poses(batch, "mean_disp")
+    turned = train.true_poses(batch, "mean_disp", rotation_error_deg=1.5)
+    again = train.true_poses(batch, "mean_disp", rotation_error_deg=1.5)
+    other = train.true_poses({**batch, "key": ["c", "a", "b"]}, "mean_disp", rotation_error_deg=1.5)
+    d_n = depth * (1 / depth).mean(dim=(1, 2, 3), keepdim=True)
+    for s in range(2):
+        R_err = exact[s][:, :3, :3].transpose(1, 2) @ turned[s][:, :3, :3]
+        angle = torch.rad2deg(matrix_to_axis_angle(R_err).norm(dim=1))
+        torch.testing.assert_close(angle, torch.full((B,), 1.5, dtype=torch.float64))
+        torch.testing.assert_close(again[s], turned[s], rtol=0, atol=0)
+        # the turn (applied on the left) is the key's: key "a" is at row 1 of `other`
+        turn = lambda P: matrix_to_axis_angle(P[s][:, :3, :3] @ exact[s][:, :3, :3].transpose(1, 2))
+        torch.testing.assert_close(turn(other)[1], turn(turned)[0])
+        assert not torch.allclose(turn(other)[0], turn(turned)[0])
+        truth = rigid_flow_ref(d_n, K, exact[s])[0]
+        kept_t = turned[s].clone()
+        kept_t[:, :3, 3] = exact[s][:, :3, 3]
+        refit = (rigid_flow_ref(d_n, K, turned[s])[0] - truth).norm(dim=1).mean(dim=(1, 2))
+        plain = (rigid_flow_ref(d_n, K, kept_t)[0] - truth).norm(dim=1).mean(dim=(1, 2))
+        assert (refit < 0.8 * plain).all(), (refit, plain)
+    longer = train.true_poses(batch, "mean_disp", length_error=0.3)
+    ratio = torch.stack([longer[s][:, :3, 3].norm(dim=1) / exact[s][:, :3, 3].norm(dim=1) for s in range(2)])
+    assert pose_errors(torch.cat(longer), torch.cat(exact))["trans_deg"] < 1e-6
+    assert (ratio.log().abs() > 1e-3).all() and ratio.unique().numel() == 2 * B
+    torch.testing.assert_close(torch.stack(longer)[..., :3, :3], torch.stack(exact)[..., :3, :3], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="no 'key'"):
+        train.true_poses({k: v for k, v in batch.items() if k != "key"}, "mean_disp", rotation_error_deg=1.0)
+    with pytest.raises(ConfigError, match="need pose.source gt"):
+        load_config("configs/tiny.yaml", ["pose.gt_error_deg=1.0"])
+    with pytest.raises(ConfigError, match="gt_length_error"):
+        load_config("configs/tiny.yaml", ["pose.source=gt", "pose.gt_length_error=-0.1"])
+
 def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
     """The stage-3 teacher cache gives, for a sample seen before, exactly SF-Net's flow of it (and
     runs SF-Net only for batches with a sample it has not seen)."""

@@ -3,6 +3,8 @@ flow that supervises stage 3, the poses stage 3 trains with, DepthNet's depths a
 Training and evaluation both use them."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from configs import Config
@@ -199,11 +201,13 @@ def source_poses(posenet, batch: dict, flows: list[torch.Tensor] | None) -> list
     return list(posenet(tgt, _stack_sources(batch, "images_src"), flow)["T_src_tgt"].chunk(S))
 
 
-def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
+def true_poses(batch: dict, normalize: str, rotation_error_deg: float = 0.0,
+               length_error: float = 0.0) -> list[torch.Tensor]:
     """The ground-truth T_src_tgt per source with its translation in the units of DepthNet's
     normalised depth (a diagnostic, ``pose.source: gt``): a depth proportional to the truth z is
     normalised to z * mean(1/z) (``mean_disp``) or z / mean(z) (``mean``), so the translation is
-    scaled by the same factor, taken over the pixels with depth, and the rigid flow is the true one."""
+    scaled by the same factor, taken over the pixels with depth, and the rigid flow is the true one.
+    ``rotation_error_deg`` / ``length_error``: each pose perturbed as :func:`_perturbed_pose` says."""
     for k in ("depth_tgt", "T_src_tgt"):
         if k not in batch:
             raise ValueError(f"pose.source: gt needs a dataset with ground-truth depth and poses; the batch has no {k}")
@@ -220,8 +224,43 @@ def true_poses(batch: dict, normalize: str) -> list[torch.Tensor]:
     for s in range(batch["T_src_tgt"].shape[1]):
         T = batch["T_src_tgt"][:, s].clone()
         T[:, :3, 3] = T[:, :3, 3] * scale[:, None]
+        if rotation_error_deg > 0 or length_error > 0:
+            T = _perturbed_pose(batch, s, T, depth * scale[:, None, None, None], valid, rotation_error_deg, length_error)
         out.append(T)
     return out
+
+
+def _perturbed_pose(batch: dict, s: int, T: torch.Tensor, depth: torch.Tensor, valid: torch.Tensor,
+                    rotation_error_deg: float, length_error: float) -> torch.Tensor:
+    """The true poses ``T`` (B, 4, 4) of source ``s`` in the units of the normalised true ``depth``, each
+    turned by ``rotation_error_deg`` about an axis drawn from its sample's key and source (the same at
+    every epoch), its translation then refit to the true rigid flow given the depth (the error a fit of
+    the flow with that rotation error makes), and its length times exp(N(0, ``length_error``^2)), drawn
+    the same way. A diagnostic (``pose.gt_error_deg``, ``pose.gt_length_error``)."""
+    import zlib
+
+    import kernels
+    from models.pose_solver import solve_pose
+    from models.transforms import axis_angle_to_matrix
+
+    keys = batch.get("key")
+    if keys is None:
+        raise ValueError("pose.gt_error_deg / pose.gt_length_error draw each error from the sample's key; "
+                         "the batch has no 'key'")
+    axes, lengths = [], []
+    for key in keys:
+        g = torch.Generator().manual_seed(zlib.crc32(f"{key}/{s}".encode()))
+        v = torch.randn(3, generator=g, dtype=torch.float64)
+        axes.append(v / v.norm() * math.radians(rotation_error_deg))
+        lengths.append(math.exp(length_error * float(torch.randn((), generator=g, dtype=torch.float64))))
+    T_err = T.clone()
+    if rotation_error_deg > 0:
+        R = axis_angle_to_matrix(torch.stack(axes).to(T.device, T.dtype))
+        T_err[:, :3, :3] = R @ T[:, :3, :3]
+        flow = kernels.ops("torch").rigid_flow(depth, batch["K"].to(T.dtype), T)[0]
+        T_err = solve_pose(depth, flow, batch["K"].to(T.dtype), T_err, valid=valid, iters=3, dof="translation")
+    T_err[:, :3, 3] = T_err[:, :3, 3] * torch.tensor(lengths, device=T.device, dtype=T.dtype)[:, None]
+    return T_err.detach()
 
 
 class FlowPoseCache:
@@ -264,7 +303,7 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
-        return true_poses(batch, cfg.depth.normalize), None
+        return true_poses(batch, cfg.depth.normalize, cfg.pose.gt_error_deg, cfg.pose.gt_length_error), None
     poses = source_poses(posenet, batch, flows)
     if cfg.pose.source == "gt_rotation":
         # A diagnostic: the true rotation with the translation the teacher flow implies given it
