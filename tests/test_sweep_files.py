@@ -1,0 +1,57 @@
+"""Every job of every sweep file in scripts/sweeps/ (scripts/sweep.py's format; depth_ceiling.txt holds
+scripts/depth_ceiling.py's variants, ``NAME ARGS...``) parses and names a config that loads (the configs
+exist, every --set key and value passes the schema and the checks between fields), so a sweep sent to a
+GPU does not fail on a typo after its machine has started."""
+import importlib.util
+import shlex
+from pathlib import Path
+
+import pytest
+
+from configs import load_config
+
+ROOT = Path(__file__).resolve().parent.parent
+SWEEPS = sorted((ROOT / "scripts" / "sweeps").glob("*.txt"))
+CEILING = ROOT / "scripts" / "sweeps" / "depth_ceiling.txt"  # NAME ARGS... (no SHARE column)
+
+
+def _read_jobs():
+    spec = importlib.util.spec_from_file_location("sweep", ROOT / "scripts" / "sweep.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.read_jobs
+
+
+def _config_args(args: list[str]) -> tuple[list[str], list[str]]:
+    paths, sets, it = [], [], iter(args)
+    for a in it:
+        if a == "--config":
+            paths.append(str(ROOT / next(it)))
+        elif a == "--set":
+            sets.append(next(it))
+        elif a not in ("--no-eval", "--resume"):
+            raise AssertionError(f"unexpected train.py argument {a!r} in {shlex.join(args)}")
+    return paths, sets
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=[p.name for p in SWEEPS])
+def test_every_job_of_the_sweep_loads(path):
+    if path == CEILING:
+        jobs = [(line.split()[0], "-", shlex.split(line)[1:]) for line in
+                (ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()) if line]
+    else:
+        jobs = _read_jobs()(path)
+    assert jobs, f"{path.name} has no job"
+    for name, _, args in jobs:
+        paths, sets = _config_args(args)
+        assert paths, f"{path.name}: job {name} names no --config"
+        load_config(paths, sets)
+
+
+def test_a_bad_job_is_caught(tmp_path):
+    """The check above fails on a key the schema does not have (it is not vacuous)."""
+    bad = tmp_path / "bad.txt"
+    bad.write_text("a - --config configs/quick.yaml --set pose.no_such_key=1\n")
+    name, _, args = _read_jobs()(bad)[0]
+    with pytest.raises(Exception, match="no_such_key"):
+        load_config(*_config_args(args))
