@@ -112,7 +112,7 @@ class LossConfig:
     teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
-    depth_pose_fit: str = "none"  # stage 3: the depth's berHu term uses the pose (PoseNet's or pose.source's) refit to the teacher flow given the full-resolution depth: none | rotation (a turn of the source camera) | all (models/pose_solver.py, 2 Gauss-Newton steps), so a wrong pose bends the depth less
+    depth_pose_fit: str = "none"  # stage 3: the depth's berHu term uses the pose (PoseNet's or pose.source's) refit to the teacher flow given the full-resolution depth: none | rotation (a turn of the source camera) | length (the translation's length alone) | all (models/pose_solver.py, 2 Gauss-Newton steps), so a wrong pose bends the depth less
     depth_pose_fit_damping: float = 1e-4  # the refit's Levenberg-Marquardt damping relative to the mean diagonal of its normal equations: larger keeps more of the pose where the flow determines it weakly
     min_seeds: int = 0  # stage 3: the berHu term of a target-source pair counts only when the pair has at least this many seeds (its depth's and its pose's; 0 = every pair)
     pure_rotation_pose: float = 0.0  # > 0: the samples the filter drops teach PoseNet alone in stage 3, its L1 (x 100) towards the rotation their teacher flow fits (the translation free), with this weight (0: dropped, the paper's)
@@ -194,7 +194,7 @@ CHOICES = {
     "stage3.schedule": ("step", "cosine"),
     "pose.input": ("flow", "rgb"),
     "loss.flow_seed_scope": ("both", "depth"),
-    "loss.depth_pose_fit": ("none", "rotation", "all"),
+    "loss.depth_pose_fit": ("none", "rotation", "length", "all"),
     "sfnet.fill_base": ("none", "homography"),
     "pose.source": ("net", "flow", "gt", "gt_rotation"),
     "pose.flow_length": ("parallax", "depth"),

@@ -71,7 +71,7 @@ def depth_pose_loss(
         depth_valid: per source, a mask for the flow term's gradient to the depth, or None (the same
             term moves depth and pose). Given, the term is split: berHu with the depth held fixed over
             ``teacher_valid`` (it moves the pose) plus berHu with the pose held fixed over ``depth_valid``.
-            With ``weights.depth_pose_fit`` rotation or all the term is split the same way, and the
+            With ``weights.depth_pose_fit`` rotation, length or all the term is split the same way, and the
             depth's half uses each pose refit to the teacher flow given the full-resolution depth
             (models/pose_solver.py, kept for every scale), so an error of the pose bends the depth less.
     """

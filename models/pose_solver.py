@@ -51,10 +51,11 @@ def solve_pose(
             kept and only the translation is fitted (given the rotation and the depth, the flow is
             linear in the translation's direction up to the projection: a 3x3 system per step);
             ``"rotation"``: only a turn of the source camera about its centre is fitted (``T_init``'s
-            camera centre is kept).
+            camera centre is kept); ``"length"``: only the translation's length (its factor, kept within
+            [1/4, 4] of ``T_init``'s), the rotation and the direction kept.
     """
-    if dof not in ("all", "translation", "rotation"):
-        raise ValueError(f"dof must be 'all', 'translation' or 'rotation', got {dof!r}")
+    if dof not in ("all", "translation", "rotation", "length"):
+        raise ValueError(f"dof must be 'all', 'translation', 'rotation' or 'length', got {dof!r}")
     B, _, H, W = depth.shape
     dt = torch.float64
     d = depth[:, 0, ::stride, ::stride].to(dt)
@@ -72,7 +73,8 @@ def solve_pose(
     if valid is not None:
         w_valid = w_valid * (valid[:, 0, ::stride, ::stride].reshape(B, -1) > 0.5).to(dt)
     T = T_init.to(dt).clone()
-    eye = torch.eye(6 if dof == "all" else 3, dtype=dt, device=depth.device)
+    eye = torch.eye({"all": 6, "length": 1}.get(dof, 3), dtype=dt, device=depth.device)
+    factor = torch.ones(B, dtype=dt, device=depth.device)  # dof "length": t = factor * T_init's t
     for _ in range(iters):
         Xp = X @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]  # (B, N, 3)
         z = Xp[..., 2].clamp(min=1e-3)
@@ -96,6 +98,8 @@ def solve_pose(
             J = J[..., 3:]
         elif dof == "rotation":
             J = J[..., :3]
+        elif dof == "length":  # d flow / d factor = d flow / d t . T_init's t
+            J = J[..., 3:] @ T_init.to(dt)[:, None, :3, 3:]
         norm = r.norm(dim=-1)
         w = w_valid * torch.where(norm > huber_px, huber_px / norm.clamp(min=1e-12), torch.ones_like(norm))
         w = w * (z > 1e-3).to(dt)
@@ -107,6 +111,10 @@ def solve_pose(
         if dof == "translation":  # exp([0, v]) T = [R, t + v]: the rotation stays exactly
             T = T.clone()
             T[:, :3, 3] = T[:, :3, 3] + xi
+        elif dof == "length":
+            factor = (factor + xi[:, 0]).clamp(0.25, 4.0)
+            T = T_init.to(dt).clone()
+            T[:, :3, 3] = T[:, :3, 3] * factor[:, None]
         elif dof == "rotation":  # exp([w, 0]) T: the source camera turns about its centre
             T = pose_vec_to_mat(xi, torch.zeros_like(xi)) @ T
         else:

@@ -274,6 +274,31 @@ def test_depth_pose_fit_ignores_a_rotation_error_of_the_pose(name, fit):
     assert total == pytest.approx(free_wrong + plain_wrong, rel=1e-9)
 
 
+
+@pytest.mark.parametrize("name", ["torch", "warp"])
+def test_depth_pose_fit_length_ignores_a_length_error_of_the_pose(name):
+    """loss.depth_pose_fit length: the depth's term of a pose whose translation is 1.6x too long is that
+    of the true pose to 1 % (the fit is a Huber least squares, the term berHu), where the plain term is
+    far above it; a 1 deg turn it cannot take out (the fit only scales the translation)."""
+    ops = OPS[name]
+    B, H, W = 2, 13, 17
+    g = torch.Generator().manual_seed(8)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
+    K = camera(B, H, W, 100.0)
+    depth = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
+    T = translation(B, [0.02, -0.01, 0.04])
+    teacher = [ops.rigid_flow(depth, K, T)[0] + 0.1 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
+    full = [torch.ones(B, 1, H, W, dtype=torch.float64)]
+    long = T.clone()
+    long[:, :3, 3] *= 1.6
+    on = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, depth_pose_fit="length", flow_to_pose=False)
+    off = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, flow_to_pose=False)
+    term = lambda P, w: float(depth_pose_loss(ops, img, [img], [depth], [P], K, teacher, w, full)["flow"])  # noqa: E731
+    true_term = term(T, off)
+    assert 0.9 * true_term < term(long, on) <= true_term * 1.01 and term(long, off) > 5 * true_term
+    turned = _turned(T, [0.0, 0.0175, 0.0])
+    assert term(turned, on) > 5 * true_term
+
 def test_depth_pose_fit_is_checked():
     from configs import ConfigError, load_config
 
@@ -281,6 +306,7 @@ def test_depth_pose_fit_is_checked():
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit=rotation", "supervision=photometric"])
     with pytest.raises(ConfigError, match="depth_pose_fit"):
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit=translation"])
+    assert load_config("configs/tiny.yaml", ["loss.depth_pose_fit=length"]).loss.depth_pose_fit == "length"
     assert load_config("configs/tiny.yaml", ["loss.depth_pose_fit=all"]).loss.depth_pose_fit == "all"
     with pytest.raises(ConfigError, match="loss.depth_pose_fit_damping: must be > 0, got 0"):
         load_config("configs/tiny.yaml", ["loss.depth_pose_fit_damping=0"])

@@ -63,7 +63,7 @@ def test_translation_only_keeps_the_rotation_and_recovers_the_translation():
     out2 = solve_pose(depth, flow, K, tilted, iters=8, dof="translation")
     assert torch.equal(out2[:, :3, :3], tilted[:, :3, :3])
     import pytest
-    with pytest.raises(ValueError, match="dof must be 'all', 'translation' or 'rotation', got 'rot'"):
+    with pytest.raises(ValueError, match="dof must be 'all', 'translation', 'rotation' or 'length', got 'rot'"):
         solve_pose(depth, flow, K, init, dof="rot")
 
 
@@ -83,6 +83,28 @@ def test_rotation_only_turns_the_source_camera_about_its_centre():
     torch.testing.assert_close(centre(out2), centre(moved), rtol=0, atol=1e-12)
     assert (out2 - T).abs().max() > 1e-3
 
+
+
+def test_length_only_scales_the_translation():
+    """dof="length": the true pose with its translation 0.55x or 1.7x as long comes back from the exact
+    flow, the rotation to the last bit; a wrong direction stays wrong (the fit only scales it), and
+    a factor beyond [1/4, 4] is held at the bound."""
+    depth, K, T, flow = _case(seed=7)
+    for f in (0.55, 1.7):
+        init = T.clone()
+        init[:, :3, 3] *= f
+        out = solve_pose(depth, flow, K, init, iters=6, stride=1, dof="length")
+        assert torch.equal(out[:, :3, :3], T[:, :3, :3])
+        torch.testing.assert_close(out, T, rtol=0, atol=1e-9)
+    bent = T.clone()
+    bent[:, :3, 3] = torch.flip(T[:, :3, 3], [1])
+    out = solve_pose(depth, flow, K, bent, iters=6, dof="length")
+    cos = (out[:, :3, 3] * bent[:, :3, 3]).sum(1) / (out[:, :3, 3].norm(dim=1) * bent[:, :3, 3].norm(dim=1))
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+    tiny = T.clone()
+    tiny[:, :3, 3] *= 0.01
+    out = solve_pose(depth, flow, K, tiny, iters=6, dof="length")
+    torch.testing.assert_close(out[:, :3, 3], 4 * tiny[:, :3, 3])
 
 def test_stage3_translation_refine_keeps_posenet_rotation_differentiable():
     """pose.refine with refine_dof translation in stage 3: the pose the losses use has PoseNet's
