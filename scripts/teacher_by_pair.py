@@ -6,7 +6,9 @@ eval.py scores the validation rooms; stage 3 learns from the training rooms, whe
 sees as plain walls gives SIFT next to nothing to match. For each target-source pair of the training
 split (synthetic sets: ground-truth depth and pose) this prints SF-Net's end-point error against the
 true rigid flow, binned by the pair's seed count, and PoseNet's pose errors on the pairs the filter
-kept, all of them and those with at least ``loss.min_seeds`` seeds (or 32 when the run has none).
+kept, all of them and those with at least ``loss.min_seeds`` seeds (or 32 when the run has none), with
+the spread of its translation's length: log(|t| / |t_true|), the true translation in the units of
+DepthNet's normalised depth (``pose.source: gt``'s), over the pairs that move more than 1 cm.
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ def pairs(run: Path) -> dict:
     from evaluation.evaluate import gt_flow_pair, load_models
     from evaluation.metrics import flow_epe, pose_errors
     from training.datasets import WithSeeds, build_dataset, compute_seeds, dataset_root, to_device
-    from training.networks import full_res_depths, stage3_poses, teacher_flows
+    from training.networks import full_res_depths, stage3_poses, teacher_flows, true_poses
     from training.runtime import Runtime
 
     cfg = load_run_config(run)
@@ -49,12 +51,15 @@ def pairs(run: Path) -> dict:
         flows, _ = teacher_flows(cfg, ops, sfnet, batch)
         depth = full_res_depths(depthnet(batch["image_tgt"]), batch["image_tgt"].shape[-2:])[0]
         poses, _ = stage3_poses(cfg, posenet, batch, flows, depth)
+        truth = true_poses(batch, cfg.depth.normalize)
         for s, flow in enumerate(flows):
             gt, valid = gt_flow_pair(item["depth_tgt"][0], item["depths_src"][s, 0], item["K"], item["T_src_tgt"][s])
             rows.append({"key": item["key"], "source": s, "kept": kept is None or item["key"] in kept,
                          "seeds": int((item["seed_mask"][s] > 0.5).sum()),
                          "epe": flow_epe(flow.double().cpu(), gt, valid),
-                         "flow_px": float(gt[0].norm(dim=0)[valid[0, 0] > 0.5].mean())})
+                         "flow_px": float(gt[0].norm(dim=0)[valid[0, 0] > 0.5].mean()),
+                         "log_length": (float(torch.log(poses[s][0, :3, 3].norm() / truth[s][0, :3, 3].norm()))
+                                        if float(item["T_src_tgt"][s][:3, 3].norm()) > 0.01 else None)})
             T_pred.append(poses[s].cpu())
             T_true.append(batch["T_src_tgt"][:, s].cpu())
     n = cfg.loss.min_seeds or 32
@@ -62,9 +67,13 @@ def pairs(run: Path) -> dict:
     kept_m = torch.tensor([r["kept"] for r in rows])
     seeded = torch.tensor([r["seeds"] >= n for r in rows])
     none = {"pairs": 0, "rot_deg": float("nan")}
-    return {"run": str(run), "min_seeds": n, "pairs": rows,
-            **{name: pose_errors(T_pred[m], T_true[m]) if m.any() else none
-               for name, m in (("pose_kept", kept_m), ("pose_kept_seeded", kept_m & seeded))}}
+    out = {"run": str(run), "min_seeds": n, "pairs": rows}
+    for name, m in (("pose_kept", kept_m), ("pose_kept_seeded", kept_m & seeded)):
+        out[name] = pose_errors(T_pred[m], T_true[m]) if m.any() else dict(none)
+        lengths = [r["log_length"] for r, x in zip(rows, m.tolist()) if x and r["log_length"] is not None]
+        out[name]["log_length_mean"] = float(np.mean(lengths)) if lengths else float("nan")
+        out[name]["log_length_std"] = float(np.std(lengths)) if lengths else float("nan")
+    return out
 
 
 def report(res: dict) -> str:
@@ -84,7 +93,8 @@ def report(res: dict) -> str:
         label = "kept pairs" if name == "pose_kept" else f"kept pairs with >= {res['min_seeds']} seeds"
         out.append(f"\nPoseNet on the {label} ({p['pairs']}): rotation {p['rot_deg']:.2f} deg, rot_gain "
                    f"{p.get('rot_gain', float('nan')):.2f}, translation {p.get('trans_deg', float('nan')):.1f} deg "
-                   f"(fixed-axis reference {p.get('trans_deg_axis', float('nan')):.1f})")
+                   f"(fixed-axis reference {p.get('trans_deg_axis', float('nan')):.1f}), log length ratio "
+                   f"{p['log_length_mean']:+.2f} +- {p['log_length_std']:.2f}")
     return "\n".join(out)
 
 
