@@ -246,6 +246,19 @@ def _turned(T: torch.Tensor, w) -> torch.Tensor:
     return out
 
 
+def _noisy_teacher_case(ops, seed: int):
+    """A pair with a random image and depth, a translation, and a teacher flow: the rigid flow plus
+    0.1 px of noise. Returns (image, K, depth, T, [teacher flow], [all-ones mask])."""
+    B, H, W = 2, 13, 17
+    g = torch.Generator().manual_seed(seed)
+    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
+    K = camera(B, H, W, 100.0)
+    depth = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
+    T = translation(B, [0.02, -0.01, 0.04])
+    teacher = [ops.rigid_flow(depth, K, T)[0] + 0.1 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
+    return img, K, depth, T, teacher, [torch.ones(B, 1, H, W, dtype=torch.float64)]
+
+
 @pytest.mark.parametrize("name", ["torch", "warp"])
 @pytest.mark.parametrize("fit", ["rotation", "all"])
 def test_depth_pose_fit_ignores_a_rotation_error_of_the_pose(name, fit):
@@ -253,14 +266,7 @@ def test_depth_pose_fit_ignores_a_rotation_error_of_the_pose(name, fit):
     of the true pose (a noisy teacher: the refit pose fits the noise too, so a little below it), where
     the plain term is far above it; the pose's own term is the plain one."""
     ops = OPS[name]
-    B, H, W = 2, 13, 17
-    g = torch.Generator().manual_seed(4)
-    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
-    K = camera(B, H, W, 100.0)
-    depth = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
-    T = translation(B, [0.02, -0.01, 0.04])
-    teacher = [ops.rigid_flow(depth, K, T)[0] + 0.1 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
-    full = [torch.ones(B, 1, H, W, dtype=torch.float64)]
+    img, K, depth, T, teacher, full = _noisy_teacher_case(ops, 4)
     wrong = _turned(T, [0.0, 0.0175, 0.0])
     on = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, depth_pose_fit=fit, flow_to_pose=False)
     off = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, flow_to_pose=False)
@@ -274,21 +280,13 @@ def test_depth_pose_fit_ignores_a_rotation_error_of_the_pose(name, fit):
     assert total == pytest.approx(free_wrong + plain_wrong, rel=1e-9)
 
 
-
 @pytest.mark.parametrize("name", ["torch", "warp"])
 def test_depth_pose_fit_length_ignores_a_length_error_of_the_pose(name):
     """loss.depth_pose_fit length: the depth's term of a pose whose translation is 1.6x too long is that
     of the true pose to 1 % (the fit is a Huber least squares, the term berHu), where the plain term is
     far above it; a 1 deg turn it cannot take out (the fit only scales the translation)."""
     ops = OPS[name]
-    B, H, W = 2, 13, 17
-    g = torch.Generator().manual_seed(8)
-    img = torch.rand(B, 3, H, W, dtype=torch.float64, generator=g)
-    K = camera(B, H, W, 100.0)
-    depth = 1 + torch.rand(B, 1, H, W, dtype=torch.float64, generator=g)
-    T = translation(B, [0.02, -0.01, 0.04])
-    teacher = [ops.rigid_flow(depth, K, T)[0] + 0.1 * torch.randn(B, 2, H, W, dtype=torch.float64, generator=g)]
-    full = [torch.ones(B, 1, H, W, dtype=torch.float64)]
+    img, K, depth, T, teacher, full = _noisy_teacher_case(ops, 8)
     long = T.clone()
     long[:, :3, 3] *= 1.6
     on = LossConfig(flow=1.0, photo=0.0, depth_smooth=0.0, normal_smooth=0.0, depth_pose_fit="length", flow_to_pose=False)
