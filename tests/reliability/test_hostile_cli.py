@@ -41,7 +41,8 @@ def _bound_cases():
 
     import configs
 
-    sections = {configs.StageConfig: ("stage1", "stage3"), configs.DataConfig: ("data",), configs.LossConfig: ("loss",)}
+    hints = typing.get_type_hints(configs.Config)  # each section's dataclass: stage1 / stage3 share one
+    sections = {cls: tuple(name for name, t in hints.items() if t is cls) for cls in configs.BOUNDS}
     return [(f"{section}.{name}", lo, inclusive, typing.get_type_hints(cls)[name] is float)
             for cls, fields in configs.BOUNDS.items() for name, (lo, inclusive) in fields.items()
             for section in sections[cls]]
