@@ -74,7 +74,8 @@ def solve_pose(
         w_valid = w_valid * (valid[:, 0, ::stride, ::stride].reshape(B, -1) > 0.5).to(dt)
     T = T_init.to(dt).clone()
     eye = torch.eye({"all": 6, "length": 1}.get(dof, 3), dtype=dt, device=depth.device)
-    factor = torch.ones(B, dtype=dt, device=depth.device)  # dof "length": t = factor * T_init's t
+    t0 = T[:, :3, 3].clone()  # dof "length": t = factor * t0
+    factor = torch.ones(B, dtype=dt, device=depth.device)
     for _ in range(iters):
         Xp = X @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]  # (B, N, 3)
         z = Xp[..., 2].clamp(min=1e-3)
@@ -98,8 +99,8 @@ def solve_pose(
             J = J[..., 3:]
         elif dof == "rotation":
             J = J[..., :3]
-        elif dof == "length":  # d flow / d factor = d flow / d t . T_init's t
-            J = J[..., 3:] @ T_init.to(dt)[:, None, :3, 3:]
+        elif dof == "length":  # d flow / d factor = d flow / d t . t0
+            J = J[..., 3:] @ t0[:, None, :, None]
         norm = r.norm(dim=-1)
         w = w_valid * torch.where(norm > huber_px, huber_px / norm.clamp(min=1e-12), torch.ones_like(norm))
         w = w * (z > 1e-3).to(dt)
@@ -113,8 +114,8 @@ def solve_pose(
             T[:, :3, 3] = T[:, :3, 3] + xi
         elif dof == "length":
             factor = (factor + xi[:, 0]).clamp(0.25, 4.0)
-            T = T_init.to(dt).clone()
-            T[:, :3, 3] = T[:, :3, 3] * factor[:, None]
+            T = T.clone()
+            T[:, :3, 3] = t0 * factor[:, None]
         elif dof == "rotation":  # exp([w, 0]) T: the source camera turns about its centre
             T = pose_vec_to_mat(xi, torch.zeros_like(xi)) @ T
         else:
