@@ -34,7 +34,7 @@ import torch
 
 from .transforms import axis_angle_to_matrix
 
-__all__ = ["flow_pose", "flow_rotation"]
+__all__ = ["flow_length", "flow_pose", "flow_rotation"]
 
 
 def _trim(r: torch.Tensor, valid: torch.Tensor, keep: float) -> torch.Tensor:
@@ -270,25 +270,50 @@ def flow_pose(
         wq = w * (P1[..., 2] > 1e-6).to(dt)
         s = (wq[..., None] * u * g).sum((1, 2)) / (wq[..., None] * g * g).sum((1, 2)).clamp_min(1e-12)
         t = t * s.clamp_min(0)[:, None]
-    if depth is not None:
-        X = depth.to(dt)[:, 0, ys, xs][..., None] * rays_t  # (B, N, 3)
-        RX = X @ R.transpose(1, 2)
-        Kt = (K @ t[..., None])[..., 0]  # (B, 3)
-        s = torch.zeros(B, dtype=dt, device=dev)
-        for _ in range(max(iters, 1)):
-            P = (RX + s[:, None, None] * t[:, None, :]) @ K.transpose(1, 2)  # (B, N, 3)
-            z = P[..., 2:]
-            front = ok & (z[..., 0] > 1e-3)
-            z = z.clamp_min(1e-3)
-            r = P[..., :2] / z - q  # (B, N, 2)
-            J = (Kt[:, None, :2] * z - P[..., :2] * Kt[:, None, 2:]) / z ** 2  # d(pixel)/ds
-            rn = r.norm(dim=-1)
-            hw = torch.where(rn <= huber_px, torch.ones_like(rn), huber_px / rn.clamp_min(1e-12)) * front.to(dt)
-            num = (hw[..., None] * J * r).sum((1, 2))
-            den = (hw[..., None] * J * J).sum((1, 2)).clamp_min(1e-12)
-            s = s - num / den
-        t = t * s[:, None]
     T = torch.eye(4, dtype=dt, device=dev).repeat(B, 1, 1)
     T[:, :3, :3] = R
     T[:, :3, 3] = t
+    if depth is not None:
+        return flow_length(flow, K, depth, T, valid, stride, iters, huber_px)
     return T
+
+
+@torch.no_grad()
+def flow_length(flow: torch.Tensor, K: torch.Tensor, depth: torch.Tensor, T: torch.Tensor,
+                valid: torch.Tensor | None = None, stride: int = 2, iters: int = 5,
+                huber_px: float = 1.0) -> torch.Tensor:
+    """``T`` (B, 4, 4) with its translation's length fitted to ``flow`` given ``depth`` (step 3 of the
+    module docstring, in ``depth``'s units); its rotation and translation direction are kept, its
+    length is not used (a zero translation stays zero). ``pose.flow_length: depth`` runs this at every
+    step on each sample's cached rotation and direction, which need no depth."""
+    B = flow.shape[0]
+    if T.shape != (B, 4, 4):
+        raise ValueError(f"T must be (B, 4, 4) = ({B}, 4, 4); got {tuple(T.shape)}")
+    if depth.shape != (B, 1, *flow.shape[-2:]):
+        raise ValueError(f"depth must be (B, 1, H, W) = ({B}, 1, {flow.shape[-2]}, {flow.shape[-1]}); "
+                         f"got {tuple(depth.shape)}")
+    K, q, ok, ys, xs, rays_t, _ = _points(flow, K, valid, stride)
+    dt = flow.dtype
+    R = T[:, :3, :3].to(dt)
+    t = T[:, :3, 3].to(dt)
+    n = t.norm(dim=1, keepdim=True)
+    t = torch.where(n > 0, t / torch.where(n > 0, n, torch.ones_like(n)), t)
+    X = depth.to(dt)[:, 0, ys, xs][..., None] * rays_t  # (B, N, 3)
+    RX = X @ R.transpose(1, 2)
+    Kt = (K @ t[..., None])[..., 0]  # (B, 3)
+    s = torch.zeros(B, dtype=dt, device=flow.device)
+    for _ in range(max(iters, 1)):
+        P = (RX + s[:, None, None] * t[:, None, :]) @ K.transpose(1, 2)  # (B, N, 3)
+        z = P[..., 2:]
+        front = ok & (z[..., 0] > 1e-3)
+        z = z.clamp_min(1e-3)
+        r = P[..., :2] / z - q  # (B, N, 2)
+        J = (Kt[:, None, :2] * z - P[..., :2] * Kt[:, None, 2:]) / z ** 2  # d(pixel)/ds
+        rn = r.norm(dim=-1)
+        hw = torch.where(rn <= huber_px, torch.ones_like(rn), huber_px / rn.clamp_min(1e-12)) * front.to(dt)
+        num = (hw[..., None] * J * r).sum((1, 2))
+        den = (hw[..., None] * J * J).sum((1, 2)).clamp_min(1e-12)
+        s = s - num / den
+    out = T.to(dt).clone()
+    out[:, :3, 3] = t * s[:, None]
+    return out

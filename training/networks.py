@@ -264,8 +264,9 @@ def _perturbed_pose(batch: dict, s: int, T: torch.Tensor, depth: torch.Tensor, v
 
 
 class FlowPoseCache:
-    """The poses the teacher flow implies (``pose.source: flow`` with ``pose.flow_length: parallax``,
-    which needs no depth) of each training sample, mirrored or not (``batch["flipped"]``, set by
+    """The poses the teacher flow implies (``pose.source: flow``: with ``pose.flow_length: parallax``
+    whole, with ``depth`` the rotation and a unit translation, whose length is fitted at every step) of
+    each training sample, mirrored or not (``batch["flipped"]``, set by
     models.augment.flip_batch): the flows of a sample are the same at every epoch, so its fit runs once
     per orientation instead of at every step. (S, 4, 4) per (key, flipped)."""
 
@@ -324,13 +325,18 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     if flows is None or depth is None:
         raise ValueError(f"pose.source: {cfg.pose.source} with pose.refine {cfg.pose.refine} needs a teacher flow "
                          "and the depth (a flow-supervised run)")
-    from models.flow_pose import flow_pose
+    from models.flow_pose import flow_length, flow_pose
     from models.pose_solver import solve_pose
 
     depth = depth.detach()
     by_depth = cfg.pose.flow_length == "depth"
-    if cfg.pose.source == "flow" and flow_pose_cache is not None and not by_depth:
-        init = flow_pose_cache(batch, flows, lambda f, sel: flow_pose(f, batch["K"].index_select(0, sel), length="parallax"))
+    if cfg.pose.source == "flow" and flow_pose_cache is not None:
+        # The rotation and direction need no depth: each sample's are fitted once; the length given the
+        # depth (pose.flow_length depth) at every step.
+        length = "unit" if by_depth else "parallax"
+        init = flow_pose_cache(batch, flows, lambda f, sel: flow_pose(f, batch["K"].index_select(0, sel), length=length))
+        if by_depth:
+            init = [flow_length(f, batch["K"], depth, T) for f, T in zip(flows, init)]
     else:
         init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
                 if cfg.pose.source == "flow"

@@ -115,6 +115,39 @@ def test_flow_pose_cache_gives_the_fit_of_each_sample_and_orientation_once():
     assert 3 < len(cache.poses) <= 6 and len(fitted) == len(cache.poses)  # each (key, orientation) once
 
 
+def test_cached_depth_length_equals_the_whole_fit_and_flow_length_keeps_the_direction():
+    """pose.flow_length depth with the cache: each sample's rotation and unit direction are fitted once,
+    the length given the depth at every step; the poses equal flow_pose(flow, K, depth) of the batch.
+    flow_length alone recovers the true length from an exact flow for any length of its input (the
+    direction and rotation kept), leaves a zero translation zero and refuses a wrong shape."""
+    from configs import load_config
+    from models.flow_pose import flow_length
+    from training.networks import FlowPoseCache, stage3_poses
+
+    depth, K, T, flow = _case(B=3, seed=5)
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow", "pose.flow_length=depth"])
+    posenet = lambda tgt, src, f: {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
+    batch = {"image_tgt": torch.zeros(3, 3, *depth.shape[-2:], dtype=depth.dtype), "key": ["a", "b", "c"],
+             "images_src": torch.zeros(3, 1, 3, *depth.shape[-2:], dtype=depth.dtype), "K": K}
+    cache = FlowPoseCache()
+    for scale in (1.0, 0.5, 2.0):  # the depth changes from step to step, the cached fit does not
+        got, _ = stage3_poses(cfg, posenet, batch, [flow], scale * depth, cache)
+        torch.testing.assert_close(got[0], flow_pose(flow, K, scale * depth), rtol=0, atol=1e-12)
+        torch.testing.assert_close(got[0][:, :3, 3], T[:, :3, 3] * scale, rtol=0, atol=1e-5 * scale)
+    assert len(cache.poses) == 3 and float(cache.poses[("a", False)][0, :3, 3].norm()) == pytest.approx(1.0)
+
+    wrong = T.clone()
+    wrong[:, :3, 3] *= torch.tensor([0.1, 3.0, 40.0], dtype=T.dtype)[:, None]
+    torch.testing.assert_close(flow_length(flow, K, depth, wrong), T, rtol=0, atol=1e-6)
+    still = T.clone()
+    still[:, :3, 3] = 0
+    assert flow_length(flow, K, depth, still)[:, :3, 3].abs().max() == 0
+    with pytest.raises(ValueError, match="depth must be"):
+        flow_length(flow, K, depth[:, :, 1:], T)
+    with pytest.raises(ValueError, match="T must be"):
+        flow_length(flow, K, depth, T[:2])
+
+
 def test_gt_rotation_diagnostic_keeps_the_true_rotation_and_fits_the_translation():
     """pose.source gt_rotation: the true rotation as it is and the translation the exact rigid flow
     implies given it, whose direction is the true one; PoseNet's poses come back for distillation."""
