@@ -12,6 +12,6 @@ loss: {flow_seed_radius: 4.0, flow_seed_scope: depth}
 filter: {pairs: sources}
 depth: {encoder_width: 32, decoder_channels: 8, coords: true}
 augment: {flip: true, color: 0.2}
-pose: {base_channels: 8}
+pose: {base_channels: 8, source: flow, flow_length: depth}
 stage1: {steps: 400, lr: 5.0e-4, log_every: 20, ckpt_every: 100, vis_every: 200}
 stage3: {steps: 600, lr: 3.0e-4, ema: 0.99, log_every: 20, ckpt_every: 100, vis_every: 200}

@@ -7,7 +7,9 @@ run's depth shrunk towards its own mean over the training frames (no ground trut
 
 Prints one line per run: corr / slope of the run, of the template, the template's AbsRel, and the AbsRel
 of exp(a * log d + (1 - a) * mean_train log d) for a = 1 (the run as eval.py scores it) down to 0 (its
-own layout alone), each scored by evaluation.metrics.depth_metrics with the run's protocol.
+own layout alone), each scored by evaluation.metrics.depth_metrics with the run's protocol; and the
+AbsRel of the run with its own layout swapped for the template (log d - mean_train log d + the template):
+how much of its error is a wrong mean layout rather than a wrong deviation from it.
 """
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ def one(run: Path) -> str:
         every = range(0, len(train), 2)
         template = np.mean([np.log(np.clip(train[i]["depth_tgt"][0].double().numpy(), lo, hi)) for i in every], 0)
         layout = np.mean([_centred_log(predict(train[i])) for i in every], 0)
-        stats = {k: [] for k in ("corr", "slope", "t_corr", "t_slope", "t_abs_rel", *SHRINK)}
+        stats = {k: [] for k in ("corr", "slope", "t_corr", "t_slope", "t_abs_rel", "relayout", *SHRINK)}
         for i in range(len(val)):
             item = val[i]
             gt = item["depth_tgt"][0].double().numpy()
@@ -65,12 +67,14 @@ def one(run: Path) -> str:
                 stats[name + "corr"].append(np.corrcoef(x, lg)[0, 1])
                 stats[name + "slope"].append((x * lg).sum() / (lg * lg).sum())
             stats["t_abs_rel"].append(abs_rel(template, gt))
+            stats["relayout"].append(abs_rel(lp - layout + template, gt))
             for a in SHRINK:
                 stats[a].append(abs_rel(a * lp + (1 - a) * layout, gt))
     s = {k: float(np.mean(v)) for k, v in stats.items()}
     shrunk = " ".join(f"a={a}: {s[a]:.4f}" for a in SHRINK)
     return (f"{run.name}: corr {s['corr']:.3f} slope {s['slope']:.3f} | template corr {s['t_corr']:.3f} "
-            f"slope {s['t_slope']:.3f} AbsRel {s['t_abs_rel']:.4f} | shrunk to its layout, AbsRel {shrunk}")
+            f"slope {s['t_slope']:.3f} AbsRel {s['t_abs_rel']:.4f} | shrunk to its layout, AbsRel {shrunk} | "
+            f"its layout swapped for the template, AbsRel {s['relayout']:.4f}")
 
 
 def main(argv: list[str]) -> int:
