@@ -35,7 +35,7 @@ xargs -P 2 -L 1 bash -c '
     [ -f "$R/sfnet/filter.json" ] || { echo "$name skipped: no SF-Net (see $R/sfnet.log)"; exit 0; }
     mkdir -p "$R/$name"; cp "$R/sfnet/stage1.pt" "$R/sfnet/filter.json" "$R/$name/"
   fi
-  python train.py --config configs/quick.yaml --out "$R/$name" --set name=$name "$@" > "$R/$name.log" 2>&1 \
+  python train.py --config configs/quick.yaml --out "$R/$name" --set name=$name --set pose.source=net "$@" > "$R/$name.log" 2>&1 \
     || echo "$name failed: see $R/$name.log"
   [ "$name" = sfnet ] && mkdir -p "$R/sfnet" && touch "$R/sfnet/.done"
   echo "done: $name"
