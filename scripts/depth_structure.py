@@ -9,7 +9,8 @@ Prints one line per run: corr / slope of the run, of the template, the template'
 of exp(a * log d + (1 - a) * mean_train log d) for a = 1 (the run as eval.py scores it) down to 0 (its
 own layout alone), each scored by evaluation.metrics.depth_metrics with the run's protocol; and the
 AbsRel of the run with its own layout swapped for the template (log d - mean_train log d + the template):
-how much of its error is a wrong mean layout rather than a wrong deviation from it.
+how much of its error is a wrong mean layout rather than a wrong deviation from it; and the per-pixel
+correlation of its layout with the template.
 """
 from __future__ import annotations
 
@@ -71,10 +72,12 @@ def one(run: Path) -> str:
             for a in SHRINK:
                 stats[a].append(abs_rel(a * lp + (1 - a) * layout, gt))
     s = {k: float(np.mean(v)) for k, v in stats.items()}
+    s["layout_corr"] = float(np.corrcoef(layout.ravel(), template.ravel())[0, 1])
     shrunk = " ".join(f"a={a}: {s[a]:.4f}" for a in SHRINK)
     return (f"{run.name}: corr {s['corr']:.3f} slope {s['slope']:.3f} | template corr {s['t_corr']:.3f} "
             f"slope {s['t_slope']:.3f} AbsRel {s['t_abs_rel']:.4f} | shrunk to its layout, AbsRel {shrunk} | "
-            f"its layout swapped for the template, AbsRel {s['relayout']:.4f}")
+            f"its layout swapped for the template, AbsRel {s['relayout']:.4f} | its layout's corr with the "
+            f"template {s['layout_corr']:.3f}")
 
 
 def main(argv: list[str]) -> int:
