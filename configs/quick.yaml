@@ -2,8 +2,10 @@
 # Beyond the paper (README, "Where this differs"; RESULTS.md, "The main result"): frames two apart, SF-Net's
 # fill on the seeds' homography, the berHu term within 4 px of a seed for the depth (the pose's from every
 # pixel), the filter's parallax test on each target-source pair, and CoordConv, flips and colour jitter in
-# stage 3, and DepthNet and PoseNet as the moving average of their stage-3 weights (stage3.ema): the full
-# method's AbsRel 0.133 +- 0.004 against 0.190 +- 0.012 without them (constant 0.147).
+# stage 3, DepthNet and PoseNet as the moving average of their stage-3 weights (stage3.ema), and stage 3's
+# losses on the pose the teacher flow implies, its length fitted given the depth (pose.source flow,
+# pose.flow_length depth): the full method's AbsRel 0.122 +- 0.006 (0.133 +- 0.004 with PoseNet's pose,
+# 0.190 +- 0.012 without any of them; constant 0.147).
 name: quick
 data: {dataset: synthetic, preset: quick, height: 96, width: 128, batch_size: 4, offsets: [-2, 2]}
 seeds: {upsample: 2.0}
