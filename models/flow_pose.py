@@ -296,8 +296,7 @@ def flow_length(flow: torch.Tensor, K: torch.Tensor, depth: torch.Tensor, T: tor
     dt = flow.dtype
     R = T[:, :3, :3].to(dt)
     t = T[:, :3, 3].to(dt)
-    n = t.norm(dim=1, keepdim=True)
-    t = torch.where(n > 0, t / torch.where(n > 0, n, torch.ones_like(n)), t)
+    t = t / t.norm(dim=1, keepdim=True).clamp_min(torch.finfo(dt).tiny)  # a zero translation stays zero
     X = depth.to(dt)[:, 0, ys, xs][..., None] * rays_t  # (B, N, 3)
     RX = X @ R.transpose(1, 2)
     Kt = (K @ t[..., None])[..., 0]  # (B, 3)
