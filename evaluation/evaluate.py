@@ -28,6 +28,17 @@ def gt_flow_pair(depth_tgt, depth_src, K, T_src_tgt):
     return torch.from_numpy(flow)[None].double(), torch.from_numpy(valid)[None].double()
 
 
+def collapse_verdict(depth: dict, constant: dict, cv: float, collapse_cv: float) -> tuple[bool, str]:
+    """Whether a depth has collapsed, and the test that says so. With ground truth (``depth`` and
+    ``constant``, the mean metrics of the run and of one constant depth per image on the same images):
+    when its AbsRel is not below the constant's, i.e. it tells nothing a constant does not; a depth
+    flatter than the truth that beats the constant has not collapsed. Without: when its mean
+    coefficient of variation ``cv`` is under ``collapse_cv`` (a constant depth's is 0)."""
+    if "abs_rel" in depth and "abs_rel" in constant:
+        return bool(depth["abs_rel"] >= constant["abs_rel"]), "AbsRel is not below a constant depth's"
+    return bool(cv < collapse_cv), f"depth CV < {collapse_cv}"
+
+
 def load_models(cfg, run: Path, device):
     depthnet, posenet = build_depth_pose(cfg)
     ckpt = load_stage3_checkpoint(run / "stage3.pt", cfg)
@@ -106,11 +117,13 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     result["depth"] = mean_metrics(rows)
     result["depth_constant"] = mean_metrics(const_rows)
     result["depth_cv"] = float(np.mean(cvs)) if cvs else float("nan")
-    result["collapsed"] = bool(result["depth_cv"] < ecfg.collapse_cv)
+    result["collapsed"], test = collapse_verdict(result["depth"], result["depth_constant"], result["depth_cv"],
+                                                 ecfg.collapse_cv)
+    result["flat"] = bool(result["depth_cv"] < ecfg.collapse_cv)
     result["protocol"] = (f"median scaling {'on' if ecfg.median_scaling else 'off'}, depth caps "
                           f"[{ecfg.min_depth}, {ecfg.max_depth}] m, crop {ecfg.crop}, "
-                          f"{cfg.data.height}x{cfg.data.width}, {len(rows)} images, collapse when depth CV < "
-                          f"{ecfg.collapse_cv}")
+                          f"{cfg.data.height}x{cfg.data.width}, {len(rows)} images, collapsed when {test}, "
+                          f"flat when depth CV < {ecfg.collapse_cv}")
     result["flow"] = {
         name: {k: float(np.nanmean(v)) if v else float("nan") for k, v in errs.items()}
         for name, errs in flow_err.items() if errs["all"]

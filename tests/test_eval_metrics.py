@@ -149,3 +149,23 @@ def test_gt_flow_pair_matches_rigid_flow():
     assert torch.allclose(flow[0][:, sel], ref[0][:, sel], atol=1e-5)
     occluded, valid2 = gt_flow_pair(depth, torch.full((H, W), 1.0, dtype=torch.float64), K, T)
     assert valid2.sum() == 0
+
+
+def test_collapse_verdict_against_a_constant_depth():
+    """With ground truth a depth has collapsed when it does not beat one constant depth per image
+    (median-scaled, on the same images), however flat; without ground truth, when its CV is small.
+    The constant itself, scored as a run, has collapsed by both tests."""
+    from evaluation.evaluate import collapse_verdict
+
+    gt = np.array([[1.0, 2.0], [3.0, 4.0]])
+    const = depth_metrics(np.ones_like(gt), gt)
+    flat_but_right = depth_metrics(gt ** 0.2, gt)  # the right order, 5x flatter in log depth
+    assert flat_but_right["abs_rel"] < const["abs_rel"]
+    cv = lambda d: float(d.std() / d.mean())
+    assert cv(gt ** 0.2) < 0.2 < cv(gt)
+    assert collapse_verdict(flat_but_right, const, cv(gt ** 0.2), 0.2) == (False, "AbsRel is not below a constant depth's")
+    assert collapse_verdict(const, const, 0.0, 0.2)[0]
+    inside_out = depth_metrics(1 / gt, gt)  # a spread depth that is worse than a constant
+    assert collapse_verdict(inside_out, const, cv(1 / gt), 0.2)[0]
+    assert collapse_verdict({}, {}, cv(gt ** 0.2), 0.2) == (True, "depth CV < 0.2")
+    assert collapse_verdict({}, {}, cv(gt), 0.2) == (False, "depth CV < 0.2")

@@ -313,3 +313,29 @@ def test_flow_seed_radius_reaches_the_stage3_flow_term(tiny_set, tmp_path):
         flow[radius] = [r["train/flow"] for r in rec if r.get("stage") == "stage3"][0]
     assert flow[1000] == pytest.approx(flow[0], rel=1e-5)
     assert abs(flow[2] - flow[0]) > 1e-3 * flow[0]
+
+
+def test_flow_pose_prefill_leaves_the_training_as_it_was(tiny_set, tmp_path, monkeypatch, caplog):
+    """pose.source flow: stage 3 fills the teacher's flows and their poses for every training sample
+    before its first step, and its losses are those of the run that fits them as the steps come."""
+    import logging
+
+    import training.stages
+
+    flow = ["--set", "pose.source=flow", "--set", "pose.flow_length=depth", "--set", "augment.flip=true", "--no-eval"]
+    with caplog.at_level(logging.INFO, logger="training.stages"):
+        assert train.main(args(tiny_set, tmp_path, tmp_path / "prefilled", *flow)) == 0
+    n = json.loads((tmp_path / "prefilled" / "filter.json").read_text())["kept_count"]  # stage 3's samples
+    assert n > 0 and f"the poses they imply for {n} samples" in caplog.text
+    monkeypatch.setattr(training.stages, "prefill_teacher", lambda *a, **k: 0)
+    assert train.main(args(tiny_set, tmp_path, tmp_path / "as_they_come", *flow)) == 0
+
+    def losses(run):
+        return [r["train/loss"] for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())
+                if r["stage"] == "stage3"]
+
+    # The fits of a batch of 32 and of 2 differ by ~5e-6 in float32, which six steps at lr 1e-3 carry
+    # to ~1e-4 of the loss.
+    first, later = losses(tmp_path / "prefilled"), losses(tmp_path / "as_they_come")
+    assert len(first) == 3 and first[0] == pytest.approx(later[0], rel=1e-5)
+    assert first == pytest.approx(later, rel=1e-3)

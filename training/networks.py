@@ -291,6 +291,43 @@ class FlowPoseCache:
         return list(torch.stack([self.poses[i] for i in ids]).unbind(1))
 
 
+def flow_pose_fit(cfg: Config, K: torch.Tensor):
+    """``fit(flow, rows)`` for :class:`FlowPoseCache`: the pose the flow of the batch's ``rows`` implies
+    (``pose.source: flow``), with a unit translation where its length is fitted given the depth at every
+    step (``pose.flow_length: depth``), else with the length the flow's parallax implies."""
+    from models.flow_pose import flow_pose
+
+    length = "unit" if cfg.pose.flow_length == "depth" else "parallax"
+    return lambda f, rows: flow_pose(f, K.index_select(0, rows), length=length)
+
+
+def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCache, flow_poses: FlowPoseCache,
+                    batch_size: int = 32) -> int:
+    """Fill ``teacher`` with SF-Net's flows of every sample of ``dataset`` and ``flow_poses`` with the pose
+    they imply, in each orientation that stage 3 draws (mirrored too with ``augment.flip``), in batches of
+    ``batch_size``, before stage 3's first step. Filled as the steps come, the cache would still fit one
+    or two samples in most batches after five epochs (a sample is first drawn late), each fit costing
+    about what a batch of them costs; a resumed run would fit them all again. The global RNG is left as
+    it was, so the steps draw what they drew without it. Returns the number of samples."""
+    from torch.utils.data import DataLoader
+
+    from models.augment import flip_batch
+    from training.datasets import to_device
+
+    n = 0
+    with torch.random.fork_rng(devices=[]):  # flip_batch draws from the host RNG even at p 0 and 1
+        for batch in DataLoader(dataset, batch_size, shuffle=False, num_workers=cfg.data.num_workers):
+            if batch.get("key") is None:
+                return 0
+            batch = to_device(batch, device)
+            flows, _ = teacher(cfg, ops, sfnet, batch)
+            for p in ((0.0, 1.0) if cfg.augment.flip else (0.0,)):
+                b, f, _ = flip_batch(batch, flows, None, p)
+                flow_poses(b, f, flow_pose_fit(cfg, b["K"]))
+            n += len(batch["key"])
+    return n
+
+
 def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
                  depth: torch.Tensor | None = None,
                  flow_pose_cache: FlowPoseCache | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
@@ -333,8 +370,7 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     if cfg.pose.source == "flow" and flow_pose_cache is not None:
         # The rotation and direction need no depth: each sample's are fitted once; the length given the
         # depth (pose.flow_length depth) at every step.
-        length = "unit" if by_depth else "parallax"
-        init = flow_pose_cache(batch, flows, lambda f, sel: flow_pose(f, batch["K"].index_select(0, sel), length=length))
+        init = flow_pose_cache(batch, flows, flow_pose_fit(cfg, batch["K"]))
         if by_depth:
             init = [flow_length(f, batch["K"], depth, T) for f, T in zip(flows, init)]
     else:

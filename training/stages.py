@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from pathlib import Path
 
 import torch
@@ -15,7 +16,8 @@ from models.flow_pose import flow_rotation
 from training.datasets import to_device
 from training.loop import Stage, infinite_batches, make_loader, unwrap
 from training.networks import (FlowPoseCache, TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask,
-                               full_res_depths, seeded_pairs, sfnet_flows, source_poses, stage3_poses, teacher_flows)
+                               full_res_depths, prefill_teacher, seeded_pairs, sfnet_flows, source_poses, stage3_poses,
+                               teacher_flows)
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +56,10 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
     use_flow = cfg.supervision != "photometric"
     teacher = TeacherCache() if cfg.stage3.cache_teacher else (lambda *a: teacher_flows(*a))
     flow_poses = FlowPoseCache() if cfg.stage3.cache_teacher else None  # pose.source flow: each sample's fit once
+    if flow_poses is not None and use_flow and cfg.pose.source == "flow" and cfg.stage3.steps > 0 and not stage.done:
+        t0 = time.time()
+        n = prefill_teacher(cfg, ops, sfnet, train_set, rt.device, teacher, flow_poses)
+        log.info("stage 3: the teacher's flows and the poses they imply for %d samples in %.1f s", n, time.time() - t0)
     rotation_batches = None
     if rotations is not None and cfg.loss.pure_rotation_pose > 0:
         if len(rotations) < cfg.data.batch_size:

@@ -148,6 +148,49 @@ def test_cached_depth_length_equals_the_whole_fit_and_flow_length_keeps_the_dire
         flow_length(flow, K, depth, T[:2])
 
 
+def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_the_rng():
+    """prefill_teacher before stage 3: the teacher cache holds SF-Net's flows of every sample, the pose
+    cache flow_pose of each flow and of its mirror (flip_batch's flow and K), a step after it fits
+    nothing, and the global RNG is where it was (the steps draw what they drew without it)."""
+    from configs import load_config
+    from models.augment import flip_batch
+    from training.networks import FlowPoseCache, TeacherCache, prefill_teacher, stage3_poses
+
+    n, S = 5, 2
+    depth, K, T, flow_a = _case(B=n, seed=7)
+    flow_b = rigid_flow_ref(depth, K, T.inverse())[0]
+    flows = torch.stack([flow_a, flow_b], 1)  # (n, S, 2, H, W)
+    H, W = depth.shape[-2:]
+    items = [{"key": f"s{i}", "image_tgt": torch.zeros(3, H, W, dtype=depth.dtype), "K": K[i],
+              "images_src": torch.cat([flows[i], torch.zeros(S, 1, H, W, dtype=depth.dtype)], 1),
+              "seeds": torch.zeros(S, 2, H, W, dtype=depth.dtype), "seed_mask": torch.zeros(S, 1, H, W, dtype=depth.dtype)}
+             for i in range(n)]
+    sfnet = lambda tgt, src, seeds, mask: {"flow": src[:, :2]}  # the flow the sample's sources carry
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow", "pose.flow_length=depth", "augment.flip=true",
+                                            "data.num_workers=0"])
+    teacher, cache = TeacherCache(), FlowPoseCache()
+    torch.manual_seed(3)
+    before = torch.get_rng_state()
+    assert prefill_teacher(cfg, None, sfnet, items, "cpu", teacher, cache, batch_size=2) == n
+    assert torch.equal(torch.get_rng_state(), before)
+    assert sorted(teacher.flows) == [f"s{i}" for i in range(n)] and len(cache.poses) == 2 * n
+    whole = {"image_tgt": torch.zeros(n, 3, H, W, dtype=depth.dtype), "K": K, "key": [it["key"] for it in items]}
+    for mirrored, (b, fl, _) in ((False, (whole, list(flows.unbind(1)), None)),
+                                 (True, flip_batch(whole, list(flows.unbind(1)), None, p=1.0))):
+        for i in range(n):
+            torch.testing.assert_close(teacher.flows[f"s{i}"], flows[i], rtol=0, atol=0)
+            for s in range(S):
+                want = flow_pose(fl[s][i:i + 1], b["K"][i:i + 1])[0]
+                torch.testing.assert_close(cache.poses[(f"s{i}", mirrored)][s], want, rtol=0, atol=1e-9)
+    posenet = lambda tgt, src, f: {"T_src_tgt": torch.eye(4, dtype=depth.dtype).repeat(src.shape[0], 1, 1)}
+    batch = {**whole, "images_src": torch.zeros(n, S, 3, H, W, dtype=depth.dtype)}
+    fb, fl, _ = flip_batch(batch, list(flows.unbind(1)), None)
+    fits = []
+    got, _ = stage3_poses(cfg, posenet, fb, fl, depth, lambda b, f, fit: cache(b, f, lambda *a: fits.append(1) or fit(*a)))
+    assert not fits
+    torch.testing.assert_close(got[0], flow_pose(fl[0], fb["K"], depth), rtol=0, atol=1e-9)
+
+
 def test_gt_rotation_diagnostic_keeps_the_true_rotation_and_fits_the_translation():
     """pose.source gt_rotation: the true rotation as it is and the translation the exact rigid flow
     implies given it, whose direction is the true one; PoseNet's poses come back for distillation."""
