@@ -3,8 +3,10 @@ the flow then implies (RESULTS.md, "Diagnosis").
 
 On the training pairs of a run's dataset that translate, models/flow_pose.py's pose from: the exact
 rigid flow (ground-truth depth and pose), the same with white noise, the run's SF-Net flow, the
-seeds' fill with and without the homography base, and the refined SIFT seeds alone; and the rotation SF-Net's flow implies when the translation direction is
-the true one (Sampson residuals, Gauss-Newton from the truth). For each: the rotation and translation-direction errors (medians; the
+seeds' fill with and without the homography base, and the refined SIFT seeds alone; the rotation
+SF-Net's flow implies when the translation direction is the true one (Sampson residuals,
+Gauss-Newton from the truth); and the whole pose that fits SF-Net's flow given the true depth
+(models/pose_solver.py from the flow's pose). For each: the rotation and translation-direction errors (medians; the
 rotation's 90th percentile too), and the slope of the log depth triangulated from the run's SF-Net
 flow with that pose against the true log depth (median over pairs; 1 = the right relief, 0 = flat,
 negative = inside out); and how the error of SF-Net's flow, of the seeds' fill it is a residual on,
@@ -217,6 +219,12 @@ def main(argv=None) -> int:
     for r in a.radius:  # the pixels the berHu term counts with loss.flow_seed_radius r
         rows.append((f"SF-Net's flow within {r:g} px of a seed", flow_pose(F, K, valid=near_seeds(M, r), stride=1)))
     rows.append(("refined SIFT seeds only, OpenCV essential matrix (RANSAC 0.5 px) + recoverPose", _essential(S, M, K)))
+    from models.pose_solver import solve_pose
+
+    # given the true depth the 6-dof fit of SF-Net's flow, from the flow's pose: what any solver of this
+    # flow can do with a perfect depth
+    rows.append(("SF-Net's flow, the whole pose given the true depth", solve_pose(
+        D.clamp_min(1e-3), F, K, flow_pose(F, K, D.clamp_min(1e-3), valid=(D > 0).double()), valid=(D > 0).double(), iters=10)))
     rows.append(("the true pose", T))
     rows.append(("SF-Net's flow, rotation given the true direction", _rotation_given(F, K, T)))
     epe = float((F - exact).norm(dim=1)[valid[:, 0] > 0].mean())
