@@ -3,12 +3,16 @@ flow that supervises stage 3, the poses stage 3 trains with, DepthNet's depths a
 Training and evaluation both use them."""
 from __future__ import annotations
 
+import logging
 import math
+import os
 
 import torch
 
 from configs import Config
 from models.losses import near_seeds
+
+log = logging.getLogger(__name__)
 
 
 def build_sfnet(cfg: Config):
@@ -301,6 +305,17 @@ def flow_pose_fit(cfg: Config, K: torch.Tensor):
     return lambda f, rows: flow_pose(f, K.index_select(0, rows), length=length)
 
 
+def cache_room(device: torch.device) -> float:
+    """Bytes the stage-3 caches may fill at once on ``device``: half its free memory (CUDA), or half the
+    machine's physical memory (CPU; unlimited where the platform does not say)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0] / 2
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2
+    except (AttributeError, ValueError, OSError):
+        return math.inf
+
+
 def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCache, flow_poses: FlowPoseCache,
                     batch_size: int = 32) -> int:
     """Fill ``teacher`` with SF-Net's flows of every sample of ``dataset`` and ``flow_poses`` with the pose
@@ -308,7 +323,9 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
     ``batch_size``, before stage 3's first step. Filled as the steps come, the cache would still fit one
     or two samples in most batches after five epochs (a sample is first drawn late), each fit costing
     about what a batch of them costs; a resumed run would fit them all again. The global RNG is left as
-    it was, so the steps draw what they drew without it. Returns the number of samples."""
+    it was, so the steps draw what they drew without it. Where the flows of all samples would take more
+than :func:`cache_room`, it warns and leaves the caches to fill as the steps come. Returns the number
+of samples filled (0 then)."""
     from torch.utils.data import DataLoader
 
     from models.augment import flip_batch
@@ -321,6 +338,14 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
                 return 0
             batch = to_device(batch, device)
             flows, _ = teacher(cfg, ops, sfnet, batch)
+            if n == 0:
+                per_sample = sum(f[0].nelement() * f.element_size() for f in flows) * (2 if cfg.loss.teacher_fb else 1)
+                room = cache_room(torch.device(device))
+                if len(dataset) * per_sample > room:
+                    log.warning("stage 3: the teacher's flows of all %d samples would take %.1f GiB, more than the "
+                                "%.1f GiB this device has to spare; they are cached as the steps come",
+                                len(dataset), len(dataset) * per_sample / 2 ** 30, room / 2 ** 30)
+                    return 0
             for p in ((0.0, 1.0) if cfg.augment.flip else (0.0,)):
                 b, f, _ = flip_batch(batch, flows, None, p)
                 flow_poses(b, f, flow_pose_fit(cfg, b["K"]))

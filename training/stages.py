@@ -59,7 +59,8 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
     if flow_poses is not None and use_flow and cfg.pose.source == "flow" and cfg.stage3.steps > 0 and not stage.done:
         t0 = time.time()
         n = prefill_teacher(cfg, ops, sfnet, train_set, rt.device, teacher, flow_poses)
-        log.info("stage 3: the teacher's flows and the poses they imply for %d samples in %.1f s", n, time.time() - t0)
+        if n:
+            log.info("stage 3: the teacher's flows and the poses they imply for %d samples in %.1f s", n, time.time() - t0)
     rotation_batches = None
     if rotations is not None and cfg.loss.pure_rotation_pose > 0:
         if len(rotations) < cfg.data.batch_size:

@@ -148,13 +148,15 @@ def test_cached_depth_length_equals_the_whole_fit_and_flow_length_keeps_the_dire
         flow_length(flow, K, depth, T[:2])
 
 
-def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_the_rng():
+def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_the_rng(monkeypatch, caplog):
     """prefill_teacher before stage 3: the teacher cache holds SF-Net's flows of every sample, the pose
     cache flow_pose of each flow and of its mirror (flip_batch's flow and K), a step after it fits
-    nothing, and the global RNG is where it was (the steps draw what they drew without it)."""
+    nothing, and the global RNG is where it was (the steps draw what they drew without it). Where the
+    flows would not fit in the device's room it warns and fills nothing beyond its first batch."""
+    import training.networks
     from configs import load_config
     from models.augment import flip_batch
-    from training.networks import FlowPoseCache, TeacherCache, prefill_teacher, stage3_poses
+    from training.networks import FlowPoseCache, TeacherCache, cache_room, prefill_teacher, stage3_poses
 
     n, S = 5, 2
     depth, K, T, flow_a = _case(B=n, seed=7)
@@ -189,6 +191,15 @@ def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_th
     got, _ = stage3_poses(cfg, posenet, fb, fl, depth, lambda b, f, fit: cache(b, f, lambda *a: fits.append(1) or fit(*a)))
     assert not fits
     torch.testing.assert_close(got[0], flow_pose(fl[0], fb["K"], depth), rtol=0, atol=1e-9)
+
+    assert cache_room(torch.device("cpu")) > 2 ** 30
+    room = n * S * flows[0, 0].nelement() * flows.element_size()  # one byte short of all the flows
+    monkeypatch.setattr(training.networks, "cache_room", lambda device: room - 1)
+    teacher, cache = TeacherCache(), FlowPoseCache()
+    assert prefill_teacher(cfg, None, sfnet, items, "cpu", teacher, cache, batch_size=2) == 0
+    assert len(teacher.flows) == 2 and not cache.poses and "cached as the steps come" in caplog.text
+    monkeypatch.setattr(training.networks, "cache_room", lambda device: room)
+    assert prefill_teacher(cfg, None, sfnet, items, "cpu", TeacherCache(), FlowPoseCache(), batch_size=2) == n
 
 
 def test_gt_rotation_diagnostic_keeps_the_true_rotation_and_fits_the_translation():
