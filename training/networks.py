@@ -324,8 +324,8 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
     or two samples in most batches after five epochs (a sample is first drawn late), each fit costing
     about what a batch of them costs; a resumed run would fit them all again. The global RNG is left as
     it was, so the steps draw what they drew without it. Where the flows of all samples would take more
-than :func:`cache_room`, it warns and leaves the caches to fill as the steps come. Returns the number
-of samples filled (0 then)."""
+    than :func:`cache_room`, it warns and leaves the caches to fill as the steps come. Returns the number
+    of samples filled (0 then)."""
     from torch.utils.data import DataLoader
 
     from models.augment import flip_batch
