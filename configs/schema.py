@@ -91,7 +91,7 @@ class StageConfig:
     schedule: str = "step"  # step: lr halved at 75% of the steps | cosine: cosine decay to 0
     ema: float = 0.0  # > 0: the stage's result is the exponential moving average of its weights with this decay (0 = the last step's)
     depth_warmup: int = 0  # stage 3: DepthNet's lr rises linearly from lr / N to lr over the first N steps (PoseNet's starts at lr); 0 = off
-    cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use (with pose.source flow: of every sample and the pose it implies per orientation, before the first step)
+    cache_teacher: bool = True  # stage 3: keep SF-Net's flow of each training sample after its first use, in up to half the device's free memory (with pose.source flow: of every sample and the pose it implies per orientation, before the first step)
     log_every: int = 20
     ckpt_every: int = 200
     vis_every: int = 500

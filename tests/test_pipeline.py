@@ -294,6 +294,30 @@ def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
         torch.testing.assert_close(c, a.flip(0), rtol=0, atol=0)
 
 
+def test_teacher_cache_holds_no_more_than_its_room(tiny_set, tmp_path, caplog):
+    """A teacher cache with room for one sample keeps the first, warns once, and for the others runs
+    SF-Net again and returns its flows as they are."""
+    from configs import load_config
+
+    cfg = load_config("configs/tiny.yaml", [f"data.root={tiny_set}", f"data.cache_dir={tmp_path / 'c'}"])
+    rt = train.Runtime("cpu", single=True)
+    ds = train.build_dataset(cfg, tiny_set, "train")
+    ds = train.WithSeeds(ds, train.compute_seeds(cfg, ds, tiny_set, rt))
+    torch.manual_seed(0)
+    sfnet = train.build_sfnet(cfg).eval()
+    ops = train.kernels.ops("warp")
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
+    want, _ = train.teacher_flows(cfg, ops, sfnet, batch)
+    one = sum(f[0].nelement() * f.element_size() for f in want)
+    cache = train.TeacherCache(room=1.5 * one)
+    for _ in range(2):
+        got, _ = cache(cfg, ops, sfnet, batch)
+        for a, b in zip(want, got):
+            torch.testing.assert_close(b, a, rtol=0, atol=0)
+    assert list(cache.flows) == [batch["key"][0]] and cache.held == one
+    assert caplog.text.count("the teacher cache is full at 1 samples") == 1
+
+
 def test_flow_seed_radius_reaches_the_stage3_flow_term(tiny_set, tmp_path):
     """loss.flow_seed_radius changes stage 3's first berHu term from the same SF-Net and initialisation,
     and a radius covering the whole image gives the unmasked term."""

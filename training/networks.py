@@ -174,11 +174,19 @@ class TeacherCache:
     """SF-Net's flows of each training sample, kept after their first computation (SF-Net is frozen
     in stage 3 and the flow of a sample depends on its frames and seeds alone): from the second
     epoch on, a step runs no SF-Net. Per sample (S, 2, H, W) on the training device, and with
-    ``loss.teacher_fb`` the forward-backward masks beside them."""
+    ``loss.teacher_fb`` the forward-backward masks beside them. It holds at most ``room`` bytes (by
+    default :func:`cache_room` of the device of the first flows it keeps); past that it warns once, and
+    the samples it has no room for run SF-Net at every step."""
 
-    def __init__(self):
+    def __init__(self, room: float | None = None):
         self.flows: dict[str, torch.Tensor] = {}
         self.valid: dict[str, torch.Tensor] = {}  # with loss.teacher_fb: the masks, (S, 1, H, W)
+        self.room, self.held, self.full = room, 0, False
+
+    @staticmethod
+    def sample_bytes(flows: list[torch.Tensor], valid: list[torch.Tensor] | None) -> int:
+        """The bytes one sample of the batch's ``flows`` and masks ``valid`` (per source) takes here."""
+        return sum(t[0].nelement() * t.element_size() for t in [*flows, *(valid or [])])
 
     def __call__(self, cfg, ops, sfnet, batch: dict):
         keys = batch.get("key")
@@ -187,10 +195,22 @@ class TeacherCache:
             if flows is not None and cfg.supervision != "flow_gt" and keys is not None:
                 stacked = torch.stack(flows, 1)
                 masks = torch.stack(valid, 1) if valid is not None else None
+                size = self.sample_bytes(flows, valid)
+                if self.room is None:
+                    self.room = cache_room(stacked.device)
                 for b, k in enumerate(keys):
+                    if k in self.flows:
+                        continue
+                    if self.held + size > self.room:
+                        if not self.full:
+                            log.warning("stage 3: the teacher cache is full at %d samples (%.1f GiB); the others "
+                                        "run SF-Net at every step", len(self.flows), self.held / 2 ** 30)
+                        self.full = True
+                        break
                     self.flows[k] = stacked[b].clone()
                     if masks is not None:
                         self.valid[k] = masks[b].clone()
+                    self.held += size
             return flows, valid
         stacked = torch.stack([self.flows[k] for k in keys])
         valid = list(torch.stack([self.valid[k] for k in keys]).unbind(1)) if cfg.loss.teacher_fb else None
@@ -324,8 +344,8 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
     or two samples in most batches after five epochs (a sample is first drawn late), each fit costing
     about what a batch of them costs; a resumed run would fit them all again. The global RNG is left as
     it was, so the steps draw what they drew without it. Where the flows of all samples would take more
-    than :func:`cache_room`, it warns and leaves the caches to fill as the steps come. Returns the number
-    of samples filled (0 then)."""
+    than the teacher cache's room, it warns and leaves the caches to fill as the steps come. Returns the
+    number of samples filled (0 then)."""
     from torch.utils.data import DataLoader
 
     from models.augment import flip_batch
@@ -337,14 +357,13 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
             if batch.get("key") is None:
                 return 0
             batch = to_device(batch, device)
-            flows, _ = teacher(cfg, ops, sfnet, batch)
+            flows, valid = teacher(cfg, ops, sfnet, batch)
             if n == 0:
-                per_sample = sum(f[0].nelement() * f.element_size() for f in flows) * (2 if cfg.loss.teacher_fb else 1)
-                room = cache_room(torch.device(device))
-                if len(dataset) * per_sample > room:
+                need = len(dataset) * teacher.sample_bytes(flows, valid)
+                if need > teacher.room:
                     log.warning("stage 3: the teacher's flows of all %d samples would take %.1f GiB, more than the "
-                                "%.1f GiB this device has to spare; they are cached as the steps come",
-                                len(dataset), len(dataset) * per_sample / 2 ** 30, room / 2 ** 30)
+                                "%.1f GiB its cache has room for; they are cached as the steps come",
+                                len(dataset), need / 2 ** 30, teacher.room / 2 ** 30)
                     return 0
             for p in ((0.0, 1.0) if cfg.augment.flip else (0.0,)):
                 b, f, _ = flip_batch(batch, flows, None, p)

@@ -193,13 +193,12 @@ def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_th
     torch.testing.assert_close(got[0], flow_pose(fl[0], fb["K"], depth), rtol=0, atol=1e-9)
 
     assert cache_room(torch.device("cpu")) > 2 ** 30
-    room = n * S * flows[0, 0].nelement() * flows.element_size()  # one byte short of all the flows
-    monkeypatch.setattr(training.networks, "cache_room", lambda device: room - 1)
+    room = n * S * flows[0, 0].nelement() * flows.element_size()  # all the flows
+    monkeypatch.setattr(training.networks, "cache_room", lambda device: room - 1)  # one byte short
     teacher, cache = TeacherCache(), FlowPoseCache()
     assert prefill_teacher(cfg, None, sfnet, items, "cpu", teacher, cache, batch_size=2) == 0
     assert len(teacher.flows) == 2 and not cache.poses and "cached as the steps come" in caplog.text
-    monkeypatch.setattr(training.networks, "cache_room", lambda device: room)
-    assert prefill_teacher(cfg, None, sfnet, items, "cpu", TeacherCache(), FlowPoseCache(), batch_size=2) == n
+    assert prefill_teacher(cfg, None, sfnet, items, "cpu", TeacherCache(room), FlowPoseCache(), batch_size=2) == n
 
 
 def test_gt_rotation_diagnostic_keeps_the_true_rotation_and_fits_the_translation():
