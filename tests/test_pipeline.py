@@ -266,9 +266,8 @@ def test_perturbed_true_poses_turn_by_the_error_and_refit_the_translation():
     with pytest.raises(ConfigError, match="gt_length_error"):
         load_config("configs/tiny.yaml", ["pose.source=gt", "pose.gt_length_error=-0.1"])
 
-def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
-    """The stage-3 teacher cache gives, for a sample seen before, exactly SF-Net's flow of it (and
-    runs SF-Net only for batches with a sample it has not seen)."""
+def _teacher_setup(tiny_set, tmp_path):
+    """tiny's config, the warp ops, an untrained SF-Net (seed 0) and the training set with its seeds."""
     from configs import load_config
 
     cfg = load_config("configs/tiny.yaml", [f"data.root={tiny_set}", f"data.cache_dir={tmp_path / 'c'}"])
@@ -276,8 +275,13 @@ def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
     ds = train.build_dataset(cfg, tiny_set, "train")
     ds = train.WithSeeds(ds, train.compute_seeds(cfg, ds, tiny_set, rt))
     torch.manual_seed(0)
-    sfnet = train.build_sfnet(cfg).eval()
-    ops = train.kernels.ops("warp")
+    return cfg, train.kernels.ops("warp"), train.build_sfnet(cfg).eval(), ds
+
+
+def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
+    """The stage-3 teacher cache gives, for a sample seen before, exactly SF-Net's flow of it (and
+    runs SF-Net only for batches with a sample it has not seen)."""
+    cfg, ops, sfnet, ds = _teacher_setup(tiny_set, tmp_path)
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
     want, _ = train.teacher_flows(cfg, ops, sfnet, batch)
     cache = train.TeacherCache()
@@ -297,15 +301,7 @@ def test_teacher_cache_returns_the_teachers_flows(tiny_set, tmp_path):
 def test_teacher_cache_holds_no_more_than_its_room(tiny_set, tmp_path, caplog):
     """A teacher cache with room for one sample keeps the first, warns once, and for the others runs
     SF-Net again and returns its flows as they are."""
-    from configs import load_config
-
-    cfg = load_config("configs/tiny.yaml", [f"data.root={tiny_set}", f"data.cache_dir={tmp_path / 'c'}"])
-    rt = train.Runtime("cpu", single=True)
-    ds = train.build_dataset(cfg, tiny_set, "train")
-    ds = train.WithSeeds(ds, train.compute_seeds(cfg, ds, tiny_set, rt))
-    torch.manual_seed(0)
-    sfnet = train.build_sfnet(cfg).eval()
-    ops = train.kernels.ops("warp")
+    cfg, ops, sfnet, ds = _teacher_setup(tiny_set, tmp_path)
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3)))
     want, _ = train.teacher_flows(cfg, ops, sfnet, batch)
     one = sum(f[0].nelement() * f.element_size() for f in want)
