@@ -36,8 +36,9 @@ from training.checkpoint import (CheckpointError, atomic_save, atomic_write, ato
                                  remove_stale_temporaries)
 from training.datasets import default_cache_dir, to_device
 from training.loop import Stage, infinite_batches, make_loader
-from training.networks import (TeacherCache, build_depth_pose, build_sfnet, full_res_depths, sfnet_flows,
-                               source_poses, stage3_poses, teacher_flows, true_poses)
+from training.caches import TeacherCache
+from training.networks import (build_depth_pose, build_sfnet, full_res_depths, sfnet_flows, source_poses, stage3_poses,
+                               teacher_flows, true_poses)
 from training.run_folder import run_meta
 from training.stages import vis_depth as _vis_depth
 from training.stages import vis_flow as _vis_flow

@@ -75,7 +75,7 @@ def flip_batch(batch: dict, flows: list[torch.Tensor] | None, valid: list[torch.
     K[:, 0, 2] = torch.where(m, (W - 1) - K[:, 0, 2], K[:, 0, 2])
     K[:, 0, 1] = torch.where(m, -K[:, 0, 1], K[:, 0, 1])
     out["K"] = K
-    out["flipped"] = drawn  # (B,) bool on the host: which samples are mirrored (training.networks.FlowPoseCache)
+    out["flipped"] = drawn  # (B,) bool on the host: which samples are mirrored (training.caches.FlowPoseCache)
     if "T_src_tgt" in batch:
         M = torch.ones(4, dtype=K.dtype, device=K.device)
         M[0] = -1

@@ -15,9 +15,9 @@ from models.losses import depth_pose_loss, depth_variation, pose_distance, sfnet
 from models.flow_pose import flow_rotation
 from training.datasets import to_device
 from training.loop import Stage, infinite_batches, make_loader, unwrap
-from training.networks import (FlowPoseCache, TeacherCache, build_depth_pose, build_sfnet, flow_loss_mask,
-                               full_res_depths, prefill_teacher, seeded_pairs, sfnet_flows, source_poses, stage3_poses,
-                               teacher_flows)
+from training.caches import FlowPoseCache, TeacherCache, prefill_teacher
+from training.networks import (build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths, seeded_pairs, sfnet_flows,
+                               source_poses, stage3_poses, teacher_flows)
 
 log = logging.getLogger(__name__)
 

@@ -94,7 +94,8 @@ def test_flow_pose_cache_gives_the_fit_of_each_sample_and_orientation_once():
     flows (mirrored by flip_batch, K with them), and a sample's fit runs once per orientation."""
     from configs import load_config
     from models.augment import flip_batch
-    from training.networks import FlowPoseCache, stage3_poses
+    from training.caches import FlowPoseCache
+    from training.networks import stage3_poses
 
     depth, K, T, flow = _case(B=3, seed=4)
     cfg = load_config("configs/tiny.yaml", ["pose.source=flow"])
@@ -122,7 +123,8 @@ def test_cached_depth_length_equals_the_whole_fit_and_flow_length_keeps_the_dire
     direction and rotation kept), leaves a zero translation zero and refuses a wrong shape."""
     from configs import load_config
     from models.flow_pose import flow_length
-    from training.networks import FlowPoseCache, stage3_poses
+    from training.caches import FlowPoseCache
+    from training.networks import stage3_poses
 
     depth, K, T, flow = _case(B=3, seed=5)
     cfg = load_config("configs/tiny.yaml", ["pose.source=flow", "pose.flow_length=depth"])
@@ -153,10 +155,11 @@ def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_th
     cache flow_pose of each flow and of its mirror (flip_batch's flow and K), a step after it fits
     nothing, and the global RNG is where it was (the steps draw what they drew without it). Where the
     flows would not fit in the device's room it warns and fills nothing beyond its first batch."""
-    import training.networks
+    import training.caches
     from configs import load_config
     from models.augment import flip_batch
-    from training.networks import FlowPoseCache, TeacherCache, cache_room, prefill_teacher, stage3_poses
+    from training.caches import FlowPoseCache, TeacherCache, cache_room, prefill_teacher
+    from training.networks import stage3_poses
 
     n, S = 5, 2
     depth, K, T, flow_a = _case(B=n, seed=7)
@@ -194,7 +197,7 @@ def test_prefill_fills_both_caches_for_every_sample_and_orientation_and_keeps_th
 
     assert cache_room(torch.device("cpu")) > 2 ** 30
     room = n * S * flows[0, 0].nelement() * flows.element_size()  # all the flows
-    monkeypatch.setattr(training.networks, "cache_room", lambda device: room - 1)  # one byte short
+    monkeypatch.setattr(training.caches, "cache_room", lambda device: room - 1)  # one byte short
     teacher, cache = TeacherCache(), FlowPoseCache()
     assert prefill_teacher(cfg, None, sfnet, items, "cpu", teacher, cache, batch_size=2) == 0
     assert len(teacher.flows) == 2 and not cache.poses and "cached as the steps come" in caplog.text
