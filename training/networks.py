@@ -255,7 +255,8 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     fit); the truth (``pose.source: gt``, a diagnostic); the true rotation with the teacher flow's
     translation given it (``pose.source: gt_rotation``, a diagnostic); with ``pose.refine`` > 0 the
     net's or the flow's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
-    (models/pose_solver.py). A pose from the flow is a constant for
+    (models/pose_solver.py); with ``pose.photo_refine`` > 0 the rotation that aligns the images given
+    ``depth`` (models/photo_pose.py) with the teacher flow's translation given it. A pose from the flow is a constant for
     the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
@@ -295,6 +296,16 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
                 if cfg.pose.source == "flow"
                 else [T.detach() for T in poses])
+    if cfg.pose.photo_refine > 0:
+        # The rotation from aligning the images given the depth (models/photo_pose.py); the translation
+        # from the teacher flow given that rotation, its length given the depth (the whole aligned pose
+        # made the depth worse: RESULTS.md).
+        from models.photo_pose import photo_refine
+
+        init = [photo_refine(T, depth, batch["K"], batch["image_tgt"], batch["images_src"][:, s], cfg.pose.photo_refine)
+                for s, T in enumerate(init)]
+        init = [flow_length(f, batch["K"], depth, flow_pose(f, batch["K"], rotation=T[:, :3, :3].to(f.dtype)))
+                for f, T in zip(flows, init)]
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]
