@@ -2,7 +2,7 @@
 matches the target given the target's depth.
 
 For target pixels p with depth d(p), X = d K^-1 [p, 1], X_s = R X + t and q = pi(K X_s); the residual is
-r = I_src(q) - I_tgt(p) per channel. Gauss-Newton (Levenberg-damped, Huber-weighted) on a left
+r = I_src(q) - I_tgt(p). Gauss-Newton (Levenberg-damped, Huber-weighted) on a left
 increment exp(delta) T, delta = (w, v): dX_s/d(w, v) = [-[X_s]_x, I], dq/dX_s = (K[:2] - q e_3^T) / z_s,
 and dI_src/dq the source's central-difference gradient sampled at q; on the grey images (the
 mean of the channels), every ``stride``-th pixel. Coarse to fine: the images are
@@ -94,27 +94,25 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
     has_depth = d[:, 0] > 0
     eye = torch.eye(6, dtype=dt, device=T.device)
     for sigma in sigmas:
-        It = _blur(image_tgt.to(dt).mean(1, keepdim=True), sigma)[..., ::stride, ::stride].reshape(B, 1, -1)
+        It = _blur(image_tgt.to(dt).mean(1, keepdim=True), sigma)[..., ::stride, ::stride].reshape(B, -1)
         Is = _blur(image_src.to(dt).mean(1, keepdim=True), sigma)
         gx, gy = _gradients(Is)
-        stacked = torch.cat([Is, gx, gy], 1)
-        C = 1
+        stacked = torch.cat([Is, gx, gy], 1)  # sampled together: the grey source and its gradients
         for _ in range(iters):
             Xs = T[:, :3, :3] @ X + T[:, :3, 3:]
             z = Xs[:, 2]
             q = (K[:, :2] @ Xs) / z.clamp_min(1e-3)[:, None]
             ok = has_depth & (z > 1e-3) & (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
-            s = _sample(stacked, q, H, W)
-            r = s[:, :C] - It  # (B, C, P)
-            g = torch.stack([s[:, C:2 * C], s[:, 2 * C:]], -1)  # (B, C, P, 2)
+            s = _sample(stacked, q, H, W)  # (B, 3, P)
+            r = s[:, 0] - It  # (B, P)
             # dq/dX_s (B, P, 2, 3) = (K[:2] - q e3^T) / z; dX_s/d(w, v) (B, P, 3, 6) = [-[X_s]_x, I]
             dq = (K[:, None, :2, :] - q.transpose(1, 2)[..., None] * K[:, None, 2:3, :]) / z.clamp_min(1e-3)[..., None, None]
             Xt = Xs.transpose(1, 2)
             dX = torch.cat([-skew(Xt), torch.eye(3, dtype=dt, device=T.device).expand(*Xt.shape[:2], 3, 3)], -1)
-            J = torch.einsum("bcpk,bpkj->bcpj", g, dq @ dX)  # (B, C, P, 6)
-            w = (huber / r.abs().clamp_min(1e-12)).clamp(max=1) * ok[:, None]
-            Hn = torch.einsum("bcpi,bcp,bcpj->bij", J, w, J)
-            gn = torch.einsum("bcpi,bcp,bcp->bi", J, w, r)
+            J = torch.einsum("bpk,bpkj->bpj", s[:, 1:].transpose(1, 2), dq @ dX)  # (B, P, 6)
+            w = (huber / r.abs().clamp_min(1e-12)).clamp(max=1) * ok
+            Hn = torch.einsum("bpi,bp,bpj->bij", J, w, J)
+            gn = torch.einsum("bpi,bp,bp->bi", J, w, r)
             lam = damping * Hn.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
             delta = -torch.linalg.solve(Hn + lam[:, None, None] * eye, gn[..., None])[..., 0]
             delta = torch.where((ok.sum(1) >= min_points)[:, None], delta, torch.zeros_like(delta))
