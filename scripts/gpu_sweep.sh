@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # A sweep of train.py configurations on one GPU (scripts/sweep.py). Warp comes from the wheel's two
 # parts, /tmp/wp/part0 on the machine and .wpx2/part1 beside the project, unpacked into /tmp/site. Runs live
-# in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep.
+# in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep. Each
+# shared SF-Net comes back as $OUT/NAME.tar as soon as it is trained; copied into .sfnets/ here and carried
+# (`carry: [".wpx2", ".sfnets"]`), it spares a fresh machine (the last one taken back) its training.
 #   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] [ONLY=NAME,NAME] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail
+SECONDS=0
 jobs=${1:?jobs file}; par=${2:-8}; budget=${3:-420}
 [ -d /tmp/site/warp ] || { mkdir -p /tmp/site && cat /tmp/wp/part0 .wpx2/part1 | xz -dc | tar -x -C /tmp/site; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MOVINGINDOOR_CACHE=/tmp/mi_cache OMP_NUM_THREADS=2
@@ -20,9 +23,10 @@ if [ -n "${CEILING:-}" ]; then  # DepthNet's supervised ceiling (scripts/depth_c
   timeout $(( ${DEADLINE:-550} - 20 )) python3 scripts/depth_ceiling.py --variants "$CEILING" --parallel 4 --out "$OUT" \
     > "$OUT/depth_ceiling.log" 2>&1 &
 fi
-# DEADLINE: seconds after which the sweep stops (its runs are killed with the call; the next call with the
-# same jobs file resumes them from their checkpoints).
-timeout "${DEADLINE:-550}" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"}
+# DEADLINE: seconds from this script's start after which the sweep stops (its runs are killed with the call;
+# the next call with the same jobs file resumes them from their checkpoints). Leave the call ~30 s beyond it.
+imports=(); [ -d .sfnets ] && imports=(--import .sfnets)
+timeout $(( ${DEADLINE:-550} - SECONDS )) python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"} "${imports[@]}"
 wait
 tail -n 20 "$OUT/depth_ceiling.log" 2>/dev/null
 tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */filter.json 2>/dev/null) 2>/dev/null

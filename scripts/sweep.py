@@ -10,7 +10,11 @@ one) into its own run folder, so jobs that differ only in stage 3 share one stag
 A job whose ``metrics.json`` exists is not run again; one that was cut off (its folder holds a
 ``config.yaml``) resumes from its last checkpoint. No new job starts after ``--budget-s``
 seconds; the table covers what finished. ``--out`` receives ``sweep.json`` (every run's metrics and
-arguments) and ``sweep.md`` (the table).
+arguments) and ``sweep.md`` (the table), and, as soon as a job that others share finishes, ``NAME.tar``:
+its stage1.pt without the optimizer state (which a finished stage never uses) and its filter.json.
+``--import DIR`` unpacks such ``DIR/NAME.tar`` files into the run folders first and counts those jobs as
+done, so a sweep on a fresh machine (a GPU machine taken back mid-call) starts from the SF-Nets an earlier
+call brought back.
 """
 from __future__ import annotations
 
@@ -20,6 +24,8 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tarfile
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -42,6 +48,33 @@ def read_jobs(path: Path) -> list[tuple[str, str, list[str]]]:
             raise SystemExit(f"error: {path}:{ln}: job {name} shares {share!r}, which no earlier line defines")
         jobs.append((name, share, args))
     return jobs
+
+
+def export_sfnet(run: Path, dest: Path) -> None:
+    """``dest`` (a .tar): ``run``'s stage1.pt without its optimizer state, and its filter.json."""
+    import torch
+
+    ckpt = torch.load(run / "stage1.pt", map_location="cpu", weights_only=True)
+    ckpt.pop("optimizer", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        torch.save(ckpt, Path(tmp) / "stage1.pt")
+        part = dest.with_name(dest.name + ".part")
+        with tarfile.open(part, "w") as tar:
+            tar.add(Path(tmp) / "stage1.pt", "stage1.pt")
+            if (run / "filter.json").exists():
+                tar.add(run / "filter.json", "filter.json")
+        part.replace(dest)
+
+
+def import_sfnet(src: Path, run: Path) -> None:
+    """Unpack an :func:`export_sfnet` file into the run folder ``run`` and mark the job done."""
+    with tarfile.open(src) as tar:
+        names = tar.getnames()
+        if "stage1.pt" not in names or not set(names) <= {"stage1.pt", "filter.json"}:
+            raise SystemExit(f"error: --import {src}: expected stage1.pt [and filter.json], got {names}")
+        run.mkdir(parents=True, exist_ok=True)
+        tar.extractall(run, filter="data")
+    (run / ".done").touch()
 
 
 def row(name: str, m: dict) -> dict:
@@ -72,13 +105,21 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=0.0, help="start no job after this many seconds (0 = no limit)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma-separated job names (and what they share) to run")
+    ap.add_argument("--import", dest="imports", type=Path, default=None,
+                    help="a folder of NAME.tar files an earlier --out received: those SF-Nets are not trained again")
     a = ap.parse_args(argv)
     jobs = read_jobs(a.jobs)
+    shared = {share for _, share, _ in jobs if share != "-"}  # of the whole file: --only may name one alone
     if a.only:
         want = set(a.only.split(","))
         share = {j[1] for j in jobs if j[0] in want}
         jobs = [j for j in jobs if j[0] in want or j[0] in share]
     a.runs.mkdir(parents=True, exist_ok=True)
+    for name in sorted(shared & {j[0] for j in jobs}):
+        src = a.imports / f"{name}.tar" if a.imports else None
+        if src and src.exists() and not (a.runs / name / ".done").exists():
+            import_sfnet(src, a.runs / name)
+            print(f"{name}: stage1.pt and filter.json from {src}", flush=True)
     t0 = time.time()
     done = {name: threading.Event() for name, _, _ in jobs}
     status = {}
@@ -132,6 +173,9 @@ def main(argv=None) -> int:
             status[name] = f"rc {rc}, {time.time() - t:.0f} s"
             if rc == 0:
                 (out / ".done").touch()
+                if name in shared and a.out and (out / "stage1.pt").exists():
+                    a.out.mkdir(parents=True, exist_ok=True)
+                    export_sfnet(out, a.out / f"{name}.tar")
             print(f"[{time.time() - t0:6.0f} s] {name}: {status[name]}", flush=True)
             summary()
         finally:

@@ -15,11 +15,15 @@ SWEEPS = sorted((ROOT / "scripts" / "sweeps").glob("*.txt"))
 CEILING = ROOT / "scripts" / "sweeps" / "depth_ceiling.txt"  # NAME ARGS... (no SHARE column)
 
 
-def _read_jobs():
+def _sweep_module():
     spec = importlib.util.spec_from_file_location("sweep", ROOT / "scripts" / "sweep.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.read_jobs
+    return mod
+
+
+def _read_jobs():
+    return _sweep_module().read_jobs
 
 
 def _config_args(args: list[str]) -> tuple[list[str], list[str]]:
@@ -55,3 +59,40 @@ def test_a_bad_job_is_caught(tmp_path):
     name, _, args = _read_jobs()(bad)[0]
     with pytest.raises(Exception, match="no_such_key"):
         load_config(*_config_args(args))
+
+
+def test_a_shared_sfnet_travels_without_its_optimizer(tmp_path):
+    """export_sfnet keeps stage1.pt's weights and everything else but the optimizer state, and the
+    filter; --import puts them into the run folder of the job others share and counts it done, so
+    the sweep does not train it again (its dependants copy it as from a job of the same call)."""
+    import json
+
+    import torch
+
+    sweep = _sweep_module()
+    src = tmp_path / "src"
+    src.mkdir()
+    w = torch.randn(5, 3)
+    torch.save({"models": {"sfnet": {"w": w}}, "optimizer": {"state": {0: torch.ones(4)}}, "step": 7, "done": True},
+               src / "stage1.pt")
+    (src / "filter.json").write_text(json.dumps({"dropped": ["a"]}))
+    out = tmp_path / "out"
+    out.mkdir()
+    sweep.export_sfnet(src, out / "sf.tar")
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("sf - --config configs/quick.yaml\nchild sf --config configs/quick.yaml\n")
+    runs = tmp_path / "runs"
+    (runs / "child").mkdir(parents=True)
+    (runs / "child" / ".done").touch()  # finished before: nothing is trained here
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--import", str(out)]) == 0
+    ck = torch.load(runs / "sf" / "stage1.pt", weights_only=True)
+    assert "optimizer" not in ck and ck["step"] == 7 and ck["done"]
+    torch.testing.assert_close(ck["models"]["sfnet"]["w"], w, rtol=0, atol=0)
+    assert json.loads((runs / "sf" / "filter.json").read_text()) == {"dropped": ["a"]}
+    assert (runs / "sf" / ".done").exists()
+    import tarfile
+
+    with tarfile.open(tmp_path / "bad.tar", "w") as tar:
+        tar.add(src / "filter.json", "config.yaml")
+    with pytest.raises(SystemExit, match="expected stage1.pt"):
+        sweep.import_sfnet(tmp_path / "bad.tar", tmp_path / "elsewhere")

@@ -15,7 +15,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from cli import UserError
 from configs import Config, ConfigError, to_dict
-from training.checkpoint import atomic_save, load_checkpoint, remove_stale_temporaries
+from training.checkpoint import CheckpointError, atomic_save, load_checkpoint, remove_stale_temporaries
 from training.datasets import to_device
 from training.run_folder import MetricsLog
 from training.runtime import Runtime
@@ -149,8 +149,13 @@ class Stage:
         ckpt = load_checkpoint(self.path, self.cfg)
         for k, m in self.models.items():
             unwrap(m).load_state_dict(ckpt["models"][k])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
         self.step, self.done = int(ckpt["step"]), bool(ckpt["done"])
+        if "optimizer" in ckpt:  # a finished stage never steps again: its weights alone may travel
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+        elif not self.done:
+            raise CheckpointError(f"checkpoint {self.path} holds no optimizer state, which only a finished stage may "
+                                  f"omit, and {self.name} stopped at step {self.step} of {self.scfg.steps}; "
+                                  "use an intact copy or start a new --out folder")
         self.set_lr()
         torch.set_rng_state(ckpt["rng"])
         if self.ema is not None and not self.done:

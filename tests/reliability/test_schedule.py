@@ -97,6 +97,33 @@ def test_killed_run_with_a_warmup_resumes_to_the_same_weights(tmp_path):
             torch.testing.assert_close(resumed[k].state_dict()[n], v, rtol=0, atol=0, msg=f"{k}.{n}")
 
 
+def test_finished_stage_resumes_from_its_weights_alone(tmp_path):
+    """A finished stage's checkpoint without its optimizer state (what scripts/gpu_sweep.sh brings
+    back of an SF-Net) resumes as done to the trained weights; a cut-off one without it is refused
+    by name."""
+    from training.checkpoint import CheckpointError
+
+    def strip(path):
+        ckpt = torch.load(path, weights_only=True)
+        assert "optimizer" in ckpt
+        del ckpt["optimizer"]
+        torch.save(ckpt, path)
+        return ckpt
+
+    _, trained, _ = _run(tmp_path / "r", steps=6, ckpt_every=2)
+    assert strip(tmp_path / "r" / "stageX.pt")["done"]
+    stage, resumed, used = _run(tmp_path / "r", steps=6, ckpt_every=2)
+    assert stage.done and stage.step == 6 and used == []
+    for k in trained:
+        for n, v in trained[k].state_dict().items():
+            torch.testing.assert_close(resumed[k].state_dict()[n], v, rtol=0, atol=0, msg=f"{k}.{n}")
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path / "cut", steps=6, ckpt_every=2, stop_at=3)
+    assert not strip(tmp_path / "cut" / "stageX.pt")["done"]
+    with pytest.raises(CheckpointError, match=r"stageX\.pt holds no optimizer state.*stopped at step 2 of 6"):
+        _run(tmp_path / "cut", steps=6, ckpt_every=2)
+
+
 def test_warmup_of_an_unknown_model_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"warmup names \['depth'\].*stage's models \['a', 'b'\]"):
         train.Stage("stageX", _models(), StageConfig(), tmp_path, Config(), train.Runtime("cpu"), warmup={"depth": 5})
