@@ -199,6 +199,9 @@ def _checked(cfg: Config) -> Config:
         raise ConfigError(f"pose.translation: flow takes PoseNet's rotation and the flow's translation; it needs "
                           f"pose.source net and pose.refine 0, got pose.source {cfg.pose.source} and pose.refine "
                           f"{cfg.pose.refine}")
+    if cfg.pose.photo_keep != "rotation" and cfg.pose.photo_refine == 0:
+        raise ConfigError(f"pose.photo_keep: {cfg.pose.photo_keep} chooses what pose.photo_refine keeps; it needs "
+                          f"pose.photo_refine > 0, got {cfg.pose.photo_refine}")
     if cfg.pose.photo_refine > 0 and cfg.pose.source != "flow":
         raise ConfigError(f"pose.photo_refine: {cfg.pose.photo_refine} refines the flow's pose by image alignment; it "
                           f"needs pose.source flow, got pose.source {cfg.pose.source}")

@@ -74,6 +74,8 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
         damping: Levenberg's damping, a multiple of the mean diagonal of the normal matrix.
         stride: every ``stride``-th pixel in x and y is aligned.
         min_points: a pair with fewer usable pixels keeps its pose.
+        A pair whose final Huber cost (the finest level, on the pixels both poses see) is above its
+        starting pose's keeps the starting pose.
     Returns:
         (B, 4, 4) in T's dtype.
     """
@@ -85,6 +87,8 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
     _check("image_tgt", image_tgt, (B, None, H, W), T)
     _check("image_src", image_src, tuple(image_tgt.shape), T)
     dt, out_dtype = torch.float32, T.dtype
+    if not sigmas or iters <= 0:
+        return T.clone()
     T, depth, K = T.to(dt).clone(), depth.to(dt), K.to(dt)
     ys, xs = torch.meshgrid(torch.arange(H, dtype=dt, device=T.device), torch.arange(W, dtype=dt, device=T.device),
                             indexing="ij")
@@ -93,16 +97,28 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
     X = (torch.linalg.inv(K) @ pix) * d  # (B, 3, P)
     has_depth = d[:, 0] > 0
     eye = torch.eye(6, dtype=dt, device=T.device)
+
+    def project(T):
+        Xs = T[:, :3, :3] @ X + T[:, :3, 3:]
+        z = Xs[:, 2]
+        q = (K[:, :2] @ Xs) / z.clamp_min(1e-3)[:, None]
+        ok = has_depth & (z > 1e-3) & (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
+        return Xs, z, q, ok
+
+    def cost(T, It, Is):
+        """Per pair: the Huber cost of the residual of every pixel, and which pixels count."""
+        _, _, q, ok = project(T)
+        a = (_sample(Is, q, H, W)[:, 0] - It).abs()
+        return torch.where(a <= huber, a * a / 2, huber * (a - huber / 2)), ok
+
+    start = T.clone()
     for sigma in sigmas:
         It = _blur(image_tgt.to(dt).mean(1, keepdim=True), sigma)[..., ::stride, ::stride].reshape(B, -1)
         Is = _blur(image_src.to(dt).mean(1, keepdim=True), sigma)
         gx, gy = _gradients(Is)
         stacked = torch.cat([Is, gx, gy], 1)  # sampled together: the grey source and its gradients
         for _ in range(iters):
-            Xs = T[:, :3, :3] @ X + T[:, :3, 3:]
-            z = Xs[:, 2]
-            q = (K[:, :2] @ Xs) / z.clamp_min(1e-3)[:, None]
-            ok = has_depth & (z > 1e-3) & (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
+            Xs, z, q, ok = project(T)
             s = _sample(stacked, q, H, W)  # (B, 3, P)
             r = s[:, 0] - It  # (B, P)
             # dq/dX_s (B, P, 2, 3) = (K[:2] - q e3^T) / z; dX_s/d(w, v) (B, P, 3, 6) = [-[X_s]_x, I]
@@ -119,4 +135,10 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
             dR = axis_angle_to_matrix(delta[:, :3])
             T[:, :3, :3] = dR @ T[:, :3, :3]
             T[:, :3, 3] = (dR @ T[:, :3, 3:])[..., 0] + delta[:, 3:]
+    # A pair whose alignment did not lower the finest level's cost (on the pixels both poses see) keeps
+    # its starting pose: Gauss-Newton can wander off where the images hold too little texture.
+    (c0, ok0), (c1, ok1) = cost(start, It, Is), cost(T, It, Is)
+    both = (ok0 & ok1).to(dt)
+    worse = (c1 * both).sum(1) > (c0 * both).sum(1)
+    T = torch.where(worse[:, None, None], start, T)
     return T.to(out_dtype)

@@ -297,15 +297,16 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
                 if cfg.pose.source == "flow"
                 else [T.detach() for T in poses])
     if cfg.pose.photo_refine > 0:
-        # The rotation from aligning the images given the depth (models/photo_pose.py); the translation
-        # from the teacher flow given that rotation, its length given the depth (the whole aligned pose
-        # made the depth worse: RESULTS.md).
+        # The rotation (pose.photo_keep rotation) or the rotation and direction (direction) from aligning
+        # the images given the depth (models/photo_pose.py); the rest from the teacher flow, the length
+        # given the depth (the whole aligned pose, its length too, made the depth worse: RESULTS.md).
         from models.photo_pose import photo_refine
 
         init = [photo_refine(T, depth, batch["K"], batch["image_tgt"], batch["images_src"][:, s], cfg.pose.photo_refine)
                 for s, T in enumerate(init)]
-        init = [flow_length(f, batch["K"], depth, flow_pose(f, batch["K"], rotation=T[:, :3, :3].to(f.dtype)))
-                for f, T in zip(flows, init)]
+        if cfg.pose.photo_keep == "rotation":
+            init = [flow_pose(f, batch["K"], rotation=T[:, :3, :3].to(f.dtype)) for f, T in zip(flows, init)]
+        init = [flow_length(f, batch["K"], depth, T.to(f.dtype)) for f, T in zip(flows, init)]
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]

@@ -97,6 +97,37 @@ def test_refuses_bad_input_by_name():
         photo_refine(T.long(), depth, K, tgt, src)
 
 
+def _huber_cost(T, depth, K, tgt, src, huber=0.02):
+    """Per pair: the summed Huber cost of the grey residual of the source warped by T's rigid flow (the
+    plain-torch references), on the pixels that stay in view, and that mask."""
+    from kernels.reference import bilinear_warp_ref
+
+    flow, valid = rigid_flow_ref(depth, K, T)
+    warped, inside = bilinear_warp_ref(src, flow)
+    a = (warped.mean(1) - tgt.mean(1)).abs()
+    return torch.where(a <= huber, a * a / 2, huber * (a - huber / 2)), (valid * inside)[:, 0] > 0
+
+
+def test_an_alignment_that_does_not_lower_the_cost_keeps_its_start():
+    """From the true pose, one step on images blurred by 3 px moves away and one unblurred step may not
+    come back: such pairs keep the true pose exactly, and every other ends at a cost (the plain-torch
+    warp's, on the pixels both poses see) no higher than the truth's. With another pair's source
+    (nothing to align) the same holds."""
+    src, tgt, depth, K, T = _case(B=4, seed=3)
+
+    def check(est, source):
+        kept = (est == T.float().double()).all(2).all(1)
+        (c0, ok0), (c1, ok1) = _huber_cost(T, depth, K, tgt, source), _huber_cost(est, depth, K, tgt, source)
+        both = ok0 & ok1
+        lower = (c1 * both).sum((1, 2)) <= (c0 * both).sum((1, 2)) * (1 + 1e-3)
+        assert (kept | lower).all(), (kept, lower)
+        return kept
+
+    kept = check(photo_refine(T, depth, K, tgt, src, iters=1, sigmas=(3.0, 0.0), stride=1), src)
+    assert kept.any() and not kept.all(), kept  # the guard acted on some pairs, not on every one
+    check(photo_refine(T, depth, K, tgt, src.roll(1, 0), stride=1, sigmas=(2.0, 0.0)), src.roll(1, 0))
+
+
 def test_stage3_refines_the_flows_pose_with_the_switch():
     """pose.photo_refine N: stage 3's rotation is photo_refine's of the flow's pose (its length given the
     depth) with N steps a level, the translation the flow's given that rotation with its length given
@@ -116,5 +147,17 @@ def test_stage3_refines_the_flows_pose_with_the_switch():
     R = photo_refine(flow_pose(flow, K, depth), depth, K, tgt, src, iters=4)[:, :3, :3]
     torch.testing.assert_close(got[0], flow_length(flow, K, depth, flow_pose(flow, K, rotation=R)), rtol=0, atol=1e-9)
     assert _errors(got[0], T)[0].mean() < _errors(flow_pose(flow, K, depth), T)[0].mean()
+    # pose.photo_keep direction: the aligned rotation and direction, the length fitted to the flow given the depth
+    cfg = load_config("configs/tiny.yaml", ["pose.source=flow", "pose.flow_length=depth", "pose.photo_refine=4",
+                                            "pose.photo_keep=direction"])
+    kept, _ = stage3_poses(cfg, posenet, batch, [flow], depth, FlowPoseCache())
+    aligned = photo_refine(flow_pose(flow, K, depth), depth, K, tgt, src, iters=4)
+    torch.testing.assert_close(kept[0], flow_length(flow, K, depth, aligned), rtol=0, atol=1e-9)
+    torch.testing.assert_close(kept[0][:, :3, :3], aligned[:, :3, :3], rtol=0, atol=1e-12)
+    cos = torch.nn.functional.cosine_similarity(kept[0][:, :3, 3], aligned[:, :3, 3], dim=1)
+    torch.testing.assert_close(cos, torch.ones_like(cos), rtol=0, atol=1e-12)
+    assert _errors(kept[0], T)[1].mean() < _errors(got[0], T)[1].mean()  # the images' direction beats the flow's
     with pytest.raises(ConfigError, match="pose.photo_refine"):
         load_config("configs/tiny.yaml", ["pose.photo_refine=2"])
+    with pytest.raises(ConfigError, match="pose.photo_keep"):
+        load_config("configs/tiny.yaml", ["pose.source=flow", "pose.photo_keep=direction"])
