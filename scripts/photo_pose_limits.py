@@ -1,4 +1,4 @@
-"""What the flow and the images each fix of a pair's pose (RESULTS.md, "The rotation from the images").
+"""What the flow and the images each fix of a pair's pose (RESULTS.md, "The pose from the images").
 
 On the translating training pairs of a synthetic set: the pose models/flow_pose.py fits to a flow (OpenCV's
 DIS, or a run's SF-Net with ``--run``; the length given the true depth), the direction that flow fixes given
