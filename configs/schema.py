@@ -76,7 +76,7 @@ class PoseConfig:
     source: str = "net"  # net: PoseNet's pose | flow: the pose the teacher flow implies by geometry (models/flow_pose.py) | gt: the true pose (a diagnostic; needs poses and depth) | gt_rotation: the true rotation with the translation the teacher flow implies given it (a diagnostic)
     flow_length: str = "parallax"  # pose.source flow: the translation's length from the parallax (no depth) | depth: fitted given DepthNet's depth
     refine: int = 0  # Gauss-Newton steps that fit the pose (PoseNet's or the flow's) to the teacher flow given the depth (0 = off)
-    photo_refine: int = 0  # pose.source flow: Gauss-Newton steps per blur level that align the source image onto the target given DepthNet's depth, from the flow's pose; the rotation kept, the translation refit to the teacher flow given it, its length given the depth (models/photo_pose.py; 0 = off)
+    photo_refine: int = 0  # pose.source flow: Gauss-Newton steps per blur level that align the source image onto the target given DepthNet's depth, from the flow's pose; what is kept of it: pose.photo_keep (models/photo_pose.py; 0 = off)
     photo_keep: str = "rotation"  # pose.photo_refine keeps of the aligned pose: rotation (the translation refit to the teacher flow given it) | direction (the rotation and the translation's direction; the length fitted to the flow given the depth)
     refine_dof: str = "all"  # pose.refine fits: all (rotation and translation) | translation (the rotation kept)
     gt_error_deg: float = 0.0  # pose.source gt: each (sample, source) pose turned by this many degrees about a fixed random axis, its translation refit to the true rigid flow given the true depth (a diagnostic: how good a pose the depth needs)

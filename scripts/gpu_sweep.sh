@@ -26,7 +26,8 @@ fi
 # DEADLINE: seconds from this script's start after which the sweep stops (its runs are killed with the call;
 # the next call with the same jobs file resumes them from their checkpoints). Leave the call ~30 s beyond it.
 imports=(); [ -d .sfnets ] && imports=(--import .sfnets)
-timeout $(( ${DEADLINE:-550} - SECONDS )) python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"} "${imports[@]}"
+left=$(( ${DEADLINE:-550} - SECONDS )); [ "$left" -gt 0 ] || left=1  # timeout 0 would mean none
+timeout "$left" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"} "${imports[@]}"
 wait
 tail -n 20 "$OUT/depth_ceiling.log" 2>/dev/null
 tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */filter.json 2>/dev/null) 2>/dev/null
