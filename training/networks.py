@@ -255,8 +255,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     fit); the truth (``pose.source: gt``, a diagnostic); the true rotation with the teacher flow's
     translation given it (``pose.source: gt_rotation``, a diagnostic); with ``pose.refine`` > 0 the
     net's or the flow's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
-    (models/pose_solver.py); with ``pose.photo_refine`` > 0 the rotation that aligns the images given
-    ``depth`` (models/photo_pose.py) with the teacher flow's translation given it. A pose from the flow is a constant for
+    (models/pose_solver.py); with ``pose.photo_refine`` > 0 the rotation (``pose.photo_keep``: rotation)
+    or the rotation and direction (direction) that align the images given ``depth`` (models/photo_pose.py),
+    the rest from the teacher flow, the length given ``depth``. A pose from the flow is a constant for
     the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
