@@ -205,6 +205,10 @@ def _checked(cfg: Config) -> Config:
     if cfg.pose.photo_refine > 0 and cfg.pose.source != "flow":
         raise ConfigError(f"pose.photo_refine: {cfg.pose.photo_refine} refines the flow's pose by image alignment; it "
                           f"needs pose.source flow, got pose.source {cfg.pose.source}")
+    if cfg.supervision == "photometric" and (cfg.pose.source == "flow" or cfg.pose.refine > 0):
+        raise ConfigError(f"pose.source: {cfg.pose.source} with pose.refine {cfg.pose.refine} takes or fits the pose "
+                          f"on the teacher flow, but supervision photometric has none; set pose.source net and "
+                          f"pose.refine 0 (configs/ablation/1_rgb_rposenet_nofilter.yaml does)")
     if cfg.pose.source == "gt_rotation" and (cfg.supervision == "photometric" or cfg.pose.refine > 0):
         raise ConfigError(f"pose.source: gt_rotation takes the translation from the teacher flow given the true "
                           f"rotation; it needs a flow supervision and pose.refine 0, got supervision "

@@ -65,11 +65,28 @@ def test_frozen_and_roundtrip():
     assert from_dict(Config, to_dict(cfg)) == cfg
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "ablation").glob("*.yaml")),
-                         ids=lambda p: p.name)
-def test_shipped_configs_load(path):
-    cfg = load_config([CONFIGS / "quick.yaml", path])
+@pytest.mark.parametrize("base", ["quick.yaml", "full.yaml"])
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")) + sorted((CONFIGS / "ablation").glob("*.yaml"))
+                         + sorted((CONFIGS / "diagnostic").glob("*.yaml")), ids=lambda p: p.name)
+def test_shipped_configs_load(base, path):
+    cfg = load_config([CONFIGS / base, path])
     assert isinstance(cfg, Config)
+
+
+def test_photometric_rows_take_posenets_pose():
+    """The photometric rows have no teacher flow to take a pose from: over quick.yaml's and full.yaml's
+    flow pose they pin PoseNet's, and a photometric config with the flow's pose is refused by name."""
+    for base in ("quick", "full"):
+        for row in ("1_rgb_rposenet_nofilter", "2_rgb_rposenet_filter"):
+            pose = load_config([CONFIGS / f"{base}.yaml", CONFIGS / "ablation" / f"{row}.yaml"]).pose
+            assert (pose.source, pose.refine, pose.photo_refine) == ("net", 0, 0)
+        assert load_config([CONFIGS / f"{base}.yaml", CONFIGS / "ablation" / "6_prop_fposenet_filter.yaml"]).pose.source == "flow"
+    full6 = load_config([CONFIGS / "full.yaml", CONFIGS / "ablation" / "6_prop_fposenet_filter.yaml"]).pose
+    assert (full6.flow_length, full6.photo_refine, full6.photo_keep) == ("depth", 3, "direction")
+    with pytest.raises(ConfigError, match=r"^pose\.source: flow with pose\.refine 0 .*supervision photometric has none"):
+        load_config(CONFIGS / "quick.yaml", ["supervision=photometric"])
+    with pytest.raises(ConfigError, match=r"^pose\.source: net with pose\.refine 2 .*supervision photometric"):
+        load_config(None, ["supervision=photometric", "pose.refine=2"])
 
 
 def test_ablation_rows_span_table2():

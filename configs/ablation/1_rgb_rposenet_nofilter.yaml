@@ -1,4 +1,5 @@
 # Table 2 row 1: DepthNet + R-PoseNet, photometric (RGB) supervision, no pure-rotation filter.
 supervision: photometric
-pose: {input: rgb}
+# No teacher flow, so PoseNet's own pose (the paper's), whatever pose the config below sets.
+pose: {input: rgb, source: net, flow_length: parallax, photo_refine: 0, photo_keep: rotation}
 filter: {enabled: false}
