@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .transforms import axis_angle_to_matrix, skew
+from .transforms import pose_vec_to_mat, projection_jacobian
 
 __all__ = ["photo_refine"]
 
@@ -103,11 +103,11 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
         z = Xs[:, 2]
         q = (K[:, :2] @ Xs) / z.clamp_min(1e-3)[:, None]
         ok = has_depth & (z > 1e-3) & (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
-        return Xs, z, q, ok
+        return Xs, q, ok
 
     def cost(T, It, Is):
         """Per pair: the Huber cost of the residual of every pixel, and which pixels count."""
-        _, _, q, ok = project(T)
+        _, q, ok = project(T)
         a = (_sample(Is, q, H, W)[:, 0] - It).abs()
         return torch.where(a <= huber, a * a / 2, huber * (a - huber / 2)), ok
 
@@ -118,23 +118,17 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
         gx, gy = _gradients(Is)
         stacked = torch.cat([Is, gx, gy], 1)  # sampled together: the grey source and its gradients
         for _ in range(iters):
-            Xs, z, q, ok = project(T)
+            Xs, q, ok = project(T)
             s = _sample(stacked, q, H, W)  # (B, 3, P)
             r = s[:, 0] - It  # (B, P)
-            # dq/dX_s (B, P, 2, 3) = (K[:2] - q e3^T) / z; dX_s/d(w, v) (B, P, 3, 6) = [-[X_s]_x, I]
-            dq = (K[:, None, :2, :] - q.transpose(1, 2)[..., None] * K[:, None, 2:3, :]) / z.clamp_min(1e-3)[..., None, None]
-            Xt = Xs.transpose(1, 2)
-            dX = torch.cat([-skew(Xt), torch.eye(3, dtype=dt, device=T.device).expand(*Xt.shape[:2], 3, 3)], -1)
-            J = torch.einsum("bpk,bpkj->bpj", s[:, 1:].transpose(1, 2), dq @ dX)  # (B, P, 6)
+            J = torch.einsum("bpk,bpkj->bpj", s[:, 1:].transpose(1, 2), projection_jacobian(Xs.transpose(1, 2), K))  # (B, P, 6)
             w = (huber / r.abs().clamp_min(1e-12)).clamp(max=1) * ok
             Hn = torch.einsum("bpi,bp,bpj->bij", J, w, J)
             gn = torch.einsum("bpi,bp,bp->bi", J, w, r)
             lam = damping * Hn.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
             delta = -torch.linalg.solve(Hn + lam[:, None, None] * eye, gn[..., None])[..., 0]
             delta = torch.where((ok.sum(1) >= min_points)[:, None], delta, torch.zeros_like(delta))
-            dR = axis_angle_to_matrix(delta[:, :3])
-            T[:, :3, :3] = dR @ T[:, :3, :3]
-            T[:, :3, 3] = (dR @ T[:, :3, 3:])[..., 0] + delta[:, 3:]
+            T = pose_vec_to_mat(delta[:, :3], delta[:, 3:]) @ T
     # A pair whose alignment did not lower the finest level's cost (on the pixels both poses see) keeps
     # its starting pose: Gauss-Newton can wander off where the images hold too little texture.
     (c0, ok0), (c1, ok1) = cost(start, It, Is), cost(T, It, Is)

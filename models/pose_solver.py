@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-from .transforms import pose_vec_to_mat
+from .transforms import pose_vec_to_mat, projection_jacobian
 
 __all__ = ["solve_pose"]
 
@@ -82,19 +82,7 @@ def solve_pose(
         u = fx[:, None] * Xp[..., 0] / z + s[:, None] * Xp[..., 1] / z + cx[:, None]
         v = fy[:, None] * Xp[..., 1] / z + cy[:, None]
         r = torch.stack([u, v], -1) - target  # (B, N, 2)
-        # d(u, v)/dX' (B, N, 2, 3)
-        iz = 1 / z
-        zero = torch.zeros_like(z)
-        dpi = torch.stack([
-            torch.stack([fx[:, None] * iz, s[:, None] * iz, -(fx[:, None] * Xp[..., 0] + s[:, None] * Xp[..., 1]) * iz * iz], -1),
-            torch.stack([zero, fy[:, None] * iz, -fy[:, None] * Xp[..., 1] * iz * iz], -1),
-        ], -2)
-        # dX'/d(w, v) = [-[X']_x | I]  (B, N, 3, 6)
-        x0, x1, x2 = Xp.unbind(-1)
-        skew = torch.stack([torch.stack([zero, x2, -x1], -1), torch.stack([-x2, zero, x0], -1),
-                            torch.stack([x1, -x0, zero], -1)], -2)  # = -[X']_x
-        dX = torch.cat([skew, torch.eye(3, dtype=dt, device=depth.device).expand(B, X.shape[1], 3, 3)], -1)
-        J = dpi @ dX  # (B, N, 2, 6)
+        J = projection_jacobian(Xp, Kd)  # (B, N, 2, 6)
         if dof == "translation":
             J = J[..., 3:]
         elif dof == "rotation":

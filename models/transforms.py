@@ -11,7 +11,7 @@ import math
 import torch
 
 __all__ = ["skew", "axis_angle_to_matrix", "matrix_to_axis_angle", "pose_vec_to_mat", "mat_to_pose_vec",
-           "relative_pose_error"]
+           "projection_jacobian", "relative_pose_error"]
 
 # Below this angle (radians) the Rodrigues coefficients use their Taylor series: sin(t)/t and
 # (1 - cos t)/t^2 lose precision and their autograd gradients become 0/0 at t = 0. Series truncated
@@ -34,6 +34,17 @@ def skew(v: torch.Tensor) -> torch.Tensor:
     x, y, z = v.unbind(-1)
     o = torch.zeros_like(x)
     return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
+
+
+def projection_jacobian(Xs: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """d q / d(w, v) (B, N, 2, 6) of the pixels q = pi(K X') of camera points ``Xs`` (B, N, 3) under a left
+    increment X' <- exp([w, v]) X' at zero: dq/dX' [-[X']_x | I], dq/dX' = (K[:2] - q K[2]) / z for
+    intrinsics ``K`` (B, 3, 3) whose last row is [0, 0, 1]; z clamped at 1e-3 as the Gauss-Newton fits do."""
+    z = Xs[..., 2].clamp_min(1e-3)[..., None, None]
+    q = Xs @ K[:, :2, :].transpose(1, 2) / z[..., 0]  # (B, N, 2)
+    dq = (K[:, None, :2, :] - q[..., None] * K[:, None, 2:3, :]) / z  # (B, N, 2, 3)
+    eye = torch.eye(3, dtype=Xs.dtype, device=Xs.device).expand(*Xs.shape[:-1], 3, 3)
+    return dq @ torch.cat([-skew(Xs), eye], -1)
 
 
 def axis_angle_to_matrix(axisangle: torch.Tensor) -> torch.Tensor:

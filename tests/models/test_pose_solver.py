@@ -130,3 +130,25 @@ def test_stage3_translation_refine_keeps_posenet_rotation_differentiable():
     assert float(net[0][:, :3, 3].detach().abs().max()) == 0.0
     poses[0][:, :3, :3].sum().backward()
     assert angle.grad is not None and float(angle.grad.abs().sum()) > 0
+
+
+def test_projection_jacobian_matches_autograd_of_the_projection():
+    """models.transforms.projection_jacobian (both Gauss-Newton fits use it) against autograd's Jacobian
+    of q = pi(K exp([w, v]) X) at (w, v) = 0, with a skewed K and an odd number of points."""
+    from models.transforms import projection_jacobian
+
+    g = torch.Generator().manual_seed(3)
+    B, N = 2, 7
+    X = torch.rand(B, N, 3, generator=g, dtype=torch.float64) * torch.tensor([2.0, 2.0, 3.0], dtype=torch.float64) \
+        + torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)
+    K = torch.tensor([[[90.0, 1.5, 40.0], [0.0, 80.0, 30.0], [0.0, 0.0, 1.0]]], dtype=torch.float64).repeat(B, 1, 1)
+    K[1, 0, 0] = 70.0
+
+    def project(xi):  # xi (B, 6) -> q (B, N, 2)
+        T = pose_vec_to_mat(xi[:, :3], xi[:, 3:])
+        Xs = X @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+        return (Xs @ K[:, :2].transpose(1, 2)) / Xs[..., 2:]
+
+    full = torch.autograd.functional.jacobian(project, torch.zeros(B, 6, dtype=torch.float64))  # (B, N, 2, B, 6)
+    want = torch.stack([full[b, :, :, b] for b in range(B)])
+    torch.testing.assert_close(projection_jacobian(X, K), want, rtol=1e-9, atol=1e-9)
