@@ -8,8 +8,8 @@ loss: {flow_seed_radius: 8.0}
 depth: {coords: true}
 augment: {flip: true, color: 0.2}
 # Stage 3's losses on the flow's pose, its rotation and direction refined by aligning the images given
-# DepthNet's depth, the length fitted given it (RESULTS.md, "The image-aligned pose on medium"): on `medium`
-# AbsRel 0.120 / 0.127 and the pose 0.47-0.49 / 18-23 deg off, against the flow's pose 0.109 / 0.150
+# DepthNet's depth, the length fitted given it (RESULTS.md, "The ablation on the GPU"): on `medium` AbsRel
+# 0.125 +- 0.012 over ten draws and the pose 0.42-0.50 / 18-30 deg off, against the flow's pose 0.109 / 0.150
 # (52 deg) and PoseNet's 0.142 +- 0.009 (53-55 deg; constant 0.143). The photometric rows pin PoseNet's.
 pose: {base_channels: 16, source: flow, flow_length: depth, photo_refine: 3, photo_keep: direction}
 stage1: {steps: 4000, lr: 2.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
