@@ -112,6 +112,7 @@ class LossConfig:
     pose_distill: float = 1.0  # with pose.refine or pose.source flow: weight of PoseNet's L1 towards that pose (x 100)
     flow_to_pose: bool = True  # the flow term's gradient reaches PoseNet (false: the pose learns from the photometric term)
     teacher_fb: bool = False  # stage 3: the berHu term counts a pixel only where SF-Net's flow passes a forward-backward test with the reversed pair's flow (training/networks.forward_backward_mask)
+    teacher_in_view: bool = False  # stage 3: SF-Net's flow counts (berHu term, the flow's pose and its length) only where it is finite and takes the pixel within a quarter of the image's larger side of the source image (training/networks.teacher_in_view): its fill of a few seeds can throw a homography thousands of px off (no effect without an SF-Net teacher)
     flow_seed_radius: float = 0.0  # > 0: the berHu term counts only pixels within this many px of a seed (0 = everywhere)
     flow_seed_scope: str = "both"  # with flow_seed_radius: both (depth and pose learn near the seeds) | depth (the pose from every pixel)
     depth_pose_fit: str = "none"  # stage 3: the depth's berHu term uses the pose (PoseNet's or pose.source's) refit to the teacher flow given the full-resolution depth: none | rotation (a turn of the source camera) | length (the translation's length alone) | all (models/pose_solver.py, 2 Gauss-Newton steps), so a wrong pose bends the depth less

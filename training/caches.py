@@ -10,7 +10,7 @@ import os
 import torch
 
 from configs import Config
-from training.networks import flow_pose_fit, teacher_flows
+from training.networks import flow_pose_fit, teacher_flows, teacher_masks
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +45,8 @@ class TeacherCache:
             flows, valid = teacher_flows(cfg, ops, sfnet, batch)
             if flows is not None and cfg.supervision != "flow_gt" and keys is not None:
                 stacked = torch.stack(flows, 1)
-                masks = torch.stack(valid, 1) if valid is not None else None
-                size = self.sample_bytes(flows, valid)
+                masks = torch.stack(valid, 1) if valid is not None and cfg.loss.teacher_fb else None
+                size = self.sample_bytes(flows, valid if masks is not None else None)
                 room = self.room_on(stacked.device)
                 for b, k in enumerate(keys):
                     if k in self.flows:
@@ -63,8 +63,9 @@ class TeacherCache:
                     self.held += size
             return flows, valid
         stacked = torch.stack([self.flows[k] for k in keys])
+        flows = list(stacked.unbind(1))
         valid = list(torch.stack([self.valid[k] for k in keys]).unbind(1)) if cfg.loss.teacher_fb else None
-        return list(stacked.unbind(1)), valid
+        return flows, teacher_masks(cfg, flows, valid)  # with teacher_fb the kept masks hold it already
 
 
 class FlowPoseCache:
@@ -129,7 +130,8 @@ def prefill_teacher(cfg: Config, ops, sfnet, dataset, device, teacher: TeacherCa
             batch = to_device(batch, device)
             flows, valid = teacher(cfg, ops, sfnet, batch)
             if n == 0:
-                need, room = len(dataset) * teacher.sample_bytes(flows, valid), teacher.room_on(flows[0].device)
+                need = len(dataset) * teacher.sample_bytes(flows, valid if cfg.loss.teacher_fb else None)
+                room = teacher.room_on(flows[0].device)
                 if need > room:
                     log.warning("stage 3: the teacher's flows of all %d samples would take %.1f GiB, more than the "
                                 "%.1f GiB its cache has room for; they are cached as the steps come",

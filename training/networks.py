@@ -87,8 +87,51 @@ def teacher_flows(cfg, ops, sfnet, batch: dict) -> tuple[list[torch.Tensor] | No
     with torch.no_grad():
         flows = [f.detach() for f in sfnet_flows(sfnet, batch)]
         if not cfg.loss.teacher_fb:
-            return flows, None
-        return flows, [forward_backward_mask(ops, f, b) for f, b in zip(flows, sfnet_backward_flows(sfnet, batch))]
+            return flows, teacher_masks(cfg, flows, None)
+        fb = [forward_backward_mask(ops, f, b) for f, b in zip(flows, sfnet_backward_flows(sfnet, batch))]
+        return flows, teacher_masks(cfg, flows, fb)
+
+
+PAIR_OUT = 0.01  # teacher_in_view: the share of a pair's pixels beyond the margin that drops the pair
+
+
+def teacher_in_view(flow: torch.Tensor, margin: float | None = None) -> torch.Tensor:
+    """(B, 1, H, W) in ``flow``'s dtype: 1 where the flow_tgt_src (B, 2, H, W) is finite and takes the pixel p
+    to p + F(p) within ``margin`` px of the source image, [-m, W - 1 + m] x [-m, H - 1 + m], else 0
+    (``loss.teacher_in_view``). ``margin`` None: a quarter of the image's larger side, so a border pixel that
+    moves out of view keeps its flow; 0 over the whole pair where more than 1 % of its pixels are beyond
+    that (``PAIR_OUT``). SF-Net's fill of a pair's few seeds can throw a homography thousands
+    of pixels off, and one such pixel sets the berHu threshold (a share of the largest residual) and pulls
+    the flow's pose and its length."""
+    if flow.dim() != 4 or flow.shape[1] != 2:
+        raise ValueError(f"flow must be (B, 2, H, W); got {tuple(flow.shape)}")
+    H, W = flow.shape[-2:]
+    m = max(H, W) / 4 if margin is None else float(margin)
+    if not m >= 0:
+        raise ValueError(f"margin must be >= 0 px or None; got {margin}")
+    ys, xs = torch.meshgrid(torch.arange(H, device=flow.device, dtype=flow.dtype),
+                            torch.arange(W, device=flow.device, dtype=flow.dtype), indexing="ij")
+    qx, qy = xs + flow[:, 0], ys + flow[:, 1]  # a NaN compares False: out
+    inside = ((qx >= -m) & (qx <= W - 1 + m) & (qy >= -m) & (qy <= H - 1 + m)).unsqueeze(1)
+    # a pair with more than PAIR_OUT of its pixels beyond the margin is thrown off as a whole: its flow
+    # inside the margin is the same homography's, and its length fit given the depth lands 10-100 x off
+    pair_ok = inside.flatten(1).to(flow.dtype).mean(1) >= 1 - PAIR_OUT
+    return (inside & pair_ok[:, None, None, None]).to(flow.dtype)
+
+
+def teacher_masks(cfg, flows: list[torch.Tensor], valid: list[torch.Tensor] | None) -> list[torch.Tensor] | None:
+    """Per source, where SF-Net's flow counts: ``valid`` (None = everywhere) and, with ``loss.teacher_in_view``,
+    where :func:`teacher_in_view` holds."""
+    if not cfg.loss.teacher_in_view:
+        return valid
+    inside = [teacher_in_view(f) for f in flows]
+    return inside if valid is None else [v * m for v, m in zip(valid, inside)]
+
+
+def _flow_valid(cfg, flow: torch.Tensor) -> torch.Tensor | None:
+    """Where the pose fits from the teacher ``flow`` count: :func:`teacher_in_view` with ``loss.teacher_in_view``,
+    else everywhere (None)."""
+    return teacher_in_view(flow) if cfg.loss.teacher_in_view else None
 
 
 def backward_seeds(seeds: torch.Tensor, seed_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -243,7 +286,7 @@ def flow_pose_fit(cfg: Config, K: torch.Tensor):
     from models.flow_pose import flow_pose
 
     length = "unit" if cfg.pose.flow_length == "depth" else "parallax"
-    return lambda f, rows: flow_pose(f, K.index_select(0, rows), length=length)
+    return lambda f, rows: flow_pose(f, K.index_select(0, rows), valid=_flow_valid(cfg, f), length=length)
 
 
 def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
@@ -292,9 +335,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         # depth (pose.flow_length depth) at every step.
         init = flow_pose_cache(batch, flows, flow_pose_fit(cfg, batch["K"]))
         if by_depth:
-            init = [flow_length(f, batch["K"], depth, T) for f, T in zip(flows, init)]
+            init = [flow_length(f, batch["K"], depth, T, _flow_valid(cfg, f)) for f, T in zip(flows, init)]
     else:
-        init = ([flow_pose(f, batch["K"], depth if by_depth else None, length="parallax") for f in flows]
+        init = ([flow_pose(f, batch["K"], depth if by_depth else None, _flow_valid(cfg, f), length="parallax") for f in flows]
                 if cfg.pose.source == "flow"
                 else [T.detach() for T in poses])
     if cfg.pose.photo_refine > 0:
@@ -306,8 +349,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         init = [photo_refine(T, depth, batch["K"], batch["image_tgt"], batch["images_src"][:, s], cfg.pose.photo_refine)
                 for s, T in enumerate(init)]
         if cfg.pose.photo_keep == "rotation":
-            init = [flow_pose(f, batch["K"], rotation=T[:, :3, :3].to(f.dtype)) for f, T in zip(flows, init)]
-        init = [flow_length(f, batch["K"], depth, T.to(f.dtype)) for f, T in zip(flows, init)]
+            init = [flow_pose(f, batch["K"], valid=_flow_valid(cfg, f), rotation=T[:, :3, :3].to(f.dtype))
+                    for f, T in zip(flows, init)]
+        init = [flow_length(f, batch["K"], depth, T.to(f.dtype), _flow_valid(cfg, f)) for f, T in zip(flows, init)]
     if cfg.pose.refine > 0:
         init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]
