@@ -8,7 +8,9 @@ split (synthetic sets: ground-truth depth and pose) this prints SF-Net's end-poi
 true rigid flow, binned by the pair's seed count, and PoseNet's pose errors on the pairs the filter
 kept, all of them and those with at least ``loss.min_seeds`` seeds (or 32 when the run has none), with
 the spread of its translation's length: log(|t| / |t_true|), the true translation in the units of
-DepthNet's normalised depth (``pose.source: gt``'s), over the pairs that move more than 1 cm.
+DepthNet's normalised depth (``pose.source: gt``'s), over the pairs that move more than 1 cm; and the
+pairs whose flow SF-Net's fill threw off (``loss.teacher_in_view``'s test, training/networks.py), with the
+largest |log length ratio| of the pose stage 3 trains with.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ def pairs(run: Path) -> dict:
     from evaluation.evaluate import gt_flow_pair, load_models
     from evaluation.metrics import flow_epe, pose_errors
     from training.datasets import WithSeeds, build_dataset, compute_seeds, dataset_root, to_device
-    from training.networks import full_res_depths, stage3_poses, teacher_flows, true_poses
+    from training.networks import full_res_depths, stage3_poses, teacher_flows, teacher_in_view, true_poses
     from training.runtime import Runtime
 
     cfg = load_run_config(run)
@@ -57,6 +59,7 @@ def pairs(run: Path) -> dict:
             rows.append({"key": item["key"], "source": s, "kept": kept is None or item["key"] in kept,
                          "seeds": int((item["seed_mask"][s] > 0.5).sum()),
                          "epe": flow_epe(flow.double().cpu(), gt, valid),
+                         "thrown": bool(teacher_in_view(flow).max() == 0),
                          "flow_px": float(gt[0].norm(dim=0)[valid[0, 0] > 0.5].mean()),
                          "log_length": (float(torch.log(poses[s][0, :3, 3].norm() / truth[s][0, :3, 3].norm()))
                                         if float(item["T_src_tgt"][s][:3, 3].norm()) > 0.01 else None)})
@@ -88,6 +91,11 @@ def report(res: dict) -> str:
             k = sum(r["kept"] for r, x in zip(rows, m) if x)
             out.append(f"| {lo}-{hi - 1 if hi < 10**9 else ''} | {int(m.sum())} | {k} | {epe[m].mean():.2f} | "
                        f"{np.median(epe[m]):.2f} | {epe[m].max():.1f} | {int((epe[m] > 2).sum())} |")
+    thrown = [r for r in rows if r["thrown"]]
+    worst = max((abs(r["log_length"]) for r in thrown if r["log_length"] is not None), default=float("nan"))
+    out.append(f"\nThrown off (over 1 % of the flow beyond a quarter of the image's side of the source image): "
+               f"{len(thrown)} pairs, {sum(r['kept'] for r in thrown)} kept by the filter; their largest |log length "
+               f"ratio| {worst:.2f} (all pairs: {max((abs(r['log_length']) for r in rows if r['log_length'] is not None), default=float('nan')):.2f})")
     for name in ("pose_kept", "pose_kept_seeded"):
         p = res[name]
         label = "kept pairs" if name == "pose_kept" else f"kept pairs with >= {res['min_seeds']} seeds"

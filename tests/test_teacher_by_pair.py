@@ -59,6 +59,11 @@ def test_rows_against_numpy(run):
         f, g, v = flows[s][0].double().numpy(), gt[0].numpy(), valid[0, 0].numpy() > 0.5
         assert row["key"] == item["key"] and row["seeds"] == int((item["seed_mask"][s].numpy() > 0.5).sum())
         assert row["epe"] == pytest.approx(float(np.linalg.norm(f - g, axis=0)[v].mean()), rel=1e-9)
+        H, W = f.shape[-2:]
+        m = max(H, W) / 4
+        qx, qy = f[0] + np.arange(W)[None], f[1] + np.arange(H)[:, None]
+        beyond = ~((qx >= -m) & (qx <= W - 1 + m) & (qy >= -m) & (qy <= H - 1 + m))
+        assert row["thrown"] == bool(beyond.mean() > 0.01)
         t_true = item["T_src_tgt"][s][:3, 3].double().numpy()
         if np.linalg.norm(t_true) > 0.01:
             want = np.log(np.linalg.norm(poses[s][0, :3, 3].double().numpy()) / (np.linalg.norm(t_true) * inv_mean))

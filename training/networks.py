@@ -300,8 +300,9 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     net's or the flow's pose refined by Gauss-Newton to fit the teacher flow given ``depth``
     (models/pose_solver.py); with ``pose.photo_refine`` > 0 the rotation (``pose.photo_keep``: rotation)
     or the rotation and direction (direction) that align the images given ``depth`` (models/photo_pose.py),
-    the rest from the teacher flow, the length given ``depth``. A pose from the flow is a constant for
-    the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
+    the rest from the teacher flow, the length given ``depth``. With ``loss.teacher_in_view`` the fits to the
+    flow use only where :func:`teacher_in_view` holds (a pair thrown off gets no translation). A pose from
+    the flow is a constant for the losses, and PoseNet learns it by distillation (``loss.pose_distill``).
     Returns (poses, PoseNet's poses or None)."""
     if cfg.pose.source == "gt":
         return true_poses(batch, cfg.depth.normalize, cfg.pose.gt_error_deg, cfg.pose.gt_length_error), None
@@ -353,7 +354,7 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
                     for f, T in zip(flows, init)]
         init = [flow_length(f, batch["K"], depth, T.to(f.dtype), _flow_valid(cfg, f)) for f, T in zip(flows, init)]
     if cfg.pose.refine > 0:
-        init = [solve_pose(depth, f, batch["K"], T, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
+        init = [solve_pose(depth, f, batch["K"], T, valid=_flow_valid(cfg, f), iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
                 for f, T in zip(flows, init)]
         if cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
             # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
