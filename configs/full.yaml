@@ -2,7 +2,7 @@
 name: full
 data: {dataset: synthetic, preset: full, height: 192, width: 256, batch_size: 8, num_workers: 4}
 sfnet: {base_channels: 32, cspn_steps: 16, fill_base: homography}
-# Measured on `medium` (RESULTS.md, "The homography teacher and the berHu term near the seeds"): with these
+# Measured on `medium` (RESULTS.md, "Earlier switches on medium"): with these
 # the full method's AbsRel is 0.125-0.127 against 0.455 without them (constant 0.143).
 loss: {flow_seed_radius: 8.0}
 depth: {coords: true}
