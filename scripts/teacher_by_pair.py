@@ -8,7 +8,8 @@ split (synthetic sets: ground-truth depth and pose) this prints SF-Net's end-poi
 true rigid flow, binned by the pair's seed count, and PoseNet's pose errors on the pairs the filter
 kept, all of them and those with at least ``loss.min_seeds`` seeds (or 32 when the run has none), with
 the spread of its translation's length: log(|t| / |t_true|), the true translation in the units of
-DepthNet's normalised depth (``pose.source: gt``'s), over the pairs that move more than 1 cm; and the
+DepthNet's normalised depth (``pose.source: gt``'s), over the pairs that move more than 1 cm (and that
+have a translation: ``loss.teacher_in_view`` gives a thrown-off pair none); and the
 pairs whose flow SF-Net's fill threw off (``loss.teacher_in_view``'s test, training/networks.py), with the
 largest |log length ratio| of the pose stage 3 trains with.
 """
@@ -62,7 +63,8 @@ def pairs(run: Path) -> dict:
                          "thrown": bool(teacher_in_view(flow).max() == 0),
                          "flow_px": float(gt[0].norm(dim=0)[valid[0, 0] > 0.5].mean()),
                          "log_length": (float(torch.log(poses[s][0, :3, 3].norm() / truth[s][0, :3, 3].norm()))
-                                        if float(item["T_src_tgt"][s][:3, 3].norm()) > 0.01 else None)})
+                                        if float(item["T_src_tgt"][s][:3, 3].norm()) > 0.01
+                                        and float(poses[s][0, :3, 3].norm()) > 0 else None)})  # a dropped pair: none
             T_pred.append(poses[s].cpu())
             T_true.append(batch["T_src_tgt"][:, s].cpu())
     n = cfg.loss.min_seeds or 32
