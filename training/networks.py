@@ -124,7 +124,7 @@ def teacher_masks(cfg, flows: list[torch.Tensor], valid: list[torch.Tensor] | No
     where :func:`teacher_in_view` holds."""
     if not cfg.loss.teacher_in_view:
         return valid
-    inside = [teacher_in_view(f) for f in flows]
+    inside = [_flow_valid(cfg, f) for f in flows]
     return inside if valid is None else [v * m for v, m in zip(valid, inside)]
 
 
@@ -330,15 +330,16 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     from models.pose_solver import solve_pose
 
     depth = depth.detach()
+    inside = [_flow_valid(cfg, f) for f in flows]  # where the fits to each flow count, once per step
     by_depth = cfg.pose.flow_length == "depth"
     if cfg.pose.source == "flow" and flow_pose_cache is not None:
         # The rotation and direction need no depth: each sample's are fitted once; the length given the
         # depth (pose.flow_length depth) at every step.
         init = flow_pose_cache(batch, flows, flow_pose_fit(cfg, batch["K"]))
         if by_depth:
-            init = [flow_length(f, batch["K"], depth, T, _flow_valid(cfg, f)) for f, T in zip(flows, init)]
+            init = [flow_length(f, batch["K"], depth, T, v) for f, T, v in zip(flows, init, inside)]
     else:
-        init = ([flow_pose(f, batch["K"], depth if by_depth else None, _flow_valid(cfg, f), length="parallax") for f in flows]
+        init = ([flow_pose(f, batch["K"], depth if by_depth else None, v, length="parallax") for f, v in zip(flows, inside)]
                 if cfg.pose.source == "flow"
                 else [T.detach() for T in poses])
     if cfg.pose.photo_refine > 0:
@@ -350,12 +351,12 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
         init = [photo_refine(T, depth, batch["K"], batch["image_tgt"], batch["images_src"][:, s], cfg.pose.photo_refine)
                 for s, T in enumerate(init)]
         if cfg.pose.photo_keep == "rotation":
-            init = [flow_pose(f, batch["K"], valid=_flow_valid(cfg, f), rotation=T[:, :3, :3].to(f.dtype))
-                    for f, T in zip(flows, init)]
-        init = [flow_length(f, batch["K"], depth, T.to(f.dtype), _flow_valid(cfg, f)) for f, T in zip(flows, init)]
+            init = [flow_pose(f, batch["K"], valid=v, rotation=T[:, :3, :3].to(f.dtype))
+                    for f, T, v in zip(flows, init, inside)]
+        init = [flow_length(f, batch["K"], depth, T.to(f.dtype), v) for f, T, v in zip(flows, init, inside)]
     if cfg.pose.refine > 0:
-        init = [solve_pose(depth, f, batch["K"], T, valid=_flow_valid(cfg, f), iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
-                for f, T in zip(flows, init)]
+        init = [solve_pose(depth, f, batch["K"], T, valid=v, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
+                for f, T, v in zip(flows, init, inside)]
         if cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
             # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
             # the fitted translation is a constant, which PoseNet learns by distillation.
