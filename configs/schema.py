@@ -150,6 +150,7 @@ class EvalConfig:
     median_scaling: bool = True
     collapse_cv: float = 0.05  # depth coefficient of variation under which a depth is flat (and, without ground truth, collapsed)
     max_images: int = 0  # 0 = all
+    batch_size: int = 8  # images per pass through the networks and the pose fits (the metrics are per image)
 
 
 @dataclass(frozen=True)
@@ -219,6 +220,7 @@ BOUNDS = {
     PoseConfig: {"gt_error_deg": (0, True), "gt_length_error": (0, True), "photo_refine": (0, True)},
     LossConfig: {"flow_seed_radius": (0, True), "pure_rotation_pose": (0, True), "min_seeds": (0, True),
                  "depth_pose_fit_damping": (0, False)},
+    EvalConfig: {"max_images": (0, True), "batch_size": (1, True)},
 }
 # Upper bounds, in the same form.
 UPPER_BOUNDS = {DataConfig: {"val_fraction": (1, False), "fov_deg": (180, False)}, StageConfig: {"ema": (1, False)}}

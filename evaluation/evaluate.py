@@ -76,43 +76,53 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     flow_err = {"sfnet": {"all": [], "textured": [], "textureless": []},
                 "dis": {"all": [], "textured": [], "textureless": []}}
     vis_rows = []
-    for i in progress(range(min(n_max, len(val))), desc="eval"):
-        item = val[i]
-        batch = to_device({k: (v.unsqueeze(0) if torch.is_tensor(v) else [v]) for k, v in item.items()}, rt.device)
+    n = min(n_max, len(val))
+    # eval.batch_size images at a time through the networks and the pose fits (each image's result is its own:
+    # the networks are in eval mode and the fits per sample); the metrics per image.
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(val, range(n)), batch_size=ecfg.batch_size,
+                                         shuffle=False, num_workers=0)
+    bar = progress(total=n, desc="eval")
+    for batch in loader:
+        batch = to_device(batch, rt.device)
         tgt = batch["image_tgt"]
-        depth = full_res_depths(depthnet(tgt), tgt.shape[-2:])[0]
-        cvs.append(float(depth_variation(depth)))
-        if "depth_tgt" in batch:
-            gt = batch["depth_tgt"]
-            pred = depth if depth.shape[-2:] == gt.shape[-2:] else torch.nn.functional.interpolate(
-                depth, gt.shape[-2:], mode="bilinear", align_corners=False)
-            rows.append(depth_metrics(pred[0, 0], gt[0, 0], ecfg.min_depth, ecfg.max_depth, ecfg.crop,
-                                      ecfg.median_scaling))
-            # What a collapsed model (one constant depth, median-scaled) scores on the same image.
-            const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
-                                            ecfg.crop, True))
+        depths = full_res_depths(depthnet(tgt), tgt.shape[-2:])[0]
         flows, _ = teacher_flows(cfg, ops, sfnet, batch)
-        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depth) if "T_src_tgt" in batch else (None, None)
-        for s in range(batch["images_src"].shape[1]):
-            src = batch["images_src"][:, s]
-            if poses is not None:
-                T_pred.append(poses[s].cpu())
-                T_true.append(batch["T_src_tgt"][:, s].cpu())
-                if net_poses is not None:
-                    T_net.append(net_poses[s].cpu())
-            if "T_src_tgt" in batch and "depths_src" in batch:
-                gt_flow, valid = gt_flow_pair(batch["depth_tgt"][0, 0].cpu(), batch["depths_src"][0, s, 0].cpu(),
-                                              batch["K"][0].cpu(), batch["T_src_tgt"][0, s].cpu())
-                tl = torch.from_numpy(textureless_mask(tgt[0].cpu())).view(1, 1, *tgt.shape[-2:])
-                cands = {"dis": torch.from_numpy(dis_flow(tgt[0], src[0]))[None]}
-                if flows is not None and cfg.supervision != "flow_gt":
-                    cands["sfnet"] = flows[s].double().cpu()
-                for name, f in cands.items():
-                    flow_err[name]["all"].append(flow_epe(f, gt_flow, valid))
-                    flow_err[name]["textured"].append(flow_epe(f, gt_flow, valid, ~tl))
-                    flow_err[name]["textureless"].append(flow_epe(f, gt_flow, valid, tl))
-        if save_vis and len(vis_rows) < 6:
-            vis_rows.append((tgt[0].cpu(), depth[0, 0].cpu(), batch.get("depth_tgt")))
+        poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths) if "T_src_tgt" in batch else (None, None)
+        for b in range(tgt.shape[0]):
+            depth = depths[b:b + 1]
+            cvs.append(float(depth_variation(depth)))
+            if "depth_tgt" in batch:
+                gt = batch["depth_tgt"][b:b + 1]
+                pred = depth if depth.shape[-2:] == gt.shape[-2:] else torch.nn.functional.interpolate(
+                    depth, gt.shape[-2:], mode="bilinear", align_corners=False)
+                rows.append(depth_metrics(pred[0, 0], gt[0, 0], ecfg.min_depth, ecfg.max_depth, ecfg.crop,
+                                          ecfg.median_scaling))
+                # What a collapsed model (one constant depth, median-scaled) scores on the same image.
+                const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
+                                                ecfg.crop, True))
+            for s in range(batch["images_src"].shape[1]):
+                src = batch["images_src"][b:b + 1, s]
+                if poses is not None:
+                    T_pred.append(poses[s][b:b + 1].cpu())
+                    T_true.append(batch["T_src_tgt"][b:b + 1, s].cpu())
+                    if net_poses is not None:
+                        T_net.append(net_poses[s][b:b + 1].cpu())
+                if "T_src_tgt" in batch and "depths_src" in batch:
+                    gt_flow, valid = gt_flow_pair(batch["depth_tgt"][b, 0].cpu(), batch["depths_src"][b, s, 0].cpu(),
+                                                  batch["K"][b].cpu(), batch["T_src_tgt"][b, s].cpu())
+                    tl = torch.from_numpy(textureless_mask(tgt[b].cpu())).view(1, 1, *tgt.shape[-2:])
+                    cands = {"dis": torch.from_numpy(dis_flow(tgt[b], src[0]))[None]}
+                    if flows is not None and cfg.supervision != "flow_gt":
+                        cands["sfnet"] = flows[s][b:b + 1].double().cpu()
+                    for name, f in cands.items():
+                        flow_err[name]["all"].append(flow_epe(f, gt_flow, valid))
+                        flow_err[name]["textured"].append(flow_epe(f, gt_flow, valid, ~tl))
+                        flow_err[name]["textureless"].append(flow_epe(f, gt_flow, valid, tl))
+            if save_vis and len(vis_rows) < 6:
+                vis_rows.append((tgt[b].cpu(), depth[0, 0].cpu(),
+                                 batch["depth_tgt"][b:b + 1] if "depth_tgt" in batch else None))
+        bar.update(tgt.shape[0])
+    bar.close()
     result = {"name": cfg.name, "run": str(run), "images": len(cvs)}
     result["depth"] = mean_metrics(rows)
     result["depth_constant"] = mean_metrics(const_rows)

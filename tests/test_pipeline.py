@@ -359,3 +359,31 @@ def test_flow_pose_prefill_leaves_the_training_as_it_was(tiny_set, tmp_path, mon
     first, later = losses(tmp_path / "prefilled"), losses(tmp_path / "as_they_come")
     assert len(first) == 3 and first[0] == pytest.approx(later[0], rel=1e-5)
     assert first == pytest.approx(later, rel=1e-3)
+
+
+def test_eval_in_batches_scores_each_image_as_alone(tiny_set, tmp_path):
+    """eval.batch_size only groups the images: the metrics of a batched evaluation (3, leaving a remainder)
+    equal those of one image at a time, with the flow's pose aligned to the images (per-sample fits). The pose
+    entries agree to float32's rounding (~5e-6), which the arccos of a sub-degree rotation error magnifies."""
+    import yaml
+
+    from evaluation.evaluate import evaluate_run
+
+    out = tmp_path / "run"
+    pose = ["--set", "pose.source=flow", "--set", "pose.flow_length=depth", "--set", "pose.photo_refine=1",
+            "--set", "loss.teacher_in_view=true", "--no-eval"]
+    assert train.main(args(tiny_set, tmp_path, out, *pose)) == 0
+    got = {}
+    for size in (1, 3):
+        cfg = yaml.safe_load((out / "config.yaml").read_text())
+        cfg["eval"]["batch_size"] = size
+        (out / "config.yaml").write_text(yaml.safe_dump(cfg))
+        got[size] = evaluate_run(out, tmp_path / f"metrics_{size}.json")
+    assert got[1]["images"] == got[3]["images"] >= 4 and got[3]["images"] % 3
+    for part, tol in (("depth", 1e-6), ("depth_constant", 1e-6), ("pose", 2e-3)):
+        for k, v in got[1][part].items():
+            assert got[3][part][k] == pytest.approx(v, rel=1e-4, abs=tol), (part, k)
+    for name in got[1]["flow"]:
+        for k, v in got[1]["flow"][name].items():
+            assert got[3]["flow"][name][k] == pytest.approx(v, rel=1e-4, abs=1e-6), (name, k)
+    assert got[3]["depth_cv"] == pytest.approx(got[1]["depth_cv"], rel=1e-5)
