@@ -143,17 +143,22 @@ def near_seeds(seed_mask: torch.Tensor, radius: float) -> torch.Tensor:
     return (hits > 0.5).to(seed_mask.dtype)
 
 
-def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor, rotation_only: bool = False) -> torch.Tensor:
+def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor, rotation_only: bool = False,
+                  keep: torch.Tensor | None = None) -> torch.Tensor:
     """100 x the mean L1 distance of the (axis-angle, translation) 6-vectors of two (B, 4, 4) poses
     (x 100: PoseNet's outputs are 0.01 x its head's, so this is the distance in the head's units), or
-    with ``rotation_only`` of their axis-angle 3-vectors alone. ``T_target`` is a constant (no gradient)."""
+    with ``rotation_only`` of their axis-angle 3-vectors alone; with ``keep`` (B,) bool, over the kept
+    poses only (0 when none is). ``T_target`` is a constant (no gradient)."""
     from .transforms import mat_to_pose_vec
 
     w_p, t_p = mat_to_pose_vec(T_pred)
     w_t, t_t = mat_to_pose_vec(T_target.detach())
-    if rotation_only:
-        return 100.0 * (w_p - w_t).abs().mean()
-    return 100.0 * torch.cat([w_p - w_t, t_p - t_t], -1).abs().mean()
+    d = (w_p - w_t).abs() if rotation_only else torch.cat([w_p - w_t, t_p - t_t], -1).abs()
+    if keep is None:
+        return 100.0 * d.mean()
+    if keep.shape != (d.shape[0],) or keep.dtype != torch.bool:
+        raise ValueError(f"keep must be a ({d.shape[0]},) bool tensor; got {tuple(keep.shape)} {keep.dtype}")
+    return 100.0 * d[keep].sum() / max(int(keep.sum()) * d.shape[1], 1)
 
 
 def depth_variation(depth: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:

@@ -10,7 +10,7 @@ from configs import load_config
 from kernels.reference import rigid_flow_ref
 from models.transforms import pose_vec_to_mat
 from training.caches import TeacherCache
-from training.networks import PAIR_OUT, stage3_poses, teacher_flows, teacher_in_view, teacher_masks
+from training.networks import PAIR_OUT, distilled_pairs, stage3_poses, teacher_flows, teacher_in_view, teacher_masks
 
 
 def _loop_in_view(flow, margin):
@@ -83,6 +83,38 @@ def test_stage3_keeps_the_pairs_in_view_and_drops_a_thrown_off_one():
         assert float(on[0][2, :3, 3].norm()) == 0
         assert float(off[0][2, :3, 3].norm()) > 5 * float(T[2, :3, 3].norm())
         assert torch.isfinite(on[0]).all()
+        # PoseNet is not distilled towards the dropped pair's pose (it has no translation to teach)
+        on_cfg = load_config("configs/tiny.yaml", [*base, "loss.teacher_in_view=true"])
+        assert distilled_pairs(on_cfg, on[0]).tolist() == [True, True, False]
+        assert distilled_pairs(load_config("configs/tiny.yaml", base), off[0]) is None
+
+
+def test_pose_distance_over_the_kept_pairs():
+    """pose_distance with ``keep``: the distance over the kept poses alone (against the same distance of the
+    kept subset, and a per-entry mean in plain torch), 0 when none is kept, a bad mask refused."""
+    from models.losses import pose_distance
+    from models.transforms import mat_to_pose_vec
+
+    g = torch.Generator().manual_seed(3)
+    a = pose_vec_to_mat(0.1 * torch.randn(5, 3, generator=g, dtype=torch.float64),
+                        torch.randn(5, 3, generator=g, dtype=torch.float64)).requires_grad_()
+    b = pose_vec_to_mat(0.1 * torch.randn(5, 3, generator=g, dtype=torch.float64),
+                        torch.randn(5, 3, generator=g, dtype=torch.float64))
+    keep = torch.tensor([True, False, True, True, False])
+    got = pose_distance(a, b, keep=keep)
+    torch.testing.assert_close(got, pose_distance(a[keep], b[keep]))
+    (wa, ta), (wb, tb) = mat_to_pose_vec(a), mat_to_pose_vec(b)
+    want = 100 * torch.cat([wa - wb, ta - tb], -1)[keep].abs().mean()
+    torch.testing.assert_close(got, want)
+    got.backward()
+    assert a.grad[~keep].abs().max() == 0 and a.grad[keep].abs().max() > 0
+    assert float(pose_distance(a.detach(), b, keep=torch.zeros(5, dtype=torch.bool))) == 0
+    assert float(pose_distance(a.detach(), b, rotation_only=True, keep=keep)) == pytest.approx(
+        float(100 * (wa - wb)[keep].abs().mean().detach()))
+    with pytest.raises(ValueError, match="keep must be a \\(5,\\) bool"):
+        pose_distance(a, b, keep=torch.ones(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="keep must be"):
+        pose_distance(a, b, keep=torch.ones(5))
 
 
 def test_the_teacher_and_its_cache_give_the_same_masks():

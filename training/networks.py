@@ -128,6 +128,14 @@ def teacher_masks(cfg, flows: list[torch.Tensor], valid: list[torch.Tensor] | No
     return inside if valid is None else [v * m for v, m in zip(valid, inside)]
 
 
+def distilled_pairs(cfg, T: torch.Tensor) -> torch.Tensor | None:
+    """(B,) bool: the pairs whose stage-3 pose ``T`` (B, 4, 4) PoseNet is distilled towards. With
+    ``loss.teacher_in_view`` not those the flow's fits dropped (their pose has no translation: the flow said
+    nothing right of them, and a zero translation taught PoseNet's direction 26 -> 47-57 deg off on quick);
+    None (all) without it."""
+    return T[:, :3, 3].abs().amax(1) > 0 if cfg.loss.teacher_in_view else None
+
+
 def _flow_valid(cfg, flow: torch.Tensor) -> torch.Tensor | None:
     """Where the pose fits from the teacher ``flow`` count: :func:`teacher_in_view` with ``loss.teacher_in_view``,
     else everywhere (None)."""

@@ -16,8 +16,8 @@ from models.flow_pose import flow_rotation
 from training.datasets import to_device
 from training.loop import Stage, infinite_batches, make_loader, unwrap
 from training.caches import FlowPoseCache, TeacherCache, prefill_teacher
-from training.networks import (build_depth_pose, build_sfnet, flow_loss_mask, full_res_depths, seeded_pairs, sfnet_flows,
-                               source_poses, stage3_poses, teacher_flows)
+from training.networks import (build_depth_pose, build_sfnet, distilled_pairs, flow_loss_mask, full_res_depths,
+                               seeded_pairs, sfnet_flows, source_poses, stage3_poses, teacher_flows)
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def stage3_depth_pose(cfg, rt, run, train_set, sfnet, metrics, rotations=None):
         losses = depth_pose_loss(ops, tgt, src, depths, poses, batch["K"], flows if use_flow else None, cfg.loss,
                                  valid if use_flow else None, depth_valid)
         if net_poses is not None:  # PoseNet learns the pose from the flow
-            distill = sum(pose_distance(a, b) for a, b in zip(net_poses, poses)) / len(poses)
+            distill = sum(pose_distance(a, b, keep=distilled_pairs(cfg, b)) for a, b in zip(net_poses, poses)) / len(poses)
             losses["loss"] = losses["loss"] + cfg.loss.pose_distill * distill
             losses["pose_distill"] = distill.detach()
         if rotation_batches is not None:
