@@ -2,9 +2,11 @@
 # A sweep of train.py configurations on one GPU (scripts/sweep.py). Warp comes from the wheel's two
 # parts, /tmp/wp/part0 on the machine and .wpx2/part1 beside the project, unpacked into /tmp/site. Runs live
 # in /tmp/sweep on the machine, so a second call with the same jobs file continues a cut-off sweep. Each
-# shared SF-Net comes back as $OUT/NAME.tar as soon as it is trained; copied into .sfnets/ here and carried
-# (`carry: [".wpx2", ".sfnets"]`), it spares a fresh machine (the last one taken back) its training.
-#   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] [ONLY=NAME,NAME] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
+# shared SF-Net comes back as $OUT/NAME.tar (over 15 MiB as NAME.tar.00, .01, ...: medium's is 30 MiB) as soon
+# as it is trained; copied into .sfnets/ here and carried, it spares a fresh machine its training. .sfnets and
+# .wpx2 together are over a call's 64 MiB: carry .sfnets alone first (`mkdir -p /tmp/sfnets && cp .sfnets/*
+# /tmp/sfnets/`), then run with SFNETS=/tmp/sfnets.
+#   PRESETS="quick medium" [ROOMS24=1] [CEILING=VARIANTS_FILE] [ONLY=NAME,NAME] [SFNETS=DIR] bash scripts/gpu_sweep.sh JOBS_FILE [PARALLEL] [BUDGET_S]
 set -uo pipefail
 SECONDS=0
 jobs=${1:?jobs file}; par=${2:-8}; budget=${3:-420}
@@ -25,7 +27,7 @@ if [ -n "${CEILING:-}" ]; then  # DepthNet's supervised ceiling (scripts/depth_c
 fi
 # DEADLINE: seconds from this script's start after which the sweep stops (its runs are killed with the call;
 # the next call with the same jobs file resumes them from their checkpoints). Leave the call ~30 s beyond it.
-imports=(); [ -d .sfnets ] && imports=(--import .sfnets)
+sfnets=${SFNETS:-.sfnets}; imports=(); [ -d "$sfnets" ] && imports=(--import "$sfnets")
 left=$(( ${DEADLINE:-550} - SECONDS )); [ "$left" -gt 0 ] || left=1  # timeout 0 would mean none
 timeout "$left" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"} "${imports[@]}"
 wait

@@ -11,10 +11,11 @@ A job whose ``metrics.json`` exists is not run again; one that was cut off (its 
 ``config.yaml``) resumes from its last checkpoint. No new job starts after ``--budget-s``
 seconds; the table covers what finished. ``--out`` receives ``sweep.json`` (every run's metrics and
 arguments) and ``sweep.md`` (the table), and, as soon as a job that others share finishes, ``NAME.tar``:
-its stage1.pt without the optimizer state (which a finished stage never uses) and its filter.json.
-``--import DIR`` unpacks such ``DIR/NAME.tar`` files into the run folders first and counts those jobs as
-done, so a sweep on a fresh machine (a GPU machine taken back mid-call) starts from the SF-Nets an earlier
-call brought back.
+its stage1.pt without the optimizer state (which a finished stage never uses) and its filter.json; a tar over
+``PART_BYTES`` comes as ``NAME.tar.00``, ``NAME.tar.01``, ... (a GPU machine returns files of up to 16 MiB).
+``--import DIR`` unpacks such ``DIR/NAME.tar`` files (or parts) into the run folders first and counts those
+jobs as done, so a sweep on a fresh machine (a GPU machine taken back mid-call) starts from the SF-Nets an
+earlier call brought back.
 """
 from __future__ import annotations
 
@@ -50,30 +51,66 @@ def read_jobs(path: Path) -> list[tuple[str, str, list[str]]]:
     return jobs
 
 
-def export_sfnet(run: Path, dest: Path) -> None:
-    """``dest`` (a .tar): ``run``'s stage1.pt without its optimizer state, and its filter.json."""
+PART_BYTES = 15 << 20  # an exported tar larger than this is written in parts of this size
+
+
+def export_sfnet(run: Path, dest: Path, part_bytes: int = PART_BYTES) -> list[Path]:
+    """``dest`` (a .tar): ``run``'s stage1.pt without its optimizer state, and its filter.json; over
+    ``part_bytes``, in parts ``dest.00``, ``dest.01``, ... of that size instead. Returns the files written."""
     import torch
 
     ckpt = torch.load(run / "stage1.pt", map_location="cpu", weights_only=True)
     ckpt.pop("optimizer", None)
+    for old in (dest, *sfnet_parts(dest)):
+        old.unlink(missing_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         torch.save(ckpt, Path(tmp) / "stage1.pt")
-        part = dest.with_name(dest.name + ".part")
-        with tarfile.open(part, "w") as tar:
+        whole = Path(tmp) / "whole.tar"
+        with tarfile.open(whole, "w") as tar:
             tar.add(Path(tmp) / "stage1.pt", "stage1.pt")
             if (run / "filter.json").exists():
                 tar.add(run / "filter.json", "filter.json")
-        part.replace(dest)
+        data = whole.read_bytes()
+        chunks = [data] if len(data) <= part_bytes else [data[i:i + part_bytes] for i in range(0, len(data), part_bytes)]
+        names = [dest] if len(chunks) == 1 else [dest.with_name(f"{dest.name}.{i:02d}") for i in range(len(chunks))]
+        for name, chunk in zip(names, chunks):  # each part whole or not there (written aside, then renamed)
+            part = name.with_name(name.name + ".part")
+            part.write_bytes(chunk)
+            part.replace(name)
+    return names
+
+
+def sfnet_parts(dest: Path) -> list[Path]:
+    """The parts ``dest.00``, ``dest.01``, ... of an exported tar, in order, up to the first missing one."""
+    parts = []
+    while (p := dest.with_name(f"{dest.name}.{len(parts):02d}")).exists():
+        parts.append(p)
+    return parts
 
 
 def import_sfnet(src: Path, run: Path) -> None:
-    """Unpack an :func:`export_sfnet` file into the run folder ``run`` and mark the job done."""
-    with tarfile.open(src) as tar:
-        names = tar.getnames()
-        if "stage1.pt" not in names or not set(names) <= {"stage1.pt", "filter.json"}:
-            raise SystemExit(f"error: --import {src}: expected stage1.pt [and filter.json], got {names}")
-        run.mkdir(parents=True, exist_ok=True)
-        tar.extractall(run, filter="data")
+    """Unpack an :func:`export_sfnet` file ``src`` (or its parts ``src.00``, ...) into the run folder ``run``
+    and mark the job done."""
+    parts = [src] if src.exists() else sfnet_parts(src)
+    if not parts:
+        raise SystemExit(f"error: --import: neither {src} nor {src.name}.00 exists")
+    with tempfile.TemporaryDirectory() as tmp:
+        whole = Path(tmp) / "whole.tar"
+        with open(whole, "wb") as f:
+            for p in parts:
+                f.write(p.read_bytes())
+        try:
+            with tarfile.open(whole) as tar:
+                names = tar.getnames()
+                if "stage1.pt" not in names or not set(names) <= {"stage1.pt", "filter.json"}:
+                    raise SystemExit(f"error: --import {src}: expected stage1.pt [and filter.json], got {names}")
+                with tempfile.TemporaryDirectory(dir=tmp) as unpacked:  # into the run folder only when whole
+                    tar.extractall(unpacked, filter="data")
+                    run.mkdir(parents=True, exist_ok=True)
+                    for n in names:
+                        shutil.move(str(Path(unpacked) / n), run / n)
+        except (tarfile.TarError, EOFError) as e:
+            raise SystemExit(f"error: --import {src}: not a whole tar ({len(parts)} part(s): {e})") from None
     (run / ".done").touch()
 
 
@@ -106,7 +143,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma-separated job names (and what they share) to run")
     ap.add_argument("--import", dest="imports", type=Path, default=None,
-                    help="a folder of NAME.tar files an earlier --out received: those SF-Nets are not trained again")
+                    help="a folder of NAME.tar files (or NAME.tar.00, ... parts) an earlier --out received: those SF-Nets are not trained again")
     a = ap.parse_args(argv)
     jobs = read_jobs(a.jobs)
     shared = {share for _, share, _ in jobs if share != "-"}  # of the whole file: --only may name one alone
@@ -117,7 +154,7 @@ def main(argv=None) -> int:
     a.runs.mkdir(parents=True, exist_ok=True)
     for name in sorted(shared & {j[0] for j in jobs}):
         src = a.imports / f"{name}.tar" if a.imports else None
-        if src and src.exists() and not (a.runs / name / ".done").exists():
+        if src and (src.exists() or sfnet_parts(src)) and not (a.runs / name / ".done").exists():
             import_sfnet(src, a.runs / name)
             print(f"{name}: stage1.pt and filter.json from {src}", flush=True)
     t0 = time.time()

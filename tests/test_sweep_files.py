@@ -96,3 +96,41 @@ def test_a_shared_sfnet_travels_without_its_optimizer(tmp_path):
         tar.add(src / "filter.json", "config.yaml")
     with pytest.raises(SystemExit, match="expected stage1.pt"):
         sweep.import_sfnet(tmp_path / "bad.tar", tmp_path / "elsewhere")
+
+
+def test_a_large_sfnet_travels_in_parts(tmp_path):
+    """Over part_bytes, export_sfnet writes NAME.tar.00, .01, ... of at most that size (a GPU machine returns
+    files of up to 16 MiB; the medium SF-Net is 30 MiB); --import joins them into the same weights, to the bit.
+    A missing last part is refused with the file named, and nothing is unpacked."""
+    import json
+
+    import torch
+
+    sweep = _sweep_module()
+    src = tmp_path / "src"
+    src.mkdir()
+    w = torch.randn(300, 101)
+    torch.save({"models": {"sfnet": {"w": w}}, "optimizer": {"state": {0: torch.ones(4)}}, "step": 3, "done": True},
+               src / "stage1.pt")
+    (src / "filter.json").write_text(json.dumps({"kept": [1]}))
+    out = tmp_path / "out"
+    out.mkdir()
+    written = sweep.export_sfnet(src, out / "sf.tar", part_bytes=50_000)
+    assert [p.name for p in written] == [f"sf.tar.{i:02d}" for i in range(len(written))] and len(written) >= 3
+    assert all(p.stat().st_size <= 50_000 for p in written) and not (out / "sf.tar").exists()
+    assert sweep.export_sfnet(src, out / "sf.tar", part_bytes=50_000) == written  # again: the same parts
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("sf - --config configs/quick.yaml\nchild sf --config configs/quick.yaml\n")
+    runs = tmp_path / "runs"
+    (runs / "child").mkdir(parents=True)
+    (runs / "child" / ".done").touch()
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--import", str(out)]) == 0
+    ck = torch.load(runs / "sf" / "stage1.pt", weights_only=True)
+    torch.testing.assert_close(ck["models"]["sfnet"]["w"], w, rtol=0, atol=0)
+    assert "optimizer" not in ck and json.loads((runs / "sf" / "filter.json").read_text()) == {"kept": [1]}
+    written[-1].unlink()
+    with pytest.raises(SystemExit, match="sf.tar: not a whole tar"):
+        sweep.import_sfnet(out / "sf.tar", tmp_path / "elsewhere")
+    assert not (tmp_path / "elsewhere" / "stage1.pt").exists()
+    with pytest.raises(SystemExit, match="neither"):
+        sweep.import_sfnet(out / "none.tar", tmp_path / "elsewhere")
