@@ -158,7 +158,7 @@ def pose_distance(T_pred: torch.Tensor, T_target: torch.Tensor, rotation_only: b
         return 100.0 * d.mean()
     if keep.shape != (d.shape[0],) or keep.dtype != torch.bool:
         raise ValueError(f"keep must be a ({d.shape[0]},) bool tensor; got {tuple(keep.shape)} {keep.dtype}")
-    return 100.0 * d[keep].sum() / max(int(keep.sum()) * d.shape[1], 1)
+    return 100.0 * torch.where(keep[:, None], d, 0).sum() / (keep.sum() * d.shape[1]).clamp_min(1)  # no host sync
 
 
 def depth_variation(depth: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
