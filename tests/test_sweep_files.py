@@ -61,6 +61,34 @@ def test_a_bad_job_is_caught(tmp_path):
         load_config(*_config_args(args))
 
 
+def _sfnet_run(tmp_path, w, filt: dict):
+    """A run folder holding a stage1.pt of weights ``w`` (with an optimizer state and step 7) and filter ``filt``,
+    and an empty folder for export_sfnet's output."""
+    import json
+
+    import torch
+
+    src = tmp_path / "src"
+    src.mkdir()
+    torch.save({"models": {"sfnet": {"w": w}}, "optimizer": {"state": {0: torch.ones(4)}}, "step": 7, "done": True},
+               src / "stage1.pt")
+    (src / "filter.json").write_text(json.dumps(filt))
+    out = tmp_path / "out"
+    out.mkdir()
+    return src, out
+
+
+def _import_with_sweep(sweep, tmp_path, out):
+    """sweep.main --import ``out`` on a two-job file (sf, and child sharing it, finished before): the run folders."""
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("sf - --config configs/quick.yaml\nchild sf --config configs/quick.yaml\n")
+    runs = tmp_path / "runs"
+    (runs / "child").mkdir(parents=True)
+    (runs / "child" / ".done").touch()  # finished before: nothing is trained here
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--import", str(out)]) == 0
+    return runs
+
+
 def test_a_shared_sfnet_travels_without_its_optimizer(tmp_path):
     """export_sfnet keeps stage1.pt's weights and everything else but the optimizer state, and the
     filter; --import puts them into the run folder of the job others share and counts it done, so
@@ -70,21 +98,10 @@ def test_a_shared_sfnet_travels_without_its_optimizer(tmp_path):
     import torch
 
     sweep = _sweep_module()
-    src = tmp_path / "src"
-    src.mkdir()
     w = torch.randn(5, 3)
-    torch.save({"models": {"sfnet": {"w": w}}, "optimizer": {"state": {0: torch.ones(4)}}, "step": 7, "done": True},
-               src / "stage1.pt")
-    (src / "filter.json").write_text(json.dumps({"dropped": ["a"]}))
-    out = tmp_path / "out"
-    out.mkdir()
+    src, out = _sfnet_run(tmp_path, w, {"dropped": ["a"]})
     sweep.export_sfnet(src, out / "sf.tar")
-    jobs = tmp_path / "jobs.txt"
-    jobs.write_text("sf - --config configs/quick.yaml\nchild sf --config configs/quick.yaml\n")
-    runs = tmp_path / "runs"
-    (runs / "child").mkdir(parents=True)
-    (runs / "child" / ".done").touch()  # finished before: nothing is trained here
-    assert sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--import", str(out)]) == 0
+    runs = _import_with_sweep(sweep, tmp_path, out)
     ck = torch.load(runs / "sf" / "stage1.pt", weights_only=True)
     assert "optimizer" not in ck and ck["step"] == 7 and ck["done"]
     torch.testing.assert_close(ck["models"]["sfnet"]["w"], w, rtol=0, atol=0)
@@ -107,24 +124,13 @@ def test_a_large_sfnet_travels_in_parts(tmp_path):
     import torch
 
     sweep = _sweep_module()
-    src = tmp_path / "src"
-    src.mkdir()
     w = torch.randn(300, 101)
-    torch.save({"models": {"sfnet": {"w": w}}, "optimizer": {"state": {0: torch.ones(4)}}, "step": 3, "done": True},
-               src / "stage1.pt")
-    (src / "filter.json").write_text(json.dumps({"kept": [1]}))
-    out = tmp_path / "out"
-    out.mkdir()
+    src, out = _sfnet_run(tmp_path, w, {"kept": [1]})
     written = sweep.export_sfnet(src, out / "sf.tar", part_bytes=50_000)
     assert [p.name for p in written] == [f"sf.tar.{i:02d}" for i in range(len(written))] and len(written) >= 3
     assert all(p.stat().st_size <= 50_000 for p in written) and not (out / "sf.tar").exists()
     assert sweep.export_sfnet(src, out / "sf.tar", part_bytes=50_000) == written  # again: the same parts
-    jobs = tmp_path / "jobs.txt"
-    jobs.write_text("sf - --config configs/quick.yaml\nchild sf --config configs/quick.yaml\n")
-    runs = tmp_path / "runs"
-    (runs / "child").mkdir(parents=True)
-    (runs / "child" / ".done").touch()
-    assert sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--import", str(out)]) == 0
+    runs = _import_with_sweep(sweep, tmp_path, out)
     ck = torch.load(runs / "sf" / "stage1.pt", weights_only=True)
     torch.testing.assert_close(ck["models"]["sfnet"]["w"], w, rtol=0, atol=0)
     assert "optimizer" not in ck and json.loads((runs / "sf" / "filter.json").read_text()) == {"kept": [1]}
