@@ -364,7 +364,8 @@ def test_flow_pose_prefill_leaves_the_training_as_it_was(tiny_set, tmp_path, mon
 def test_eval_in_batches_scores_each_image_as_alone(tiny_set, tmp_path):
     """eval.batch_size only groups the images: the metrics of a batched evaluation (3, leaving a remainder)
     equal those of one image at a time, with the flow's pose aligned to the images (per-sample fits). The pose
-    entries agree to float32's rounding (~5e-6), which the arccos of a sub-degree rotation error magnifies."""
+    entries agree to float32's rounding (~5e-6), which turns tiny's few-cm translations by up to ~0.02 deg; an
+    image scored with another's pose would move the mean errors by degrees."""
     import yaml
 
     from evaluation.evaluate import evaluate_run
@@ -380,9 +381,9 @@ def test_eval_in_batches_scores_each_image_as_alone(tiny_set, tmp_path):
         (out / "config.yaml").write_text(yaml.safe_dump(cfg))
         got[size] = evaluate_run(out, tmp_path / f"metrics_{size}.json")
     assert got[1]["images"] == got[3]["images"] >= 4 and got[3]["images"] % 3
-    for part, tol in (("depth", 1e-6), ("depth_constant", 1e-6), ("pose", 2e-3)):
+    for part, rel, tol in (("depth", 1e-4, 1e-6), ("depth_constant", 1e-4, 1e-6), ("pose", 1e-3, 0.1)):
         for k, v in got[1][part].items():
-            assert got[3][part][k] == pytest.approx(v, rel=1e-4, abs=tol), (part, k)
+            assert got[3][part][k] == pytest.approx(v, rel=rel, abs=tol), (part, k)
     for name in got[1]["flow"]:
         for k, v in got[1]["flow"][name].items():
             assert got[3]["flow"][name][k] == pytest.approx(v, rel=1e-4, abs=1e-6), (name, k)
