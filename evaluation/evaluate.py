@@ -82,12 +82,14 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(val, range(n)), batch_size=ecfg.batch_size,
                                          shuffle=False, num_workers=0)
     bar = progress(total=n, desc="eval")
-    for batch in loader:
-        batch = to_device(batch, rt.device)
+    for host in loader:  # the per-pair scoring below runs on the host, on the loader's own tensors
+        batch = to_device(host, rt.device)
         tgt = batch["image_tgt"]
         depths = full_res_depths(depthnet(tgt), tgt.shape[-2:])[0]
         flows, _ = teacher_flows(cfg, ops, sfnet, batch)
         poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths) if "T_src_tgt" in batch else (None, None)
+        to_host = lambda xs: None if xs is None else [x.cpu() for x in xs]  # once per batch, not per pair
+        poses, net_poses, host_flows = to_host(poses), to_host(net_poses), to_host(flows)
         for b in range(tgt.shape[0]):
             depth = depths[b:b + 1]
             cvs.append(float(depth_variation(depth)))
@@ -100,27 +102,26 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
                 # What a collapsed model (one constant depth, median-scaled) scores on the same image.
                 const_rows.append(depth_metrics(torch.ones_like(gt[0, 0]), gt[0, 0], ecfg.min_depth, ecfg.max_depth,
                                                 ecfg.crop, True))
-            for s in range(batch["images_src"].shape[1]):
-                src = batch["images_src"][b:b + 1, s]
+            for s in range(host["images_src"].shape[1]):
                 if poses is not None:
-                    T_pred.append(poses[s][b:b + 1].cpu())
-                    T_true.append(batch["T_src_tgt"][b:b + 1, s].cpu())
+                    T_pred.append(poses[s][b:b + 1])
+                    T_true.append(host["T_src_tgt"][b:b + 1, s])
                     if net_poses is not None:
-                        T_net.append(net_poses[s][b:b + 1].cpu())
-                if "T_src_tgt" in batch and "depths_src" in batch:
-                    gt_flow, valid = gt_flow_pair(batch["depth_tgt"][b, 0].cpu(), batch["depths_src"][b, s, 0].cpu(),
-                                                  batch["K"][b].cpu(), batch["T_src_tgt"][b, s].cpu())
-                    tl = torch.from_numpy(textureless_mask(tgt[b].cpu())).view(1, 1, *tgt.shape[-2:])
-                    cands = {"dis": torch.from_numpy(dis_flow(tgt[b], src[0]))[None]}
+                        T_net.append(net_poses[s][b:b + 1])
+                if "T_src_tgt" in host and "depths_src" in host:
+                    gt_flow, valid = gt_flow_pair(host["depth_tgt"][b, 0], host["depths_src"][b, s, 0], host["K"][b],
+                                                  host["T_src_tgt"][b, s])
+                    tl = torch.from_numpy(textureless_mask(host["image_tgt"][b])).view(1, 1, *tgt.shape[-2:])
+                    cands = {"dis": torch.from_numpy(dis_flow(host["image_tgt"][b], host["images_src"][b, s]))[None]}
                     if flows is not None and cfg.supervision != "flow_gt":
-                        cands["sfnet"] = flows[s][b:b + 1].double().cpu()
+                        cands["sfnet"] = host_flows[s][b:b + 1].double()
                     for name, f in cands.items():
                         flow_err[name]["all"].append(flow_epe(f, gt_flow, valid))
                         flow_err[name]["textured"].append(flow_epe(f, gt_flow, valid, ~tl))
                         flow_err[name]["textureless"].append(flow_epe(f, gt_flow, valid, tl))
             if save_vis and len(vis_rows) < 6:
-                vis_rows.append((tgt[b].cpu(), depth[0, 0].cpu(),
-                                 batch["depth_tgt"][b:b + 1] if "depth_tgt" in batch else None))
+                vis_rows.append((host["image_tgt"][b], depth[0, 0].cpu(),
+                                 host["depth_tgt"][b:b + 1] if "depth_tgt" in host else None))
         bar.update(tgt.shape[0])
     bar.close()
     result = {"name": cfg.name, "run": str(run), "images": len(cvs)}

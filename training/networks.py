@@ -124,7 +124,7 @@ def teacher_masks(cfg, flows: list[torch.Tensor], valid: list[torch.Tensor] | No
     where :func:`teacher_in_view` holds."""
     if not cfg.loss.teacher_in_view:
         return valid
-    inside = [_flow_valid(cfg, f) for f in flows]
+    inside = [teacher_in_view(f) for f in flows]
     return inside if valid is None else [v * m for v, m in zip(valid, inside)]
 
 
