@@ -15,4 +15,6 @@ augment: {flip: true, color: 0.2}
 # rows pin PoseNet's.
 pose: {base_channels: 16, source: flow, flow_length: depth, photo_refine: 3, photo_keep: direction}
 stage1: {steps: 4000, lr: 2.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
-stage3: {steps: 6000, lr: 1.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
+# DepthNet and PoseNet as the moving average of their stage-3 weights (RESULTS.md, "The ablation on the GPU"): on
+# `medium` 0.109 +- 0.007 against 0.122 +- 0.006 over three paired draws (-0.013 +- 0.011), each better.
+stage3: {steps: 6000, lr: 1.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000, ema: 0.99}
