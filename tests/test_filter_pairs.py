@@ -87,3 +87,42 @@ def test_sample_without_matches_is_kept():
     ds = [{"key": "blank", "image_tgt": flat, "images_src": [flat, flat], "K": torch.from_numpy(K)}]
     cfg = load_config(["configs/quick.yaml"], ["filter.pairs=sources", "data.offsets=[-2,2]"])
     assert _parallax_tests(cfg, ds) == {"blank": (False, [None, None])}
+
+
+def test_filter_json_is_reused_only_for_the_settings_it_was_written_for(tmp_path, caplog):
+    """stage2_filter reads back a filter.json written for the same settings (a hand-edited list comes
+    back as it is) and recomputes one written for other settings or none recorded (a run folder
+    prefilled from another job), its decisions then those of the parallax test under the new settings."""
+    import json
+    import logging
+    from types import SimpleNamespace
+
+    from training.rotation_filter import stage2_filter
+
+    rt = SimpleNamespace(is_main=True, barrier=lambda: None)
+    samples = _Samples(CASES)
+    path = tmp_path / "filter.json"
+
+    def cfg(pairs):
+        return load_config(["configs/quick.yaml"], [f"filter.pairs={pairs}", "data.offsets=[-2,2]", "data.num_workers=0"])
+
+    def expected(pairs):  # the decisions straight from the test
+        return [name for name, (rotation, _) in _parallax_tests(cfg(pairs), samples).items() if not rotation]
+
+    assert stage2_filter(cfg("widest"), rt, tmp_path, samples, None) == expected("widest") == ["rotation_then_move"]
+    record = json.loads(path.read_text())
+    record["kept"] = ["edited"]
+    path.write_text(json.dumps(record))
+    assert stage2_filter(cfg("widest"), rt, tmp_path, samples, None) == ["edited"]  # same settings: read back
+
+    with caplog.at_level(logging.WARNING, logger="training.rotation_filter"):
+        kept = stage2_filter(cfg("sources"), rt, tmp_path, samples, None)
+    assert kept == expected("sources") == ["rotation_then_move", "there_and_back"]
+    assert "written for other settings" in caplog.text
+    assert json.loads(path.read_text())["settings"]["pairs"] == "sources"
+
+    record = json.loads(path.read_text())
+    del record["settings"]  # written before the settings were recorded
+    record["kept"] = ["edited"]
+    path.write_text(json.dumps(record))
+    assert stage2_filter(cfg("sources"), rt, tmp_path, samples, None) == expected("sources")

@@ -74,14 +74,36 @@ def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, list[float | None]]
         return dict(progress(pool.map(one, range(len(train_set))), desc="filter", total=len(train_set)))
 
 
+def filter_settings(cfg) -> dict:
+    """What a run's filter decisions depend on besides its data and SF-Net: the test and its
+    thresholds, and for the parallax test the pairs, the frame offsets and the matcher's settings."""
+    import dataclasses
+
+    f = cfg.filter
+    if f.method == "homography":
+        return {"method": f.method, "threshold": f.threshold, "use_intrinsics": f.use_intrinsics,
+                "rotation_tol": f.rotation_tol}
+    return {"method": f.method, "parallax_px": f.parallax_px, "pairs": f.pairs, "offsets": list(cfg.data.offsets),
+            "seeds": dataclasses.asdict(cfg.seeds)}
+
+
 def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
     """Drop training samples that are pure rotations (``filter.method``: the parallax of refined
-    matches, or the paper's RANSAC homography on SF-Net's flow). Writes ``filter.json``."""
+    matches, or the paper's RANSAC homography on SF-Net's flow). Writes ``filter.json``; one already
+    there is used when it was written for the same :func:`filter_settings`, else it is recomputed (a
+    run folder prefilled or resumed with another filter's settings)."""
     path = run / "filter.json"
     if not cfg.filter.enabled:
         return None
+    settings = json.loads(json.dumps(filter_settings(cfg)))  # as it reads back (tuples as lists)
     if path.exists():
-        return json.loads(path.read_text())["kept"]
+        record = json.loads(path.read_text())
+        if record.get("settings") == settings:
+            return record["kept"]
+        if rt.is_main:
+            log.warning("filter: %s was written for other settings (%s, now %s); recomputing it", path,
+                        record.get("settings", "not recorded"), settings)
+    rt.barrier()  # every rank has read the old file before the main rank replaces it
     if rt.is_main:
         if cfg.filter.method == "homography":
             tests = _homography_tests(cfg, rt, train_set, sfnet)
@@ -98,6 +120,7 @@ def stage2_filter(cfg, rt, run, train_set, sfnet) -> list[str] | None:
             kept = list(tests)
         record = {
             "method": cfg.filter.method,
+            "settings": settings,
             "threshold": cfg.filter.threshold if cfg.filter.method == "homography" else cfg.filter.parallax_px,
             "total": total,
             "kept_count": len(kept),
