@@ -82,13 +82,16 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(val, range(n)), batch_size=ecfg.batch_size,
                                          shuffle=False, num_workers=0)
     bar = progress(total=n, desc="eval")
+
+    def to_host(xs):  # a batch's poses or flows, once per batch rather than per pair
+        return None if xs is None else [x.cpu() for x in xs]
+
     for host in loader:  # the per-pair scoring below runs on the host, on the loader's own tensors
         batch = to_device(host, rt.device)
         tgt = batch["image_tgt"]
         depths = full_res_depths(depthnet(tgt), tgt.shape[-2:])[0]
         flows, _ = teacher_flows(cfg, ops, sfnet, batch)
         poses, net_poses = stage3_poses(cfg, posenet, batch, flows, depths) if "T_src_tgt" in batch else (None, None)
-        to_host = lambda xs: None if xs is None else [x.cpu() for x in xs]  # once per batch, not per pair
         poses, net_poses, host_flows = to_host(poses), to_host(net_poses), to_host(flows)
         for b in range(tgt.shape[0]):
             depth = depths[b:b + 1]
