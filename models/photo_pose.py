@@ -94,7 +94,7 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
                             indexing="ij")
     pix = torch.stack([xs, ys, torch.ones_like(xs)])[:, ::stride, ::stride].reshape(1, 3, -1)
     d = depth[..., ::stride, ::stride].reshape(B, 1, -1)
-    X = (torch.linalg.inv(K) @ pix) * d  # (B, 3, P)
+    X = (torch.linalg.inv(K) @ pix) * d  # (B, 3, P); a singular K is refused here
     has_depth = d[:, 0] > 0
     eye = torch.eye(6, dtype=dt, device=T.device)
 
@@ -126,13 +126,14 @@ def photo_refine(T: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, image_tg
             Hn = torch.einsum("bpi,bp,bpj->bij", J, w, J)
             gn = torch.einsum("bpi,bp,bp->bi", J, w, r)
             lam = damping * Hn.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
-            delta = -torch.linalg.solve(Hn + lam[:, None, None] * eye, gn[..., None])[..., 0]
+            # solve_ex: no host sync on a GPU; a degenerate pair's step is caught by the final cost test
+            delta = -torch.linalg.solve_ex(Hn + lam[:, None, None] * eye, gn[..., None]).result[..., 0]
             delta = torch.where((ok.sum(1) >= min_points)[:, None], delta, torch.zeros_like(delta))
             T = pose_vec_to_mat(delta[:, :3], delta[:, 3:]) @ T
     # A pair whose alignment did not lower the finest level's cost (on the pixels both poses see) keeps
     # its starting pose: Gauss-Newton can wander off where the images hold too little texture.
     (c0, ok0), (c1, ok1) = cost(start, It, Is), cost(T, It, Is)
     both = (ok0 & ok1).to(dt)
-    worse = (c1 * both).sum(1) > (c0 * both).sum(1)
+    worse = ~((c1 * both).sum(1) <= (c0 * both).sum(1))  # a pose gone non-finite counts as worse
     T = torch.where(worse[:, None, None], start, T)
     return T.to(out_dtype)

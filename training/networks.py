@@ -338,37 +338,41 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     from models.pose_solver import solve_pose
 
     depth = depth.detach()
+    # The fits run once on all sources together, stacked along the batch (S * B rows, source by source):
+    # every fit is per row, and one call instead of one per source halves the step's small launches.
+    S = len(flows)
     inside = [_flow_valid(cfg, f) for f in flows]  # where the fits to each flow count, once per step
+    flow, valid = torch.cat(flows), (None if inside[0] is None else torch.cat(inside))
+    K, depth = (t.repeat(S, *([1] * (t.ndim - 1))) for t in (batch["K"], depth))  # the target's, once per source
     by_depth = cfg.pose.flow_length == "depth"
     if cfg.pose.source == "flow" and flow_pose_cache is not None:
         # The rotation and direction need no depth: each sample's are fitted once; the length given the
         # depth (pose.flow_length depth) at every step.
-        init = flow_pose_cache(batch, flows, flow_pose_fit(cfg, batch["K"]))
+        T = torch.cat(flow_pose_cache(batch, flows, flow_pose_fit(cfg, batch["K"])))
         if by_depth:
-            init = [flow_length(f, batch["K"], depth, T, v) for f, T, v in zip(flows, init, inside)]
+            T = flow_length(flow, K, depth, T, valid)
+    elif cfg.pose.source == "flow":
+        T = flow_pose(flow, K, depth if by_depth else None, valid, length="parallax")
     else:
-        init = ([flow_pose(f, batch["K"], depth if by_depth else None, v, length="parallax") for f, v in zip(flows, inside)]
-                if cfg.pose.source == "flow"
-                else [T.detach() for T in poses])
+        T = torch.cat([P.detach() for P in poses])
     if cfg.pose.photo_refine > 0:
         # The rotation (pose.photo_keep rotation) or the rotation and direction (direction) from aligning
         # the images given the depth (models/photo_pose.py); the rest from the teacher flow, the length
         # given the depth (the whole aligned pose, its length too, made the depth worse: RESULTS.md).
         from models.photo_pose import photo_refine
 
-        init = [photo_refine(T, depth, batch["K"], batch["image_tgt"], batch["images_src"][:, s], cfg.pose.photo_refine)
-                for s, T in enumerate(init)]
+        T = photo_refine(T, depth, K, batch["image_tgt"].repeat(S, 1, 1, 1), _stack_sources(batch, "images_src"),
+                         cfg.pose.photo_refine)
         if cfg.pose.photo_keep == "rotation":
-            init = [flow_pose(f, batch["K"], valid=v, rotation=T[:, :3, :3].to(f.dtype))
-                    for f, T, v in zip(flows, init, inside)]
-        init = [flow_length(f, batch["K"], depth, T.to(f.dtype), v) for f, T, v in zip(flows, init, inside)]
+            T = flow_pose(flow, K, valid=valid, rotation=T[:, :3, :3].to(flow.dtype))
+        T = flow_length(flow, K, depth, T.to(flow.dtype), valid)
     if cfg.pose.refine > 0:
-        init = [solve_pose(depth, f, batch["K"], T, valid=v, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
-                for f, T, v in zip(flows, init, inside)]
-        if cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
-            # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
-            # the fitted translation is a constant, which PoseNet learns by distillation.
-            init = [_rotation_with_translation(P, T) for P, T in zip(poses, init)]
+        T = solve_pose(depth, flow, K, T, valid=valid, iters=cfg.pose.refine, dof=cfg.pose.refine_dof)
+    init = list(T.chunk(S))
+    if cfg.pose.refine > 0 and cfg.pose.refine_dof == "translation" and cfg.pose.source == "net":
+        # PoseNet's rotation (the solve kept it) stays differentiable, so the losses still teach it;
+        # the fitted translation is a constant, which PoseNet learns by distillation.
+        init = [_rotation_with_translation(P, T) for P, T in zip(poses, init)]
     return init, poses
 
 

@@ -85,6 +85,24 @@ def test_keeps_the_true_pose_and_a_pair_without_pixels_keeps_its_own():
     assert torch.equal(est[1], start[1].float()) and not torch.allclose(est[0], start[0].float())
 
 
+def test_a_pair_gone_non_finite_keeps_its_start_and_leaves_the_others_alone():
+    """One pair's source holds NaNs, so its Gauss-Newton steps turn non-finite: it keeps its start; the
+    other pairs come out as they do without that pair (each pair is fitted on its own)."""
+    src, tgt, depth, K, T = _case(B=3, H=29, W=37, seed=5)
+    start = _perturbed(T)
+    bad = src.clone()
+    bad[1, :, 5:9, 7:12] = float("nan")
+    est = photo_refine(start, depth, K, tgt, bad, iters=3, stride=1)
+    assert torch.equal(est[1], start[1].float().double()) and torch.isfinite(est).all()  # it aligns in float32
+    alone = photo_refine(start[[0, 2]], depth[[0, 2]], K[[0, 2]], tgt[[0, 2]], src[[0, 2]], iters=3, stride=1)
+    torch.testing.assert_close(est[[0, 2]], alone, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(est[0], start[0])
+    sing = K.clone()
+    sing[0, 0, 0] = 0.0
+    with pytest.raises(RuntimeError, match="singular"):  # torch.linalg.inv refuses a singular K
+        photo_refine(start, depth, sing, tgt, src)
+
+
 def test_refuses_bad_input_by_name():
     src, tgt, depth, K, T = _case(B=2, H=21, W=25)
     with pytest.raises(ValueError, match="depth must have shape"):
