@@ -32,4 +32,4 @@ left=$(( ${DEADLINE:-550} - SECONDS )); [ "$left" -gt 0 ] || left=1  # timeout 0
 timeout "$left" python3 scripts/sweep.py --jobs "$jobs" --runs /tmp/sweep --parallel "$par" --budget-s "$budget" --out "$OUT" ${ONLY:+--only "$ONLY"} "${imports[@]}"
 wait
 tail -n 20 "$OUT/depth_ceiling.log" 2>/dev/null
-tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */metrics.json */filter.json 2>/dev/null) 2>/dev/null  # metrics.json: a run scored after the last table
+tar czf "$OUT/logs.tgz" -C /tmp/sweep $(cd /tmp/sweep && ls *.log */metrics.jsonl */metrics.json */filter.json */*_profile.txt 2>/dev/null) 2>/dev/null  # metrics.json: a run scored after the last table

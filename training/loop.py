@@ -15,13 +15,29 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from cli import UserError
 from configs import Config, ConfigError, to_dict
-from training.checkpoint import CheckpointError, atomic_save, load_checkpoint, remove_stale_temporaries
+from training.checkpoint import (CheckpointError, atomic_save, atomic_write_text, load_checkpoint,
+                                 remove_stale_temporaries)
 from training.datasets import to_device
 from training.run_folder import MetricsLog
 from training.runtime import Runtime
 
 log = logging.getLogger(__name__)
 SYNC_LOG = os.environ.get("MOVINGINDOOR_SYNC_LOG") == "1"
+
+
+def profile_window() -> tuple[int, int] | None:
+    """``MOVINGINDOOR_PROFILE=START:STOP``: each stage profiles its optimizer steps START to STOP (torch.profiler,
+    CPU and CUDA) and writes ``RUN/STAGE_profile.txt``: the wall time per step and the ops by self time."""
+    v = os.environ.get("MOVINGINDOOR_PROFILE")
+    if not v:
+        return None
+    try:
+        start, stop = (int(x) for x in v.split(":"))
+    except ValueError:
+        start, stop = -1, -1
+    if not 0 <= start < stop:
+        raise UserError(f"MOVINGINDOOR_PROFILE must be START:STOP, optimizer steps with 0 <= START < STOP; got {v!r}")
+    return start, stop
 
 
 def infinite_batches(loader: DataLoader, start_step: int, seed: int):
@@ -196,7 +212,9 @@ class Stage:
             self.set_lr()
 
         batch = None
+        window, self._prof = profile_window(), None
         for _ in bar:
+            self._profile(window)
             batch = to_device(next(batches), self.rt.device)
             out = step_fn(batch)
             loss = out["loss"]
@@ -233,6 +251,7 @@ class Stage:
                 vis_fn(batch, self.step)
             if self.step % self.scfg.ckpt_every == 0 and self.step < self.scfg.steps:
                 self.save()
+        self._profile(window, last=True)
         if self.ema is not None:  # the stage's result (and its checkpoint's models) is the average
             for k, m in self.models.items():
                 unwrap(m).load_state_dict(self.ema[k])
@@ -240,6 +259,31 @@ class Stage:
                 vis_fn(batch, self.step)  # the last picture shows the average, not the last step's weights
         self.done = True
         self.save()
+
+    def _profile(self, window, last: bool = False) -> None:
+        """Start the profiler at the window's first step; stop it at its last (or the stage's, ``last``) and
+        write the report. Its state, (profiler, first step, start time), is ``self._prof``."""
+        if window is None or not self.rt.is_main:
+            return
+        cuda = self.rt.device.type == "cuda"
+        if self._prof is None and not last and window[0] <= self.step < window[1]:
+            acts = [torch.profiler.ProfilerActivity.CPU] + ([torch.profiler.ProfilerActivity.CUDA] if cuda else [])
+            self._prof = (torch.profiler.profile(activities=acts), self.step, time.time())
+            self._prof[0].__enter__()
+        elif self._prof is not None and (last or self.step >= window[1]):
+            prof, first, t0 = self._prof
+            self._prof = None
+            if cuda:
+                torch.cuda.synchronize(self.rt.device)
+            n, wall = self.step - first, time.time() - t0
+            prof.__exit__(None, None, None)
+            head = (f"{self.name}: optimizer steps {first}-{self.step} ({n}), {1000 * wall / max(n, 1):.1f} ms wall "
+                    f"per step on {self.rt.device}, the profiler's own cost included\n\n")
+            table = prof.key_averages().table(sort_by="self_cuda_time_total" if cuda else "self_cpu_time_total",
+                                              row_limit=60)
+            path = self.path.with_name(f"{self.name}_profile.txt")
+            atomic_write_text(path, head + table + "\n")
+            log.info("%s: profile of steps %d-%d in %s", self.name, first, self.step, path)
 
 
 def unwrap(m: torch.nn.Module) -> torch.nn.Module:
