@@ -1,6 +1,6 @@
 """Evaluate a Moving Indoor run: depth (NYUv2 metrics), flow end-point error, pose error, collapse.
 
-    python eval.py --run RUN_DIR [--out metrics.json] [--save-vis]
+    python eval.py --run RUN_DIR [--out metrics.json] [--save-vis] [--set key=value ... --out FILE]
     python eval.py --checkpoint stage3.pt --data DIR --dataset KIND [--out metrics.json]
     python eval.py predict --checkpoint stage3.pt --input DIR|VIDEO --out DIR [--scale S]
 
@@ -50,7 +50,11 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", default=None)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--save-vis", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override the run's config for this evaluation (needs --out, so the run's metrics.json stays)")
     a = p.parse_args(argv)
+    if a.set and a.out is None:
+        p.error("--set evaluates the run under other settings: give --out FILE, so that the run's own metrics.json stays")
     if a.run is None and a.checkpoint is None:
         p.error("give --run RUN_DIR, or --checkpoint FILE --data DIR --dataset KIND")
     if a.out is not None and not a.out.parent.is_dir():
@@ -60,7 +64,7 @@ def main(argv=None) -> int:
         run = run_from_checkpoint(a.checkpoint, a.data, a.dataset)
     if not (run / "config.yaml").exists():
         raise UserError(f"--run {run} is not a run folder (no config.yaml); give the --out folder of train.py")
-    result = evaluate_run(run, a.out, a.save_vis)
+    result = evaluate_run(run, a.out, a.save_vis, a.set)
     print(markdown_table(result))
     return 0
 

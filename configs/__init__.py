@@ -258,7 +258,9 @@ def saved_config(data: dict) -> Config:
     return _checked(from_dict(Config, data))
 
 
-def load_run_config(path: str | Path) -> Config:
-    """:func:`saved_config` of a run folder's ``config.yaml`` (the file itself, or its folder)."""
+def load_run_config(path: str | Path, overrides=()) -> Config:
+    """:func:`saved_config` of a run folder's ``config.yaml`` (the file itself, or its folder), with ``key=value``
+    ``overrides`` applied (eval.py --set: the run evaluated under other settings)."""
     path = Path(path)
-    return saved_config(_read_yaml((path / "config.yaml" if path.is_dir() else path).resolve()))
+    data = _read_yaml((path / "config.yaml" if path.is_dir() else path).resolve())
+    return saved_config(apply_overrides(data, overrides) if overrides else data)

@@ -151,6 +151,9 @@ class EvalConfig:
     collapse_cv: float = 0.05  # depth coefficient of variation under which a depth is flat (and, without ground truth, collapsed)
     max_images: int = 0  # 0 = all
     batch_size: int = 8  # images per pass through the networks and the pose fits (the metrics are per image)
+    # the validation items' source offsets, () = data.offsets: the held-out frames are the same (the split's last
+    # share), so a run trained with wider offsets is scored on the targets the narrower ones leave
+    offsets: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 and make a lone stage-3 checkpoint into a run to evaluate."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -53,13 +54,16 @@ def load_models(cfg, run: Path, device):
 
 
 @torch.no_grad()
-def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> dict:
-    """Evaluate a trained run on its dataset's validation split; writes metrics.json and metrics.md."""
+def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False, overrides=()) -> dict:
+    """Evaluate a trained run on its dataset's validation split; writes metrics.json and metrics.md (``out``
+    instead). ``overrides``: ``key=value`` on top of the run's config (another validation split, more images)."""
     from configs import load_run_config
     from models.losses import depth_variation
 
     run = Path(run)
-    cfg = load_run_config(run)
+    cfg = train_cfg = load_run_config(run, overrides)  # train_cfg: the training items, whose filter decisions are scored
+    if cfg.eval.offsets:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, offsets=tuple(cfg.eval.offsets)))
     rt = Runtime(cfg.device, single=True)
     root = dataset_root(cfg, rt)
     val = build_dataset(cfg, root, "val")
@@ -134,10 +138,12 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
     result["collapsed"], test = collapse_verdict(result["depth"], result["depth_constant"], result["depth_cv"],
                                                  ecfg.collapse_cv)
     result["flat"] = bool(result["depth_cv"] < ecfg.collapse_cv)
+    images = f"{len(rows)} images" + (f" (their sources at {list(ecfg.offsets)})" if ecfg.offsets else "")
     result["protocol"] = (f"median scaling {'on' if ecfg.median_scaling else 'off'}, depth caps "
                           f"[{ecfg.min_depth}, {ecfg.max_depth}] m, crop {ecfg.crop}, "
-                          f"{cfg.data.height}x{cfg.data.width}, {len(rows)} images, collapsed when {test}, "
-                          f"flat when depth CV < {ecfg.collapse_cv}")
+                          f"{cfg.data.height}x{cfg.data.width}, {images}, collapsed when {test}, "
+                          f"flat when depth CV < {ecfg.collapse_cv}"
+                          + (f", the run's config with {' '.join(overrides)}" if overrides else ""))
     result["flow"] = {
         name: {k: float(np.nanmean(v)) if v else float("nan") for k, v in errs.items()}
         for name, errs in flow_err.items() if errs["all"]
@@ -147,7 +153,7 @@ def evaluate_run(run, out: str | Path | None = None, save_vis: bool = False) -> 
         if T_net:  # pose.refine: the refined pose above, PoseNet's own here
             result["pose_posenet"] = pose_errors(torch.cat(T_net), torch.cat(T_true))
     if (run / "filter.json").exists():
-        labels = pure_rotation_labels(build_dataset(cfg, root, "train"))
+        labels = pure_rotation_labels(build_dataset(train_cfg, root, "train"))
         if labels is not None:
             result["filter"] = filter_scores(json.loads((run / "filter.json").read_text())["kept"], labels)
     out = Path(out) if out else run / "metrics.json"
