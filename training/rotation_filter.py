@@ -2,6 +2,7 @@
 by the paper's RANSAC homography on SF-Net's flow; the decisions go to ``filter.json``."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -77,8 +78,6 @@ def _parallax_tests(cfg, train_set) -> dict[str, tuple[bool, list[float | None]]
 def filter_settings(cfg) -> dict:
     """What a run's filter decisions depend on besides its data and SF-Net: the test and its
     thresholds, and for the parallax test the pairs, the frame offsets and the matcher's settings."""
-    import dataclasses
-
     f = cfg.filter
     if f.method == "homography":
         return {"method": f.method, "threshold": f.threshold, "use_intrinsics": f.use_intrinsics,
