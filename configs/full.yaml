@@ -16,5 +16,6 @@ augment: {flip: true, color: 0.2}
 pose: {base_channels: 16, source: flow, flow_length: depth, photo_refine: 3, photo_keep: direction}
 stage1: {steps: 4000, lr: 2.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000}
 # DepthNet and PoseNet as the moving average of their stage-3 weights (RESULTS.md, "The ablation on the GPU"): on
-# `medium` 0.109 +- 0.007 against 0.122 +- 0.006 over three paired draws (-0.013 +- 0.011), each better.
+# `medium` 0.109 +- 0.007 against 0.122 +- 0.006 over three paired draws (-0.013 +- 0.011), each better;
+# 0.115 +- 0.008 over seven seeds.
 stage3: {steps: 6000, lr: 1.0e-4, log_every: 50, ckpt_every: 500, vis_every: 1000, ema: 0.99}

@@ -4,7 +4,7 @@
 # pixel), the filter's parallax test on each target-source pair, and CoordConv, flips and colour jitter in
 # stage 3, DepthNet and PoseNet as the moving average of their stage-3 weights (stage3.ema), and stage 3's
 # losses on the pose the teacher flow implies, its length fitted given the depth (pose.source flow,
-# pose.flow_length depth): the full method's AbsRel 0.120 +- 0.012 (0.133 +- 0.004 with PoseNet's pose,
+# pose.flow_length depth): the full method's AbsRel 0.115 +- 0.011 (0.133 +- 0.004 with PoseNet's pose,
 # 0.190 +- 0.012 without any of them; constant 0.147).
 name: quick
 data: {dataset: synthetic, preset: quick, height: 96, width: 128, batch_size: 4, offsets: [-2, 2]}
