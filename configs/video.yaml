@@ -3,8 +3,9 @@
 #   python train.py --config configs/video.yaml --set data.root=FOLDER_OR_VIDEO --out runs/my_video
 # Held out: the last 20% of the frames (data.val_fraction), scored where a depth/ folder gives depth.
 # Offsets: the camera should move a few centimetres between a target and its sources. +-2 frames suit
-# a handheld camera at 30 fps (TUM fr1: ~1 cm a frame); for slower motion raise them or subsample with
-# --set data.stride=N (offsets count the kept frames). Model sizes and steps as configs/tum.yaml: small
+# a handheld camera at 30 fps (TUM fr1: ~1 cm a frame), though on the TUM sample +-4 gives the better depth
+# (0.121 against 0.130, configs/tum.yaml; where depth and pose are recorded, scripts/parallax_budget.py ranks the
+# offsets); for slower motion raise them or subsample with --set data.stride=N (offsets count the kept frames). Model sizes and steps as configs/tum.yaml: small
 # enough for a CPU; on a GPU raise the steps and the size (e.g. height 192, width 256).
 # SF-Net's fill on the seeds' homography and the berHu term within 4 px of a seed (beyond the paper): on
 # the TUM and 7-Scenes samples they take the full method from AbsRel 0.172 / 0.179 to 0.123 / 0.159, three
