@@ -29,7 +29,6 @@ import tarfile
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -198,15 +197,16 @@ def main(argv=None) -> int:
                 for f in ("stage1.pt", "filter.json"):
                     if (a.runs / share / f).exists():
                         shutil.copy(a.runs / share / f, out / f)
-            if a.budget_s and time.time() - t0 > a.budget_s:
-                status[name] = "not started (budget)"
-                return
-            t = time.time()
-            cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out), "--set", f"name={name}"]
-            if (out / "config.yaml").exists():  # a run cut off by an earlier call's time limit: continue it
-                cmd.append("--resume")
-            with open(a.runs / f"{name}.log", "w") as log:
-                rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            with slots:  # taken once what it shares is there: a job that waits holds no slot
+                if a.budget_s and time.time() - t0 > a.budget_s:
+                    status[name] = "not started (budget)"
+                    return
+                t = time.time()
+                cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out), "--set", f"name={name}"]
+                if (out / "config.yaml").exists():  # a run cut off by an earlier call's time limit: continue it
+                    cmd.append("--resume")
+                with open(a.runs / f"{name}.log", "w") as log:
+                    rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
             status[name] = f"rc {rc}, {time.time() - t:.0f} s"
             if rc == 0:
                 (out / ".done").touch()
@@ -218,8 +218,12 @@ def main(argv=None) -> int:
         finally:
             done[name].set()
 
-    with ThreadPoolExecutor(a.parallel) as pool:
-        list(pool.map(run, jobs))
+    slots = threading.Semaphore(a.parallel)  # at most --parallel runs at once, taken in the file's order
+    threads = [threading.Thread(target=run, args=(job,)) for job in jobs]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
     print(summary())
     return 0
 

@@ -1,0 +1,50 @@
+"""scripts/sweep.py's schedule with train.py replaced by a stand-in that records when each job runs: at most
+--parallel jobs at once; a job that shares an SF-Net starts only after that job, with its stage1.pt copied in, and
+while it waits it holds no slot, so a job that shares nothing runs beside the SF-Net it would otherwise wait behind."""
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from test_sweep_files import _sweep_module
+
+pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")  # a job's own error
+
+
+def test_a_waiting_job_holds_no_slot_and_at_most_parallel_run(tmp_path, monkeypatch):
+    sweep = _sweep_module()
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("sf - --config configs/quick.yaml\n"
+                    "a1 sf --config configs/quick.yaml --set seed=1\n"
+                    "a2 sf --config configs/quick.yaml --set seed=2\n"
+                    "alone - --config configs/quick.yaml --set seed=3\n"
+                    "late - --config configs/quick.yaml --set seed=4\n")
+    spans, had_sfnet, running, peak, lock = {}, {}, [0], [0], threading.Lock()
+
+    def fake_call(cmd, cwd, stdout, stderr):
+        out = Path(cmd[cmd.index("--out") + 1])
+        name = out.name
+        out.mkdir(exist_ok=True)  # as train.py does
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+            spans[name] = [time.monotonic(), None]
+            had_sfnet[name] = (out / "stage1.pt").exists()
+        time.sleep(0.3 if name == "sf" else 0.1)
+        if name == "sf":
+            (out / "stage1.pt").write_bytes(b"x")
+        with lock:
+            running[0] -= 1
+            spans[name][1] = time.monotonic()
+        return 0
+
+    monkeypatch.setattr(sweep.subprocess, "call", fake_call)
+    monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "2"]) == 0
+    assert set(spans) == {"sf", "a1", "a2", "alone", "late"}
+    assert peak[0] == 2
+    assert spans["alone"][0] < spans["sf"][1]  # beside the SF-Net, not behind a1 and a2 waiting for it
+    for a in ("a1", "a2"):
+        assert spans[a][0] >= spans["sf"][1]
+    assert had_sfnet == {"sf": False, "a1": True, "a2": True, "alone": False, "late": False}  # copied in first
