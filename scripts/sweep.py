@@ -218,7 +218,7 @@ def main(argv=None) -> int:
         finally:
             done[name].set()
 
-    slots = threading.Semaphore(a.parallel)  # at most --parallel runs at once, taken in the file's order
+    slots = threading.Semaphore(a.parallel)  # at most --parallel runs at once, in the order the jobs are ready
     threads = [threading.Thread(target=run, args=(job,)) for job in jobs]
     for th in threads:
         th.start()
