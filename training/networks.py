@@ -341,8 +341,8 @@ def stage3_poses(cfg, posenet, batch: dict, flows: list[torch.Tensor] | None,
     # The fits run once on all sources together, stacked along the batch (S * B rows, source by source):
     # every fit is per row, and one call instead of one per source halves the step's small launches.
     S = len(flows)
-    inside = [_flow_valid(cfg, f) for f in flows]  # where the fits to each flow count, once per step
-    flow, valid = torch.cat(flows), (None if inside[0] is None else torch.cat(inside))
+    flow = torch.cat(flows)
+    valid = _flow_valid(cfg, flow)  # where the fits count (per row, so once on the stack), once per step
     K, depth = (t.repeat(S, *([1] * (t.ndim - 1))) for t in (batch["K"], depth))  # the target's, once per source
     by_depth = cfg.pose.flow_length == "depth"
     if cfg.pose.source == "flow" and flow_pose_cache is not None:
