@@ -16,11 +16,16 @@ its stage1.pt without the optimizer state (which a finished stage never uses) an
 ``--import DIR`` unpacks such ``DIR/NAME.tar`` files (or parts) into the run folders first and counts those
 jobs as done, so a sweep on a fresh machine (a GPU machine taken back mid-call) starts from the SF-Nets an
 earlier call brought back.
+
+Each run gets ``OMP_NUM_THREADS`` = the machine's cores over ``--parallel`` (at least 1) unless the
+environment sets it: torch's threads of runs side by side otherwise contend for the same cores (two TUM
+runs on 2 cores: 0.2 stage-3 steps/s each with torch's default, 1.2 with one thread each).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -133,6 +138,11 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def run_threads(cores: int, parallel: int) -> int:
+    """torch's threads per run when ``parallel`` runs share ``cores``."""
+    return max(1, cores // max(1, parallel))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--jobs", type=Path, required=True)
@@ -145,6 +155,8 @@ def main(argv=None) -> int:
                     help="a folder of NAME.tar files (or NAME.tar.00, ... parts) an earlier --out received: those SF-Nets are not trained again")
     a = ap.parse_args(argv)
     jobs = read_jobs(a.jobs)
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")
+           or str(run_threads(os.cpu_count() or 1, a.parallel))}
     shared = {share for _, share, _ in jobs if share != "-"}  # of the whole file: --only may name one alone
     if a.only:
         want = set(a.only.split(","))
@@ -206,7 +218,7 @@ def main(argv=None) -> int:
                 if (out / "config.yaml").exists():  # a run cut off by an earlier call's time limit: continue it
                     cmd.append("--resume")
                 with open(a.runs / f"{name}.log", "w") as log:
-                    rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                    rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
             status[name] = f"rc {rc}, {time.time() - t:.0f} s"
             if rc == 0:
                 (out / ".done").touch()

@@ -22,7 +22,10 @@ def test_a_waiting_job_holds_no_slot_and_at_most_parallel_run(tmp_path, monkeypa
                     "late - --config configs/quick.yaml --set seed=4\n")
     spans, had_sfnet, running, peak, lock = {}, {}, [0], [0], threading.Lock()
 
-    def fake_call(cmd, cwd, stdout, stderr):
+    threads = set()
+
+    def fake_call(cmd, cwd, stdout, stderr, env):
+        threads.add(env["OMP_NUM_THREADS"])
         out = Path(cmd[cmd.index("--out") + 1])
         name = out.name
         out.mkdir(exist_ok=True)  # as train.py does
@@ -39,12 +42,27 @@ def test_a_waiting_job_holds_no_slot_and_at_most_parallel_run(tmp_path, monkeypa
             spans[name][1] = time.monotonic()
         return 0
 
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(sweep.os, "cpu_count", lambda: 5)
     monkeypatch.setattr(sweep.subprocess, "call", fake_call)
     monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
     assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "2"]) == 0
     assert set(spans) == {"sf", "a1", "a2", "alone", "late"}
     assert peak[0] == 2
+    assert threads == {"2"}  # 5 cores over 2 runs side by side
     assert spans["alone"][0] < spans["sf"][1]  # beside the SF-Net, not behind a1 and a2 waiting for it
     for a in ("a1", "a2"):
         assert spans[a][0] >= spans["sf"][1]
     assert had_sfnet == {"sf": False, "a1": True, "a2": True, "alone": False, "late": False}  # copied in first
+
+
+def test_run_threads_split_the_cores_and_the_environment_wins(tmp_path, monkeypatch):
+    sweep = _sweep_module()
+    assert [sweep.run_threads(c, p) for c, p in ((16, 10), (16, 4), (2, 2), (2, 1), (1, 8), (3, 0))] == [1, 4, 1, 2, 1, 3]
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("one - --config configs/quick.yaml\n")
+    seen = []
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    monkeypatch.setattr(sweep.subprocess, "call", lambda cmd, cwd, stdout, stderr, env: seen.append(env["OMP_NUM_THREADS"]) or 1)
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "3"]) == 0
+    assert seen == ["7"]
