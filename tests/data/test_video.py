@@ -362,7 +362,8 @@ def test_exported_tum_trains_like_the_tum_loader_and_predicts(tum_folder, tmp_pa
     sets = ["data.height=48", "data.width=64", "data.batch_size=2", "device=cpu", "sfnet.base_channels=8",
             "sfnet.cspn_steps=4", "depth.encoder_width=16", "depth.decoder_channels=8", "pose.base_channels=8",
             "stage1.steps=2", "stage3.steps=2", "seeds.upsample=1.0", "data.val_fraction=0.2",
-            "data.offsets=[-2,2]", "eval.offsets=[]"]  # the same items through both (tum.yaml trains four apart)
+            "data.offsets=[-2,2]", "eval.offsets=[]",  # the same items through both (tum.yaml trains four apart)
+            "depth.coords=true", "augment.flip=true", "augment.color=0.2"]  # tum.yaml's, which video.yaml leaves off
     runs, metrics = {}, {}
     for name, config, data in [("tum", "configs/tum.yaml", root), ("video", "configs/video.yaml", out)]:
         runs[name] = tmp_path / name / "run"
