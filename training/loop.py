@@ -279,10 +279,14 @@ class Stage:
             prof.__exit__(None, None, None)
             head = (f"{self.name}: optimizer steps {first}-{self.step} ({n}), {1000 * wall / max(n, 1):.1f} ms wall "
                     f"per step on {self.rt.device}, the profiler's own cost included\n\n")
-            table = prof.key_averages().table(sort_by="self_cuda_time_total" if cuda else "self_cpu_time_total",
-                                              row_limit=60)
+            ops = prof.key_averages()
+            table = ops.table(sort_by="self_cuda_time_total" if cuda else "self_cpu_time_total", row_limit=60)
+            # Where a step is bound by launches and dispatch, not by the device: the ops called most often.
+            calls = sum(e.count for e in ops if e.key.startswith("aten::")) / max(n, 1)
+            counts = ops.table(sort_by="count", row_limit=30)
             path = self.path.with_name(f"{self.name}_profile.txt")
-            atomic_write_text(path, head + table + "\n")
+            atomic_write_text(path, head + table + f"\n\nBy calls ({calls:.0f} aten op calls per step, nested ones "
+                              f"counted too):\n\n" + counts + "\n")
             log.info("%s: profile of steps %d-%d in %s", self.name, first, self.step, path)
 
 

@@ -1,5 +1,5 @@
 """MOVINGINDOOR_PROFILE=START:STOP: a stage profiles those optimizer steps and writes RUN/STAGE_profile.txt
-(the steps it covered, the wall time per step, the ops by self time); a window past the stage's end stops at
+(the steps it covered, the wall time per step, the ops by self time and by calls); a window past the stage's end stops at
 its last step; a malformed window is refused by name."""
 from __future__ import annotations
 
@@ -40,8 +40,14 @@ def test_the_window_is_profiled(tmp_path, monkeypatch, window, steps, covered):
     m = re.match(r"stageX: optimizer steps (\d+)-(\d+) \((\d+)\), ([\d.]+) ms wall per step on cpu", text)
     assert m and (int(m[1]), int(m[2]), int(m[3])) == (first, last, last - first) and float(m[4]) > 0
     # the model's own ops were recorded: its two Linear layers' forward, once per profiled step
-    row = next(line for line in text.splitlines() if line.strip().startswith("aten::addmm "))
+    by_time = text.split("By calls (")[0]
+    row = next(line for line in by_time.splitlines() if line.strip().startswith("aten::addmm "))
     assert int(row.split()[-1]) == 2 * (last - first)
+    # the table by calls: in falling order of calls; its header's count per step at least the addmm's
+    by_calls = text.split("By calls (")[1]
+    per_step = float(by_calls.split(" aten op calls per step")[0])
+    counts = [int(line.split()[-1]) for line in by_calls.splitlines() if line.split() and line.split()[-1].isdigit()]
+    assert counts == sorted(counts, reverse=True) and len(counts) > 2 and per_step >= 2
 
 
 def test_without_the_variable_nothing_is_written(tmp_path, monkeypatch):
