@@ -17,9 +17,11 @@ its stage1.pt without the optimizer state (which a finished stage never uses) an
 jobs as done, so a sweep on a fresh machine (a GPU machine taken back mid-call) starts from the SF-Nets an
 earlier call brought back.
 
-Each run gets ``OMP_NUM_THREADS`` = the machine's cores over ``--parallel`` (at least 1) unless the
-environment sets it: torch's threads of runs side by side otherwise contend for the same cores (two TUM
-runs on 2 cores: 0.2 stage-3 steps/s each with torch's default, 1.2 with one thread each).
+Each run gets ``OMP_NUM_THREADS`` = the machine's cores over the runs that can go side by side when it starts
+(at most ``--parallel``: the running ones and those ready to run; at least one thread) unless the environment sets
+it: torch's threads of runs side by side otherwise contend for the same cores (two TUM runs on 2 cores: 0.2 stage-3
+steps/s each with torch's default, 1.2 with one thread each), and an SF-Net that the rest wait for runs alone
+with all of them.
 """
 from __future__ import annotations
 
@@ -155,8 +157,6 @@ def main(argv=None) -> int:
                     help="a folder of NAME.tar files (or NAME.tar.00, ... parts) an earlier --out received: those SF-Nets are not trained again")
     a = ap.parse_args(argv)
     jobs = read_jobs(a.jobs)
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")
-           or str(run_threads(os.cpu_count() or 1, a.parallel))}
     shared = {share for _, share, _ in jobs if share != "-"}  # of the whole file: --only may name one alone
     if a.only:
         want = set(a.only.split(","))
@@ -193,6 +193,12 @@ def main(argv=None) -> int:
                 (a.out / "sweep.md").write_text(text + "\n")
         return text
 
+    def side_by_side() -> int:
+        """The runs that can go at once now: those started or ready to start (what they share is there), at most
+        --parallel. A job about to find its results from before counts too: fewer threads, never too many."""
+        ready = sum(not done[n].is_set() and (s == "-" or done[s].is_set()) for n, s, _ in jobs)
+        return max(1, min(a.parallel, ready))
+
     def run(job):
         name, share, args = job
         out = a.runs / name
@@ -217,6 +223,8 @@ def main(argv=None) -> int:
                 cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out), "--set", f"name={name}"]
                 if (out / "config.yaml").exists():  # a run cut off by an earlier call's time limit: continue it
                     cmd.append("--resume")
+                env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")
+                       or str(run_threads(os.cpu_count() or 1, side_by_side()))}
                 with open(a.runs / f"{name}.log", "w") as log:
                     rc = subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
             status[name] = f"rc {rc}, {time.time() - t:.0f} s"

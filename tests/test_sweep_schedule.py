@@ -66,3 +66,29 @@ def test_run_threads_split_the_cores_and_the_environment_wins(tmp_path, monkeypa
     monkeypatch.setattr(sweep.subprocess, "call", lambda cmd, cwd, stdout, stderr, env: seen.append(env["OMP_NUM_THREADS"]) or 1)
     assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "3"]) == 0
     assert seen == ["7"]
+
+
+def test_an_sfnet_the_rest_wait_for_gets_every_core(tmp_path, monkeypatch):
+    """Threads = cores over the runs that can go side by side at a run's start: the SF-Net alone all 4 cores, its
+    three dependents 2 each (two run at once; the third starts beside the second, which sleeps longest)."""
+    sweep = _sweep_module()
+    jobs = tmp_path / "jobs.txt"
+    jobs.write_text("sf - --config configs/quick.yaml\n" + "".join(
+        f"a{i} sf --config configs/quick.yaml --set seed={i}\n" for i in (1, 2, 3)))
+    seen, naps = {}, {"sf": 0.1, "a1": 0.1, "a2": 0.6, "a3": 0.1}
+
+    def fake_call(cmd, cwd, stdout, stderr, env):
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.mkdir(exist_ok=True)
+        seen[out.name] = env["OMP_NUM_THREADS"]
+        time.sleep(naps[out.name])
+        if out.name == "sf":
+            (out / "stage1.pt").write_bytes(b"x")
+        return 0
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(sweep.os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(sweep.subprocess, "call", fake_call)
+    monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
+    assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "2"]) == 0
+    assert seen == {"sf": "4", "a1": "2", "a2": "2", "a3": "2"}
