@@ -12,6 +12,15 @@ from test_sweep_files import _sweep_module
 pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")  # a job's own error
 
 
+def _sweep_on(sweep, monkeypatch, cores, fake_call, jobs, runs):
+    """sweep.main with --parallel 2 on a machine of ``cores`` cores, train.py replaced by ``fake_call``."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(sweep.os, "cpu_count", lambda: cores)
+    monkeypatch.setattr(sweep.subprocess, "call", fake_call)
+    monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
+    return sweep.main(["--jobs", str(jobs), "--runs", str(runs), "--parallel", "2"])
+
+
 def test_a_waiting_job_holds_no_slot_and_at_most_parallel_run(tmp_path, monkeypatch):
     sweep = _sweep_module()
     jobs = tmp_path / "jobs.txt"
@@ -42,11 +51,7 @@ def test_a_waiting_job_holds_no_slot_and_at_most_parallel_run(tmp_path, monkeypa
             spans[name][1] = time.monotonic()
         return 0
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(sweep.os, "cpu_count", lambda: 5)
-    monkeypatch.setattr(sweep.subprocess, "call", fake_call)
-    monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
-    assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "2"]) == 0
+    assert _sweep_on(sweep, monkeypatch, 5, fake_call, jobs, tmp_path / "runs") == 0
     assert set(spans) == {"sf", "a1", "a2", "alone", "late"}
     assert peak[0] == 2
     assert threads == {"2"}  # 5 cores over 2 runs side by side
@@ -86,9 +91,5 @@ def test_an_sfnet_the_rest_wait_for_gets_every_core(tmp_path, monkeypatch):
             (out / "stage1.pt").write_bytes(b"x")
         return 0
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(sweep.os, "cpu_count", lambda: 4)
-    monkeypatch.setattr(sweep.subprocess, "call", fake_call)
-    monkeypatch.setattr(sweep, "export_sfnet", lambda run, dest: [])
-    assert sweep.main(["--jobs", str(jobs), "--runs", str(tmp_path / "runs"), "--parallel", "2"]) == 0
+    assert _sweep_on(sweep, monkeypatch, 4, fake_call, jobs, tmp_path / "runs") == 0
     assert seen == {"sf": "4", "a1": "2", "a2": "2", "a3": "2"}
