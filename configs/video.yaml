@@ -10,6 +10,8 @@
 # SF-Net's fill on the seeds' homography and the berHu term within 4 px of a seed (beyond the paper): on
 # the TUM and 7-Scenes samples they take the full method from AbsRel 0.172 / 0.179 to 0.123 / 0.159, three
 # seeds each (RESULTS.md, "Real video").
+# CoordConv, flips and colour jitter (on in tum.yaml and 7scenes.yaml) tie here: 0.120 / 0.128 / 0.136 against
+# 0.129 / 0.129 / 0.133 on the TUM frames as a folder, three paired seeds, one d1 under the constant's: off.
 name: video
 data: {dataset: video, root: "", height: 96, width: 128, offsets: [-2, 2], batch_size: 4}
 seeds: {upsample: 2.0}
